@@ -1,0 +1,289 @@
+"""The `e2eqp` command line. Only this module turns exceptions into messages and exit codes:
+0 success, 1 a run that failed, 2 bad input (spec, path, option)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from e2eqp_cli.errors import E2EQPError, RunError, SpecError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    help="Train and evaluate end-to-end QP-based policies from YAML specs.",
+    pretty_exceptions_enable=False,
+)
+out = Console()
+err = Console(stderr=True)
+
+SetOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", "-s", help="Override a spec field: dotted.path=value (repeatable), e.g. --set train.iterations=5"),
+]
+SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Override the spec's seed.")]
+OutOpt = Annotated[Path, typer.Option("--out", help="Directory that holds the runs.")]
+
+
+def _guard(fn):
+    """Run a command body; map our exceptions to one clear paragraph and an exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except SpecError as exc:
+            err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+        except RunError as exc:
+            err.print(f"[bold red]run failed:[/] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
+        except E2EQPError as exc:
+            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            err.print("[yellow]interrupted[/]: everything written so far is kept.")
+            raise typer.Exit(130) from None
+        except Exception as exc:  # noqa: BLE001 - the user sees one line, developers opt in to the trace
+            if os.environ.get("E2EQP_DEBUG"):
+                raise
+            err.print(
+                f"[bold red]internal error:[/] {type(exc).__name__}: {exc}\n"
+                "This is a bug in e2eqp; rerun with E2EQP_DEBUG=1 for the traceback.",
+                highlight=False,
+                soft_wrap=True,
+            )
+            raise typer.Exit(1) from None
+
+    return wrapper
+
+
+def _overrides(set_: list[str] | None, seed: int | None) -> list[str]:
+    items = list(set_ or [])
+    if seed is not None:
+        items.append(f"seed={seed}")
+    return items
+
+
+def _load(spec: Path, set_: list[str] | None, seed: int | None):
+    from e2eqp_cli.spec import load_spec
+
+    return load_spec(spec, _overrides(set_, seed))
+
+
+def _summary(ls) -> str:
+    s = ls.spec
+    pol = s.policy
+    extra = ""
+    if getattr(pol, "horizon", None) is not None:
+        extra = f" (N={pol.horizon})"
+    elif getattr(pol, "hidden", None) is not None:
+        extra = f" ({pol.hidden} hidden)"
+    rand = f", randomizes {', '.join(s.plant.randomize)}" if s.plant.randomize else ""
+    return (
+        f"{s.name}: plant {s.plant.kind}{rand}; policy {pol.structure}{extra}; estimator {s.estimator.kind}; "
+        f"disturbance {s.disturbance.kind}; T={s.objective.horizon}; "
+        f"ρ_w={s.objective.over_disturbances.kind}, ρ_p={s.objective.over_plants.kind}; "
+        f"{s.train.iterations} iterations × {s.train.plants}×{s.train.rollouts} rollouts"
+    )
+
+
+@app.command()
+@_guard
+def validate(
+    specs: Annotated[Optional[list[Path]], typer.Argument(help="Spec files to check.")] = None,
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    explain: Annotated[bool, typer.Option("--explain", help="Print every spec field with its description.")] = False,
+) -> None:
+    """Check specs; print a one-line summary of each (exit 2 if any is invalid)."""
+    from e2eqp_cli.spec import load_spec
+
+    if explain:
+        from e2eqp_cli.spec.explain import explain_schema
+
+        out.print(explain_schema(), highlight=False, markup=False)
+        if not specs:
+            return
+    if not specs:
+        raise SpecError("validate: give at least one spec file (or --explain)")
+    bad = 0
+    for path in specs:
+        try:
+            ls = load_spec(path, _overrides(set_, seed))
+        except SpecError as exc:
+            bad += 1
+            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            continue
+        out.print(f"[green]ok[/] {path}: {_summary(ls)}", highlight=False, soft_wrap=True)
+    if bad:
+        raise typer.Exit(2)
+
+
+@app.command()
+@_guard
+def show(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Print the resolved spec (defaults filled in) and the policy's QP: sizes, dependencies, math."""
+    from e2eqp_cli.spec import resolved_yaml
+
+    ls = _load(spec, set_, seed)
+    out.rule(f"[bold]{ls.spec.name}[/] — resolved spec")
+    out.print(resolved_yaml(ls.spec), highlight=False, markup=False)
+    from e2eqp_cli.experiment import build_experiment
+
+    exp = build_experiment(ls)
+    out.rule("policy QP")
+    out.print(exp.policy.describe(), highlight=False, markup=False)
+
+
+@app.command()
+@_guard
+def train(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    out_dir: OutOpt = Path("runs"),
+    resume: Annotated[Optional[Path], typer.Option("--resume", help="Run directory to continue from its checkpoint.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Train the spec's policy; writes a run directory (spec, metrics, checkpoint, MCAP)."""
+    from e2eqp_cli.train import run_training
+
+    ls = _load(spec, set_, seed)
+    with _progress(quiet, ls.spec.train.iterations, f"training {ls.spec.name}") as progress:
+        result = run_training(ls, out_dir, resume=resume, progress=progress)
+    out.print(f"[green]done[/]: {result.run_dir}  (final loss {result.final_loss:.6g}, {result.wall_s:.1f} s)", highlight=False)
+    for line in result.notes:
+        out.print(f"[yellow]note[/]: {line}", highlight=False)
+
+
+@app.command("eval")
+@_guard
+def eval_(
+    target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run, or the untrained policy).")],
+    fleet: Annotated[Optional[int], typer.Option("--fleet", help="Fleet size (overrides eval.fleet).")] = None,
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    out_dir: OutOpt = Path("runs"),
+    untrained: Annotated[bool, typer.Option("--untrained", help="Evaluate the spec's initial policy even if runs exist.")] = False,
+) -> None:
+    """Evaluate a policy on a fresh seeded fleet; writes eval.json and prints a summary table."""
+    from e2eqp_cli.evaluate import run_evaluation
+
+    res = run_evaluation(target, out_dir, overrides=_overrides(set_, seed), fleet=fleet, untrained=untrained)
+    _print_eval(res)
+
+
+def _print_eval(res) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"eval {res.name}: fleet {res.summary['fleet']} (seed {res.summary['seed']})")
+    for col in ("metric", "mean", "median", "p95", "p99", "max"):
+        t.add_column(col, justify="right" if col != "metric" else "left")
+    for name, st in res.summary["metrics"].items():
+        if isinstance(st, dict) and "mean" in st:
+            t.add_row(name, *(f"{st[k]:.4g}" for k in ("mean", "median", "p95", "p99", "max")))
+    out.print(t)
+    for k, v in res.summary.get("experiment", {}).items():
+        out.print(f"  {k}: {v}", highlight=False)
+    out.print(f"written: {res.path}", highlight=False)
+
+
+@app.command()
+@_guard
+def report(
+    target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run).")],
+    out_dir: OutOpt = Path("runs"),
+) -> None:
+    """Plot the training curve and sample trajectories into the run's figures/ (PNG)."""
+    from e2eqp_cli.report import make_report
+
+    files = make_report(target, out_dir)
+    for f in files:
+        out.print(f"wrote {f}", highlight=False)
+
+
+@app.command()
+@_guard
+def sweep(
+    spec: Annotated[Path, typer.Argument(help="Spec with a `sweep:` section.")],
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    out_dir: OutOpt = Path("runs"),
+    workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 2,
+    address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (needs the `ray` extra); `local` for Ray local mode.")] = None,
+) -> None:
+    """Train one run per value of the spec's sweep (parallel processes, or Ray tasks)."""
+    from e2eqp_cli.sweep import run_sweep
+
+    ls = _load(spec, set_, seed)
+    for line in run_sweep(ls, out_dir, workers=workers, address=address):
+        out.print(line, highlight=False)
+
+
+@app.command()
+@_guard
+def reproduce(
+    quick: Annotated[bool, typer.Option("--quick", help="Reduced budget: every experiment end to end in minutes.")] = False,
+    only: Annotated[Optional[list[str]], typer.Option("--only", help="Run only these experiments (repeatable).")] = None,
+    out_dir: Annotated[Path, typer.Option("--out", help="Output directory (REPORT.md, runs, figures).")] = Path("reproduce"),
+    force: Annotated[bool, typer.Option("--force", help="Redo every stage, even if cached.")] = False,
+) -> None:
+    """Train and evaluate every paper experiment and write REPORT.md with figures and a claims table."""
+    from e2eqp_cli.reproduce import run_reproduce
+
+    path = run_reproduce(out_dir, quick=quick, only=only, force=force, console=out)
+    out.print(f"[green]report[/]: {path}", highlight=False)
+
+
+class _progress:
+    """A rich progress bar fed by the trainer's `progress(step, metrics)` callback."""
+
+    def __init__(self, quiet: bool, total: int, title: str):
+        self.quiet = quiet or not sys.stderr.isatty()
+        self.total = total
+        self.title = title
+
+    def __enter__(self):
+        if self.quiet:
+            return lambda step, metrics: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._p = Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn("loss {task.fields[loss]}"), console=err, transient=False,
+        )
+        self._p.start()
+        task = self._p.add_task(self.title, total=self.total, loss="—")
+
+        def cb(step: int, metrics: dict) -> None:
+            loss = metrics.get("loss")
+            self._p.update(task, completed=step, loss=f"{loss:.5g}" if isinstance(loss, float) else "—")
+
+        return cb
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self._p.stop()
+        return False
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

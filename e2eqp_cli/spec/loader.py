@@ -1,0 +1,242 @@
+"""Loading a spec: YAML with line numbers, `--set` overrides, validation, friendly errors."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from e2eqp_cli.errors import SpecError
+from e2eqp_cli.spec.schema import Spec
+from e2eqp_cli.spec.types import PathError
+
+
+@dataclass
+class LoadedSpec:
+    """A validated spec with where it came from."""
+
+    spec: Spec
+    path: Path | None
+    raw: dict[str, Any]
+    text: str
+    overrides: list[str] = field(default_factory=list)
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent if self.path is not None else Path.cwd()
+
+
+class _Lines:
+    """Map from a key path in the YAML document to its 1-based line number."""
+
+    def __init__(self, text: str):
+        self.lines: dict[tuple, int] = {}
+        try:
+            node = yaml.compose(text)
+        except yaml.YAMLError:
+            node = None
+        if node is not None:
+            self._walk(node, ())
+
+    def _walk(self, node: yaml.Node, path: tuple) -> None:
+        self.lines[path] = node.start_mark.line + 1
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                key = k.value
+                self.lines[path + (key,)] = k.start_mark.line + 1
+                if isinstance(v, (yaml.MappingNode, yaml.SequenceNode)):
+                    self._walk_children(v, path + (key,))
+        elif isinstance(node, yaml.SequenceNode):
+            self._walk_children(node, path)
+
+    def _walk_children(self, node: yaml.Node, path: tuple) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                self.lines[path + (k.value,)] = k.start_mark.line + 1
+                self._walk_children(v, path + (k.value,))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                self.lines[path + (i,)] = item.start_mark.line + 1
+                self._walk_children(item, path + (i,))
+
+    def find(self, path: tuple) -> int | None:
+        """Line of the deepest existing prefix of `path`."""
+        path = tuple(path)
+        while path:
+            if path in self.lines:
+                return self.lines[path]
+            path = path[:-1]
+        return None
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (["a", "b", "c"], parsed YAML value)."""
+    if "=" not in item:
+        raise SpecError(f"--set {item!r}: expected dotted.path=value, e.g. --set train.iterations=5")
+    key, value = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise SpecError(f"--set {item!r}: empty field name in `{key}`")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except yaml.YAMLError as exc:
+        raise SpecError(f"--set {item!r}: value is not valid YAML ({exc})") from None
+    return key.split("."), parsed
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> tuple[dict[str, Any], set[tuple]]:
+    out = copy.deepcopy(raw)
+    touched: set[tuple] = set()
+    for item in overrides:
+        keys, value = parse_override(item)
+        node = out
+        for k in keys[:-1]:
+            if not isinstance(node.get(k), dict):
+                node[k] = {} if node.get(k) is None else node[k]
+                if not isinstance(node[k], dict):
+                    raise SpecError(f"--set {item!r}: `{k}` is not a section (it holds {node[k]!r})")
+            node = node[k]
+        node[keys[-1]] = value
+        touched.add(tuple(keys))
+    return out, touched
+
+
+def _fmt_loc(loc: tuple) -> str:
+    parts: list[str] = []
+    for p in loc:
+        if isinstance(p, int):
+            parts.append(f"[{p}]")
+        else:
+            parts.append(("." if parts else "") + str(p))
+    return "".join(parts) or "(top level)"
+
+
+def _clean_loc(loc: tuple, raw: Any) -> tuple:
+    """Drop pydantic's union-member tags (e.g. 'mpc', 'function-before[...]') from a location."""
+    out: list = []
+    node = raw
+    for p in loc:
+        if isinstance(node, dict) and p in node:
+            out.append(p)
+            node = node[p]
+        elif isinstance(node, list) and isinstance(p, int) and p < len(node):
+            out.append(p)
+            node = node[p]
+        elif isinstance(node, dict) or isinstance(node, list):
+            if isinstance(p, str) and ("[" in p or p in ("constant", "uniform", "normal", "choice", "loguniform")):
+                continue
+            # a missing field: keep the name, stop descending
+            out.append(p)
+            node = None
+        else:
+            if isinstance(p, str) and "[" in p:
+                continue
+            out.append(p)
+    return tuple(out)
+
+
+def format_validation(exc: ValidationError, raw: dict, lines: _Lines, source: str, touched: set[tuple]) -> str:
+    bullets: list[str] = []
+    seen: set[str] = set()
+    for e in exc.errors():
+        loc = _clean_loc(tuple(e["loc"]), raw)
+        msg = e["msg"].removeprefix("Value error, ")
+        err = (e.get("ctx") or {}).get("error")
+        if isinstance(err, PathError):
+            loc = loc + err.path
+            msg = err.msg
+        if e["type"] == "extra_forbidden":
+            msg = f"unknown field `{loc[-1]}`" + _allowed_fields(loc)
+        elif e["type"] == "missing":
+            msg = f"required field `{loc[-1]}` is missing"
+        elif e["type"] == "literal_error":
+            exp = (e.get("ctx") or {}).get("expected", "")
+            msg = f"got {e['input']!r}; allowed: {exp}"
+        elif "input" in e and not isinstance(e["input"], (dict, list)) and "given" not in msg and "got" not in msg:
+            msg = f"{msg} (given: {e['input']!r})"
+        where = _fmt_loc(loc)
+        key = where + msg
+        if key in seen:
+            continue
+        seen.add(key)
+        if any(loc[: len(t)] == t for t in touched):
+            at = "from --set"
+        else:
+            line = lines.find(loc)
+            at = f"line {line}" if line else "not in the file"
+        bullets.append(f"  • {where} ({at}): {msg}")
+    return f"{source}: invalid spec ({len(bullets)} error{'s' if len(bullets) != 1 else ''})\n" + "\n".join(bullets)
+
+
+def _allowed_fields(loc: tuple) -> str:
+    """The known keys of the section that holds an unknown key, with a suggestion."""
+    from e2eqp_cli.errors import did_you_mean
+
+    model: Any = Spec
+    for p in loc[:-1]:
+        if isinstance(p, int):
+            continue
+        fields = getattr(model, "model_fields", None)
+        if not fields or p not in fields:
+            return ""
+        ann = fields[p].annotation
+        model = _model_of(ann)
+        if model is None:
+            return ""
+    fields = list(getattr(model, "model_fields", {}))
+    if not fields:
+        return ""
+    return f"; allowed: {', '.join(fields)}.{did_you_mean(str(loc[-1]), fields)}"
+
+
+def _model_of(ann: Any) -> Any:
+    import typing
+
+    if isinstance(ann, type) and hasattr(ann, "model_fields"):
+        return ann
+    for a in typing.get_args(ann):
+        m = _model_of(a)
+        if m is not None:
+            return m
+    return None
+
+
+def load_spec(path: str | Path | None = None, overrides: list[str] | None = None, *, text: str | None = None) -> LoadedSpec:
+    """Read, override and validate a spec. Raises `SpecError` with a one-paragraph message."""
+    overrides = list(overrides or [])
+    source = str(path) if path is not None else "<spec>"
+    if text is None:
+        p = Path(path)  # type: ignore[arg-type]
+        if not p.exists():
+            raise SpecError(f"{source}: no such file (a spec is a YAML file, e.g. specs/di_h2.yaml)")
+        if p.is_dir():
+            raise SpecError(f"{source}: is a directory, expected a YAML spec file")
+        text = p.read_text()
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise SpecError(f"{source}: invalid YAML{where}: {problem}") from None
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise SpecError(f"{source}: a spec must be a YAML mapping of sections, got a {type(raw).__name__}")
+    merged, touched = apply_overrides(raw, overrides)
+    lines = _Lines(text)
+    try:
+        spec = Spec.model_validate(merged)
+    except ValidationError as exc:
+        raise SpecError(format_validation(exc, merged, lines, source, touched)) from None
+    return LoadedSpec(spec=spec, path=Path(path) if path is not None else None, raw=merged, text=text, overrides=overrides)
+
+
+def resolved_yaml(spec: Spec) -> str:
+    """The spec with every default filled in, as YAML."""
+    data = spec.model_dump(mode="json")
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
