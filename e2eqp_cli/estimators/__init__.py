@@ -1,0 +1,142 @@
+"""State estimators between the plant's measurement and the policy's observation.
+
+- `none`: the policy sees the plant state x.
+- `luenberger`: the paper's disturbance-augmented observer (§IV-C)
+  ξ = [x̂; ĉ],  ξ⁺ = [[A, E], [0, I]] ξ + [B; 0](u − u_op) + [L_x; L_c](y − y_op − C x̂),
+  in deviation coordinates of the policy's model, E = [0; dt·I] on the rate half of the state.
+- `history`: the last T_ini inputs and (noisy) outputs, for DeePC.
+
+All are batched: `init(x0, y0)`, `observe(state, x) -> obs`, and
+`update(state, y=y_t, u=u_t, y_next=y_{t+1}, x_next=x_{t+1}) -> state`: the Luenberger observer is
+in prediction form (it corrects with y_t), the history appends y_{t+1}.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from e2eqp_cli.errors import SpecError
+
+
+class NoEstimator(torch.nn.Module):
+    kind = "none"
+    obs_kind = "state"
+
+    def init(self, x0: torch.Tensor, y0: torch.Tensor):
+        return x0
+
+    def observe(self, state, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    def update(self, state, *, y, u, y_next, x_next):
+        return x_next
+
+    def learnable(self) -> dict[str, torch.nn.Parameter]:
+        return {}
+
+
+def _gain(value, rows: int, cols: int, blocks: int, dtype) -> torch.Tensor:
+    """A gain matrix from a spec matrix: scalar a -> a·[I; I; ...] (one identity per block of
+    `cols` rows, zeros elsewhere), a list of `blocks` numbers -> [a₁I; a₂I; ...], a list of `rows`
+    numbers (rows == cols) -> diag, or the full rows × cols matrix."""
+    if isinstance(value, float):
+        value = [value] * blocks
+    t = torch.as_tensor(value, dtype=dtype)
+    if t.dim() == 2:
+        if tuple(t.shape) != (rows, cols):
+            raise SpecError(f"estimator gain: expected a {rows}×{cols} matrix, got {tuple(t.shape)}")
+        return t.clone()
+    if t.numel() == blocks:
+        L = torch.zeros(rows, cols, dtype=dtype)
+        for i in range(blocks):
+            r0 = i * cols
+            if r0 + cols > rows:
+                break
+            L[r0:r0 + cols] = t[i] * torch.eye(cols, dtype=dtype)
+        return L
+    if t.numel() == rows and rows == cols:
+        return torch.diag(t)
+    raise SpecError(
+        f"estimator gain: expected a scalar, {blocks} block values, or a {rows}×{cols} matrix; got {t.numel()} values"
+    )
+
+
+class LuenbergerEstimator(torch.nn.Module):
+    """Disturbance-augmented Luenberger observer with learnable L_x (n×ny) and L_c (nc×ny).
+
+    Args:
+        A (n,n), B (n,nu): the policy's discrete model (deviation coordinates).
+        C (ny,n): which model states are measured. E (n,nc): how ĉ enters the model.
+        x_op (n,), u_op (nu,), y_op (ny,): operating point; plant_to_model (n_plant→n) index list.
+    """
+
+    kind = "luenberger"
+    obs_kind = "estimate"
+
+    def __init__(self, spec, A, B, C, E, x_op, u_op, y_op, state_idx, dtype=torch.float64):
+        super().__init__()
+        n, nc, ny = A.shape[0], E.shape[1], C.shape[0]
+        for name, t in (("A", A), ("B", B), ("C", C), ("E", E)):
+            self.register_buffer(name, torch.as_tensor(t, dtype=dtype))
+        self.register_buffer("x_op", torch.as_tensor(x_op, dtype=dtype))
+        self.register_buffer("u_op", torch.as_tensor(u_op, dtype=dtype))
+        self.register_buffer("y_op", torch.as_tensor(y_op, dtype=dtype))
+        self.state_idx = list(state_idx)
+        self.noise = float(spec.measurement_noise)
+        Lx = _gain(spec.L_x, n, ny, max(1, n // ny), dtype)
+        Lc = _gain(spec.L_c, nc, ny, max(1, nc // ny), dtype)
+        self.L_x = torch.nn.Parameter(Lx, requires_grad=spec.learn)
+        self.L_c = torch.nn.Parameter(Lc, requires_grad=spec.learn)
+        self.n, self.nc = n, nc
+
+    def init(self, x0: torch.Tensor, y0: torch.Tensor):
+        """x̂₀: measured states from y₀ (least squares through C), the rest zero; ĉ₀ = 0."""
+        dy = y0 - self.y_op
+        xh = dy @ torch.linalg.pinv(self.C).T
+        return torch.cat([xh, torch.zeros(x0.shape[0], self.nc, dtype=x0.dtype, device=x0.device)], dim=1)
+
+    def observe(self, state, x: torch.Tensor) -> torch.Tensor:
+        return state
+
+    def update(self, state, *, y, u, y_next, x_next):
+        xh, ch = state[:, : self.n], state[:, self.n:]
+        innov = (y - self.y_op) - xh @ self.C.T
+        du = u - self.u_op
+        xh_n = xh @ self.A.T + du @ self.B.T + ch @ self.E.T + innov @ self.L_x.T
+        ch_n = ch + innov @ self.L_c.T
+        return torch.cat([xh_n, ch_n], dim=1)
+
+    def learnable(self) -> dict[str, torch.nn.Parameter]:
+        return {k: p for k, p in (("L_x", self.L_x), ("L_c", self.L_c)) if p.requires_grad}
+
+
+class HistoryEstimator(torch.nn.Module):
+    """obs_t = [u_{t−T_ini}, …, u_{t−1}, y_{t−T_ini+1}, …, y_t] flattened (time-major)."""
+
+    kind = "history"
+    obs_kind = "history"
+
+    def __init__(self, spec, u_init: torch.Tensor, dtype=torch.float64):
+        super().__init__()
+        self.T_ini = int(spec.T_ini)
+        self.noise = float(spec.measurement_noise)
+        self.register_buffer("u_init", torch.as_tensor(u_init, dtype=dtype).reshape(-1))
+
+    def init(self, x0, y0):
+        M = y0.shape[0]
+        U = self.u_init.expand(M, self.T_ini, -1).clone()
+        Y = y0[:, None, :].expand(M, self.T_ini, y0.shape[1]).clone()
+        return (U, Y)
+
+    def observe(self, state, x):
+        U, Y = state
+        return torch.cat([U.reshape(U.shape[0], -1), Y.reshape(Y.shape[0], -1)], dim=1)
+
+    def update(self, state, *, y, u, y_next, x_next):
+        U, Y = state
+        U = torch.cat([U[:, 1:], u[:, None, :]], dim=1)
+        Y = torch.cat([Y[:, 1:], y_next[:, None, :]], dim=1)
+        return (U, Y)
+
+    def learnable(self):
+        return {}

@@ -1,0 +1,100 @@
+"""Spec -> Experiment(plant, policy, estimator, loss): the one place where sections meet."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from e2eqp_cli.errors import SpecError
+
+
+@dataclass
+class Experiment:
+    spec: object
+    plant: object
+    policy: torch.nn.Module
+    estimator: torch.nn.Module
+    loss: object
+    dtype: torch.dtype
+    data_report: str | None = None
+
+    def parameters(self) -> dict[str, torch.nn.Parameter]:
+        """θ: the learned parameters of the policy and the estimator, by qualified name."""
+        out = {f"policy.{k}": v for k, v in self.policy.learnable().items()}
+        out.update({f"estimator.{k}": v for k, v in self.estimator.learnable().items()})
+        return out
+
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "estimator": self.estimator.state_dict()}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.policy.load_state_dict(sd["policy"])
+        self.estimator.load_state_dict(sd["estimator"])
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float64": torch.float64, "float32": torch.float32}[name]
+
+
+def build_experiment(loaded) -> Experiment:
+    """Instantiate everything a spec describes (validated already; raises SpecError on
+    inconsistencies that need the plant, e.g. a wrong number of reference values)."""
+    from e2eqp_cli import estimators
+    from e2eqp_cli.plants import make_plant
+    from e2eqp_cli.policies import make_policy
+    from e2eqp_cli.rollout import Loss
+
+    spec = loaded.spec
+    dtype = _dtype(spec.dtype)
+    plant = make_plant(spec.plant.kind, spec.plant.params)
+    est_spec = spec.estimator
+    obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
+    torch.manual_seed(spec.seed)  # policy initialization (e.g. projection weights) is seeded
+    policy = make_policy(
+        spec.policy, plant, obs_kind=obs_kind, base_dir=loaded.base_dir, dtype=dtype,
+        history=getattr(est_spec, "T_ini", None),
+    )
+    if est_spec.kind == "none":
+        est = estimators.NoEstimator()
+    elif est_spec.kind == "luenberger":
+        est = _luenberger(est_spec, plant, policy, dtype)
+    else:
+        T_ini = est_spec.T_ini
+        pol_T = getattr(spec.policy, "T_ini", T_ini)
+        if pol_T != T_ini:
+            raise SpecError(f"estimator.T_ini ({T_ini}) must equal policy.T_ini ({pol_T})")
+        u_op = getattr(policy, "u_op", None)
+        u0 = torch.zeros(plant.nu, dtype=dtype) if u_op is None else torch.as_tensor(u_op, dtype=dtype)
+        est = estimators.HistoryEstimator(est_spec, u0, dtype)
+    loss = Loss(spec, plant, dtype)
+    return Experiment(spec=spec, plant=plant, policy=policy, estimator=est, loss=loss, dtype=dtype,
+                      data_report=getattr(policy, "data_report", None))
+
+
+def _luenberger(est_spec, plant, policy, dtype):
+    from e2eqp_cli import estimators
+
+    need = ("A", "B", "state_idx", "x_op", "u_op")
+    if not all(hasattr(policy, k) for k in need):
+        raise SpecError(
+            f"estimator.kind: luenberger needs a model-based policy (mpc); `{policy.structure}` has no prediction model"
+        )
+    A = policy.A.detach()
+    B = policy.B.detach()
+    n = A.shape[0]
+    idx = list(policy.state_idx)
+    names = [plant.state_names[i] for i in idx]
+    C = torch.zeros(plant.ny, n, dtype=dtype)
+    for r, out_name in enumerate(plant.output_names):
+        if out_name not in names:
+            raise SpecError(
+                f"estimator.kind: luenberger: the plant output `{out_name}` is not a state of the policy's model ({', '.join(names)})"
+            )
+        C[r, names.index(out_name)] = 1.0
+    nc = n // 2
+    E = torch.zeros(n, nc, dtype=dtype)
+    E[n - nc:, :] = plant.dt * torch.eye(nc, dtype=dtype)
+    x_op = torch.as_tensor(policy.x_op, dtype=dtype)
+    y_op = C @ x_op
+    return estimators.LuenbergerEstimator(est_spec, A, B, C, E, x_op, policy.u_op, y_op, idx, dtype)
