@@ -19,6 +19,7 @@ PLANT_CASES: dict[str, dict | None] = {
         "dt": 0.1,
     },
     "double_integrator": {"damping": 0.3, "input_gain": 1.2},
+    "mass_spring_damper": {"force_max": 5.0},
 }
 KINDS = sorted(PLANTS)
 
