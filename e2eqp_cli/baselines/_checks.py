@@ -45,7 +45,9 @@ def as_weight(name: str, M, n: int, *, definite: bool) -> np.ndarray:
     lam_min = np.linalg.eigvalsh(M).min()
     scale = max(1.0, np.abs(M).max())
     if definite and lam_min <= 1e-14 * scale:
-        raise ValueError(f"Expected {name} to be positive definite, smallest eigenvalue {lam_min:.3g}.")
+        raise ValueError(
+            f"Expected {name} to be positive definite, smallest eigenvalue {lam_min:.3g}."
+        )
     if not definite and lam_min < -1e-12 * scale:
         raise ValueError(
             f"Expected {name} to be positive semidefinite, smallest eigenvalue {lam_min:.3g}."

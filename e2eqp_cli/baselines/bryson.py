@@ -16,7 +16,9 @@ from e2eqp_cli.errors import ShapeError
 def _deviations(name, d, allow_inf):
     d = np.atleast_1d(np.asarray(d, dtype=np.float64))
     if d.ndim != 1 or d.size == 0:
-        raise ShapeError(f"Expected {name} to be a scalar or a non-empty 1-D sequence, got shape {d.shape}.")
+        raise ShapeError(
+            f"Expected {name} to be a scalar or a non-empty 1-D sequence, got shape {d.shape}."
+        )
     if np.any(np.isnan(d)) or np.any(d <= 0) or (not allow_inf and np.any(np.isinf(d))):
         allowed = "positive (inf allowed)" if allow_inf else "positive and finite"
         raise ValueError(f"Expected every entry of {name} to be {allowed}, got {d.tolist()}.")

@@ -60,8 +60,13 @@ def family_vertices(b_range=(0.7, 1.3), c_range=(0.0, 0.5), dt: float = DT):
 
 
 def family_grid(
-    b_range=(0.7, 1.3), c_range=(0.0, 0.5), n_b: int = 41, n_c: int = 41, dt: float = DT,
-    *, return_params: bool = False,
+    b_range=(0.7, 1.3),
+    c_range=(0.0, 0.5),
+    n_b: int = 41,
+    n_c: int = 41,
+    dt: float = DT,
+    *,
+    return_params: bool = False,
 ):
     """An ``n_b × n_c`` grid of plants ``(A, B)``, ``b`` outer and ``c`` inner.
 

@@ -218,7 +218,7 @@ def hinf_norm(
         # gamma throughout; refine the maximum of every such interval
         edges = np.unique(np.concatenate([[0.0], ws, [np.pi]]))
         improved = False
-        for lo, hi in zip(edges[:-1], edges[1:]):
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
             val, wr = _refine_peak(gain, lo, hi, 0.5 * (lo + hi))
             if val > best * (1.0 + 0.5 * rtol):
                 best, w_best, improved = val, wr, True

@@ -34,4 +34,9 @@ def lightly_damped(rng, n_modes, n_in, n_out):
         )
     T = rng.standard_normal((n, n)) + 3 * np.eye(n)
     A = T @ A @ np.linalg.inv(T)
-    return A, rng.standard_normal((n, n_in)), rng.standard_normal((n_out, n)), 0.1 * rng.standard_normal((n_out, n_in))
+    return (
+        A,
+        rng.standard_normal((n, n_in)),
+        rng.standard_normal((n_out, n)),
+        0.1 * rng.standard_normal((n_out, n_in)),
+    )

@@ -70,8 +70,10 @@ def test_finite_horizon_equals_condensed_mpc(mimo, di, N):
     for A, B, Q, R in (mimo, di[:2] + di[3:]):
         Pf = 0.5 * np.eye(A.shape[0])
         np.testing.assert_allclose(
-            finite_horizon_gain(A, B, Q, R, Pf, N), condensed_mpc_gain(A, B, Q, R, Pf, N),
-            rtol=1e-7, atol=1e-9,
+            finite_horizon_gain(A, B, Q, R, Pf, N),
+            condensed_mpc_gain(A, B, Q, R, Pf, N),
+            rtol=1e-7,
+            atol=1e-9,
         )
 
 
