@@ -1,0 +1,133 @@
+"""Validation and broadcasting of `solve_qp` arguments (malformed calls raise, they never solve)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from e2eqp_cli.errors import ShapeError
+
+
+@dataclass
+class QPData:
+    """A validated batch of QPs. Shared (unbatched) matrices keep their 2-D shape."""
+
+    H: torch.Tensor  # (n, n) or (M, n, n)
+    q: torch.Tensor  # (M, n)
+    G: torch.Tensor | None  # (m, n) or (M, m, n)
+    h: torch.Tensor | None  # (M, m)
+    E: torch.Tensor | None  # (p, n) or (M, p, n)
+    b: torch.Tensor | None  # (M, p)
+
+    @property
+    def M(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[1]
+
+    @property
+    def m(self) -> int:
+        return 0 if self.G is None else self.G.shape[-2]
+
+    @property
+    def p(self) -> int:
+        return 0 if self.E is None else self.E.shape[-2]
+
+    def subset(self, idx: torch.Tensor) -> QPData:
+        """The members `idx` (a long tensor) of the batch; shared matrices stay shared."""
+
+        def pick(x, batched_dim):
+            if x is None:
+                return None
+            return x[idx] if x.dim() == batched_dim else x
+
+        return QPData(pick(self.H, 3), self.q[idx], pick(self.G, 3), pick(self.h, 2),
+                      pick(self.E, 3), pick(self.b, 2))
+
+
+def _shape(x: torch.Tensor) -> str:
+    return str(tuple(x.shape))
+
+
+def _check_tensor(name: str, x, ref: torch.Tensor) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.dtype != ref.dtype:
+        raise ShapeError(f"{name}: dtype {x.dtype} does not match q's dtype {ref.dtype}")
+    if x.device != ref.device:
+        raise ShapeError(f"{name}: device {x.device} does not match q's device {ref.device}")
+
+
+def _check_finite(name: str, x: torch.Tensor) -> None:
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains NaN or inf (shape {_shape(x)})")
+
+
+def _matrix(name: str, A, rows: str, M: int, n: int) -> torch.Tensor:
+    """Check a constraint matrix: (r, n) or (M, r, n)."""
+    ok = (A.dim() == 2 and A.shape[1] == n) or (A.dim() == 3 and A.shape[0] == M and A.shape[2] == n)
+    if not ok:
+        extra = f" with M={M} (from q)" if A.dim() == 3 and A.shape[2] == n else ""
+        raise ShapeError(f"{name}: expected (M, {rows}, {n}) or ({rows}, {n}){extra}, got {_shape(A)}")
+    return A
+
+
+def _vector(name: str, v, mat: str, r: int, M: int) -> torch.Tensor:
+    """Check a right-hand side: (M, r) or (r,); return it as (M, r)."""
+    if v.dim() == 1 and v.shape[0] == r:
+        return v.expand(M, r)
+    if v.dim() == 2 and v.shape == (M, r):
+        return v
+    raise ShapeError(f"{name}: expected (M, {r}) or ({r},) with M={M} (from q) and {r} rows of {mat}, got {_shape(v)}")
+
+
+def validate(H, q, G, h, E, b, warm_start) -> QPData:
+    """Check shapes, dtypes, symmetry and finiteness; broadcast h and b to (M, ·)."""
+    if not isinstance(q, torch.Tensor):
+        raise ShapeError(f"q: expected a torch.Tensor of shape (M, n), got {type(q).__name__}")
+    if q.dim() != 2:
+        raise ShapeError(f"q: expected (M, n), got {_shape(q)}")
+    if not q.dtype.is_floating_point:
+        raise ShapeError(f"q: expected a float32 or float64 tensor, got {q.dtype}")
+    M, n = q.shape
+    if M == 0 or n == 0:
+        raise ShapeError(f"q: expected (M, n) with M >= 1 and n >= 1, got {_shape(q)}")
+    _check_tensor("H", H, q)
+    if not ((H.dim() == 2 and H.shape == (n, n)) or (H.dim() == 3 and H.shape == (M, n, n))):
+        raise ShapeError(f"H: expected (M, {n}, {n}) or ({n}, {n}) with M={M} (from q), got {_shape(H)}")
+    for name, x in (("G", G), ("h", h), ("E", E), ("b", b)):
+        if x is not None:
+            _check_tensor(name, x, q)
+    if (G is None) != (h is None):
+        raise ShapeError("G and h: give both or neither" + (f" (G is {_shape(G)}, h is None)" if h is None else f" (h is {_shape(h)}, G is None)"))
+    if (E is None) != (b is None):
+        raise ShapeError("E and b: give both or neither" + (f" (E is {_shape(E)}, b is None)" if b is None else f" (b is {_shape(b)}, E is None)"))
+    if G is not None:
+        _matrix("G", G, "m", M, n)
+        h = _vector("h", h, "G", G.shape[-2], M)
+        if G.shape[-2] == 0:
+            G = h = None
+    if E is not None:
+        _matrix("E", E, "p", M, n)
+        b = _vector("b", b, "E", E.shape[-2], M)
+        if E.shape[-2] == 0:
+            E = b = None
+    for name, x in (("H", H), ("q", q), ("G", G), ("h", h), ("E", E), ("b", b)):
+        if x is not None:
+            _check_finite(name, x)
+    scale = H.abs().amax()
+    asym = (H - H.transpose(-1, -2)).abs().amax()
+    rtol = 1e-8 if H.dtype == torch.float64 else 1e-5
+    if bool(asym > rtol * (1 + scale)):
+        raise ValueError(f"H: expected a symmetric matrix, got max |H - Hᵀ| = {float(asym):.3g} (shape {_shape(H)})")
+    if warm_start is not None:
+        m = 0 if G is None else G.shape[-2]
+        if not isinstance(warm_start, torch.Tensor) or warm_start.dtype != torch.bool:
+            raise ShapeError(f"warm_start: expected a bool tensor of shape (M, m) = ({M}, {m}) (an info.active), got "
+                             f"{type(warm_start).__name__ if not isinstance(warm_start, torch.Tensor) else warm_start.dtype}")
+        if warm_start.shape != (M, m):
+            raise ShapeError(f"warm_start: expected (M, m) = ({M}, {m}), got {_shape(warm_start)}")
+    return QPData(H, q, G, h, E, b)

@@ -1,0 +1,241 @@
+"""`solve_qp`: the differentiable batched QP layer (one autograd node per call)."""
+
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from e2eqp_cli.qp._checks import QPData, validate
+from e2eqp_cli.qp._ipm import ipm
+from e2eqp_cli.qp.solver import (
+    DUAL_INFEASIBLE,
+    MAX_ITER,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    ActiveSetKKT,
+    QPInfo,
+    h_is_pd,
+    mv,
+    pdas,
+    residuals,
+    separable_solve,
+    separable_structure,
+    stack_constraints,
+)
+
+_PDAS_COLD = 25  # active-set iterations before falling back to the interior-point method
+_PDAS_POLISH = 8
+
+
+class _State:
+    """What the backward pass needs from the forward pass."""
+
+    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep")
+
+
+def _weakly_active(d: QPData, z, tol):
+    return (mv(d.G, z) - d.h) >= -10 * tol * (1 + d.h.abs())
+
+
+def _forward(d: QPData, tol: float, max_iter: int, warm):
+    M, m, p = d.M, d.m, d.p
+    dev, dt = d.q.device, d.q.dtype
+    if dt != torch.float64:
+        tol = max(tol, 1e-5)
+    st = _State()
+    st.d, st.sep, st.kkt = d, None, None
+
+    sep = separable_structure(d)
+    if sep is not None:
+        z, lam, active, status = separable_solve(d, sep, tol)
+        nu = z.new_zeros(M, 0)
+        iters = torch.ones(M, dtype=torch.long, device=dev)
+        st.sep, st.rho = sep, 0.0
+    else:
+        pd = h_is_pd(d.H)
+        rho = 0.0 if bool(pd.all()) else 1.0
+        st.rho = rho
+        a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
+        z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, _PDAS_COLD)
+        status = torch.where(ok, SOLVED, MAX_ITER)
+        fresh_kkt = kkt
+        if not bool(ok.all()):
+            idx = torch.nonzero(~ok).squeeze(1)
+            sub = d.subset(idx)
+            z2, lam2, s2, nu2, st2, it2 = ipm(sub, tol, max_iter)
+            if m:
+                a2 = lam2 > s2
+                zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, _PDAS_POLISH)
+                okp = okp & (st2 != PRIMAL_INFEASIBLE) & (st2 != DUAL_INFEASIBLE)
+            else:
+                okp = torch.zeros_like(idx, dtype=torch.bool)
+                zp, lp, npol, ap, itp = z2, lam2, nu2, lam2 > s2, it2 * 0
+            k = okp[:, None]
+            z[idx] = torch.where(k, zp, z2)
+            lam[idx] = torch.where(k, lp, lam2)
+            nu[idx] = torch.where(k, npol, nu2)
+            active[idx] = torch.where(k, ap, lam2 > s2)
+            status[idx] = torch.where(okp, SOLVED, st2)
+            iters[idx] = iters[idx] + it2 + itp
+            fresh_kkt = None
+        if m:
+            active = active | _weakly_active(d, z, tol)
+        if fresh_kkt is not None and m and not bool((fresh_kkt.mask[:, :m] == active).all()):
+            fresh_kkt = None
+        st.kkt = fresh_kkt
+    pres, dres = residuals(d, z, lam, nu)
+    info = QPInfo(status, iters, pres, dres, lam, nu, active)
+    st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
+    return z, info, st
+
+
+def _adjoint(st: _State, gz):
+    """[u; v] = K⁻¹ [gz; 0] for the KKT matrix K of the final active set."""
+    d = st.d
+    if st.sep is not None:
+        Hd, col, coef = st.sep
+        act = st.active
+        cnt = torch.zeros_like(gz).index_add_(1, col, act.to(gz.dtype))
+        # a variable held by two bounds (lower = upper): one row takes the whole adjoint
+        own = act & ((cnt[:, col] < 2) | (coef > 0))
+        u = torch.where(cnt > 0, torch.zeros_like(gz), gz / Hd)
+        v = own * gz[:, col] / coef
+        return u, v, torch.ones_like(st.solved)
+    C, dvec = stack_constraints(d)
+    kkt = st.kkt
+    if kkt is None:
+        mask = st.active
+        if d.p:
+            mask = torch.cat([mask, torch.ones(d.M, d.p, dtype=torch.bool, device=gz.device)], 1)
+        if C is None:
+            mask = torch.zeros(d.M, 0, dtype=torch.bool, device=gz.device)
+        kkt = ActiveSetKKT(d, C, dvec, mask, st.rho)
+    u, v = kkt.solve(gz, torch.zeros_like(kkt.fm))
+    return u, v, kkt.ok
+
+
+class _QPFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, box, H, q, G, h, E, b):
+        d, tol, max_iter, warm = box["args"]
+        z, info, st = _forward(d, tol, max_iter, warm)
+        box["info"] = info
+        ctx.st = st
+        ctx.shapes = tuple(None if x is None else x.shape for x in (H, q, G, h, E, b))
+        ctx.mark_non_differentiable()
+        return z
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gz):
+        st = ctx.st
+        d = st.d
+        gH = gq = gG = gh = gE = gb = None
+        if gz is None:
+            return (None,) * 7
+        u, v, ok = _adjoint(st, gz.contiguous())
+        keep = (st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)).to(gz.dtype)[:, None]
+        u, v = u * keep, v * keep
+        z = st.z
+        need = ctx.needs_input_grad
+        sH, sq, sG, sh, sE, sb = ctx.shapes
+        if need[1]:
+            if len(sH) == 2:
+                uz = u.T @ z
+                gH = -0.5 * (uz + uz.T)
+            else:
+                uz = u.unsqueeze(-1) * z.unsqueeze(-2)
+                gH = -0.5 * (uz + uz.transpose(-1, -2))
+        if need[2]:
+            gq = -u
+        m = d.m
+        vG, vE = v[:, :m], v[:, m:]
+        lam, nu = st.lam * keep, st.nu * keep
+        if need[3] and d.G is not None:
+            gG = -(lam.T @ u + vG.T @ z) if len(sG) == 2 else -(lam.unsqueeze(-1) * u.unsqueeze(-2) + vG.unsqueeze(-1) * z.unsqueeze(-2))
+        if need[4] and d.G is not None:
+            gh = vG.sum(0) if len(sh) == 1 else vG
+        if need[5] and d.E is not None:
+            gE = -(nu.T @ u + vE.T @ z) if len(sE) == 2 else -(nu.unsqueeze(-1) * u.unsqueeze(-2) + vE.unsqueeze(-1) * z.unsqueeze(-2))
+        if need[6] and d.E is not None:
+            gb = vE.sum(0) if len(sb) == 1 else vE
+        # a constraint block given with zero rows gets a zero gradient of its own shape
+        if need[3] and gG is None and sG is not None:
+            gG = torch.zeros(sG, dtype=gz.dtype, device=gz.device)
+        if need[4] and gh is None and sh is not None:
+            gh = torch.zeros(sh, dtype=gz.dtype, device=gz.device)
+        if need[5] and gE is None and sE is not None:
+            gE = torch.zeros(sE, dtype=gz.dtype, device=gz.device)
+        if need[6] and gb is None and sb is not None:
+            gb = torch.zeros(sb, dtype=gz.dtype, device=gz.device)
+        return None, gH, gq, gG, gh, gE, gb
+
+
+def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, warm_start=None,
+             return_info=False):
+    r"""Solve a batch of convex QPs and differentiate through the solutions.
+
+    For every batch member i = 1..M::
+
+        z_i* = argmin_z  ½ zᵀ H_i z + q_iᵀ z   s.t.   G_i z ≤ h_i,   E_i z = b_i
+
+    with KKT conditions  H z + q + Gᵀλ + Eᵀν = 0,  Gz ≤ h,  Ez = b,  λ ≥ 0,  λ ∘ (h − Gz) = 0.
+
+    Forward: separable problems (diagonal H, bound-only G, no E) are a clamp; otherwise a
+    primal–dual active-set iteration (exact KKT solves on a guessed active set, first guess
+    ``warm_start`` or the empty set) whose answer is verified, with a batched Mehrotra
+    interior-point method as fallback for unverified members, polished by an exact solve on
+    its active set. A positive-definite H shared by the batch is factored once per call.
+
+    Backward (one autograd node per call): implicit differentiation of the KKT conditions at
+    the solution (OptNet), i.e. of the equality-constrained KKT system on the final active set
+    A. With [u; v] = K_A⁻¹ [∂L/∂z; 0]: ∂L/∂q = −u, ∂L/∂H = −½(uzᵀ + zuᵀ), ∂L/∂G_A = −(λuᵀ + v zᵀ),
+    ∂L/∂h_A = v, and likewise for (E, ν, b); rows outside A get λ = v = 0. A shared unbatched
+    H, G, E, h or b receives the sum over the batch.
+
+    Weakly active constraints (G_j z = h_j with λ_j = 0, detected within 10·tol relative)
+    are treated as active: the gradient holds them at equality. This is one element of the
+    generalized (Clarke) Jacobian, the derivative for perturbations that keep them binding;
+    for the projection QP it gives ∂relu(v)/∂v = 0 at v = 0, torch's relu convention.
+
+    Args:
+        H: (n, n) shared or (M, n, n), symmetric positive semidefinite.
+        q: (M, n).
+        G: (m, n) shared or (M, m, n), or None (no inequalities).
+        h: (M, m) or (m,) shared; required with G.
+        E: (p, n) shared or (M, p, n), or None (no equalities).
+        b: (M, p) or (p,) shared; required with E.
+        tol: relative tolerance on the KKT residuals (float32 uses at least 1e-5).
+        max_iter: iteration limit of the interior-point fallback.
+        warm_start: (M, m) bool, a guessed active set (e.g. the previous call's
+            ``info.active``); verified, never trusted.
+        return_info: also return a :class:`QPInfo`.
+
+    Returns:
+        z: (M, n) solutions, or (z, info) with ``return_info=True``. Members whose status is not
+        SOLVED hold the last iterate and receive a zero gradient; nothing raises inside a batch.
+
+    Raises:
+        ShapeError: malformed shapes, dtypes or devices (the message names the argument, the
+            expected and the received shape).
+        ValueError: non-symmetric H, NaN or inf in any input, bad tol or max_iter.
+    """
+    if not (isinstance(tol, (int, float)) and tol > 0):
+        raise ValueError(f"tol: expected a positive number, got {tol!r}")
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter: expected a positive int, got {max_iter!r}")
+    d = validate(H, q, G, h, E, b, warm_start)
+    if d.G is None:
+        warm_start = None
+    tensors = (H, q, G, h, E, b)
+    if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
+        box = {"args": (d, float(tol), max_iter, warm_start)}
+        z = _QPFunction.apply(box, *tensors)
+        info = box["info"]
+    else:
+        with torch.no_grad():
+            z, info, _ = _forward(d, float(tol), max_iter, warm_start)
+    return (z, info) if return_info else z
+
+
+__all__ = ["solve_qp", "QPInfo", "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE"]

@@ -1,0 +1,324 @@
+"""Batched forward solvers for ``min ½zᵀHz + qᵀz  s.t.  Gz ≤ h, Ez = b``.
+
+Three engines, tried in this order for every batch member:
+
+1. A closed form for separable problems (diagonal H, bound-only G, no E): a clamp.
+2. A primal–dual active-set (PDAS) iteration: guess the active set A, solve the
+   equality-constrained KKT system on A exactly (Schur complement on C_A = [G_A; E],
+   batched Cholesky), update A from the signs of λ and of the violations, stop when A repeats.
+   Every accepted answer is verified (primal and dual feasibility, relative KKT residuals).
+3. A batched Mehrotra predictor–corrector interior-point method (IPM) for the members the
+   active-set iteration did not verify; its answer is then polished by PDAS started from the
+   IPM's active set, and the polish is kept only when it verifies.
+
+All members advance together; per-member masks decide what is accepted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from e2eqp_cli.qp._checks import QPData
+
+SOLVED = 0
+MAX_ITER = 1
+PRIMAL_INFEASIBLE = 2
+DUAL_INFEASIBLE = 3
+
+
+@dataclass
+class QPInfo:
+    """Per-member solver report; every field has the batch size M as its first dimension.
+
+    Attributes:
+        status: (M,) int64, one of SOLVED, MAX_ITER, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE.
+        iterations: (M,) int64, active-set plus interior-point iterations.
+        primal_residual: (M,) relative max violation of Gz ≤ h and Ez = b.
+        dual_residual: (M,) relative stationarity residual ‖Hz + q + Gᵀλ + Eᵀν‖∞.
+        lam: (M, m) inequality multipliers λ ≥ 0.
+        nu: (M, p) equality multipliers ν.
+        active: (M, m) bool, the final active set (weakly active constraints included);
+            pass it back as ``warm_start`` to the next, similar call.
+    """
+
+    status: torch.Tensor
+    iterations: torch.Tensor
+    primal_residual: torch.Tensor
+    dual_residual: torch.Tensor
+    lam: torch.Tensor
+    nu: torch.Tensor
+    active: torch.Tensor
+
+
+# ----------------------------------------------------------------------------- small helpers
+def mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """A x for a batch of vectors x (M, c); A is (r, c) shared or (M, r, c)."""
+    if A.dim() == 2:
+        return x @ A.T
+    return torch.matmul(A, x.unsqueeze(-1)).squeeze(-1)
+
+
+def rmv(A: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Aᵀ y for a batch of vectors y (M, r); A is (r, c) shared or (M, r, c)."""
+    if A.dim() == 2:
+        return y @ A
+    return torch.matmul(y.unsqueeze(-2), A).squeeze(-2)
+
+
+def _amax(x: torch.Tensor) -> torch.Tensor:
+    """Per-member max |x| over the last dim (0 for an empty last dim)."""
+    if x.shape[-1] == 0:
+        return x.new_zeros(x.shape[:-1])
+    return x.abs().amax(-1)
+
+
+def _mat_amax(A: torch.Tensor | None, M: int, like: torch.Tensor) -> torch.Tensor:
+    if A is None:
+        return like.new_zeros(M)
+    if A.dim() == 2:
+        return A.abs().amax().expand(M)
+    return A.abs().flatten(1).amax(1)
+
+
+def stack_constraints(d: QPData):
+    """C = [G; E] and its right-hand side [h; b]; C stays shared when G and E both are."""
+    if d.G is None and d.E is None:
+        return None, None
+    if d.E is None:
+        return d.G, d.h
+    if d.G is None:
+        return d.E, d.b
+    if d.G.dim() == 2 and d.E.dim() == 2:
+        C = torch.cat([d.G, d.E], 0)
+    else:
+        C = torch.cat([d.G.expand(d.M, -1, -1), d.E.expand(d.M, -1, -1)], 1)
+    return C, torch.cat([d.h, d.b], 1)
+
+
+def residuals(d: QPData, z, lam, nu):
+    """Relative primal and dual residuals of (z, λ, ν) for every member."""
+    Hz = mv(d.H, z)
+    r_d = Hz + d.q
+    den_d = torch.maximum(_amax(Hz), _amax(d.q))
+    pres = z.new_zeros(d.M)
+    if d.G is not None:
+        Gz = mv(d.G, z)
+        Gl = rmv(d.G, lam)
+        r_d = r_d + Gl
+        den_d = torch.maximum(den_d, _amax(Gl))
+        pres = torch.maximum(pres, (Gz - d.h).clamp(min=0).amax(-1) / (1 + torch.maximum(_amax(Gz), _amax(d.h))))
+    if d.E is not None:
+        Ez = mv(d.E, z)
+        En = rmv(d.E, nu)
+        r_d = r_d + En
+        den_d = torch.maximum(den_d, _amax(En))
+        pres = torch.maximum(pres, _amax(Ez - d.b) / (1 + torch.maximum(_amax(Ez), _amax(d.b))))
+    dres = _amax(r_d) / (1 + den_d)
+    return pres, dres
+
+
+# ----------------------------------------------------------------------------- KKT on an active set
+class ActiveSetKKT:
+    """Factorization of the KKT matrix of one active set per member.
+
+    Solves  [Hk  Cᵀ_a] [u]   [r1]
+            [C_a  0  ] [v] = [r2]   (rows of C outside the active set: v_i = 0),
+    with Hk = H + ρ C_aᵀC_a (ρ = 0 when H is positive definite), through the Schur complement
+    S = C_a Hk⁻¹ C_aᵀ (identity on inactive rows). The same object serves the forward solve,
+    its refinement, and the backward pass (the matrix is symmetric).
+    """
+
+    def __init__(self, d: QPData, C, dvec, mask: torch.Tensor, rho: float, base=None):
+        self.d, self.C, self.dvec, self.mask, self.rho = d, C, dvec, mask, rho
+        M, k = mask.shape
+        fm = mask.to(d.q.dtype)
+        self.fm = fm
+        if C is None:
+            self.base = base if base is not None else _HBase(d.H, None)
+            self.ok = self.base.ok.expand(M)
+            return
+        if rho == 0.0:
+            # H is PD: factor it once per call; W = H⁻¹Cᵀ and Q = C H⁻¹ Cᵀ do not depend on A.
+            if base is None:
+                base = _HBase(d.H, C)
+            self.base = base
+            Q = base.Q
+            self.W = base.W
+        else:
+            Ca = C * fm.unsqueeze(-1)
+            Hk = d.H + rho * Ca.transpose(-1, -2) @ Ca
+            L, info = torch.linalg.cholesky_ex(Hk)
+            self.base = None
+            self.L_H, self.ok_H = L, info == 0
+            self.W = torch.cholesky_solve(C.transpose(-1, -2).expand(M, -1, -1), L)
+            Q = C @ self.W
+        diag = torch.diagonal(Q, dim1=-2, dim2=-1)
+        eps = torch.finfo(d.q.dtype).eps
+        # a tiny diagonal shift keeps degenerate (dependent) active rows factorable
+        shift = (1.0 - fm) + fm * (1e3 * eps) * (1 + diag.abs().amax(-1, keepdim=True))
+        S = Q * (fm.unsqueeze(-1) * fm.unsqueeze(-2)) + torch.diag_embed(shift)
+        self.L_S, info_S = torch.linalg.cholesky_ex(S)
+        self.ok = info_S == 0
+        if rho != 0.0:
+            self.ok = self.ok & self.ok_H
+
+    def hinv(self, r):
+        if self.base is not None:
+            return self.base.hinv(r)
+        return torch.cholesky_solve(r.unsqueeze(-1), self.L_H).squeeze(-1)
+
+    def solve(self, r1, r2):
+        t = self.hinv(r1)
+        if self.C is None:
+            return t, t.new_zeros(t.shape[0], 0)
+        rhs = (mv(self.C, t) - r2) * self.fm
+        v = torch.cholesky_solve(rhs.unsqueeze(-1), self.L_S).squeeze(-1)
+        u = t - mv(self.W, v)
+        return u, v
+
+    def primal_rhs(self):
+        """The right-hand side (r1, r2) whose solution is the QP optimum on the active set."""
+        r1 = -self.d.q
+        if self.rho != 0.0:
+            r1 = r1 + self.rho * rmv(self.C, self.dvec * self.fm)
+        return r1, self.dvec
+
+    def refine(self, z, y):
+        """One step of iterative refinement against the unregularized KKT system."""
+        d = self.d
+        if self.C is None:
+            return z + self.hinv(-d.q - mv(d.H, z)), y
+        r1 = -d.q - mv(d.H, z) - rmv(self.C, y)
+        r2 = (self.dvec - mv(self.C, z)) * self.fm
+        if self.rho != 0.0:
+            r1 = r1 + self.rho * rmv(self.C, r2)
+        du, dv = self.solve(r1, r2)
+        return z + du, y + dv
+
+
+class _HBase:
+    """A positive-definite H factored once: H⁻¹ (shared H: explicit), W = H⁻¹Cᵀ, Q = CW."""
+
+    def __init__(self, H, C):
+        L, info = torch.linalg.cholesky_ex(H)
+        self.ok = info == 0
+        self.shared = H.dim() == 2
+        self.W = self.Q = None
+        if self.shared:
+            eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+            self.Hinv = torch.cholesky_solve(eye, L)
+            if C is not None:
+                self.W = self.Hinv @ C.transpose(-1, -2)
+        else:
+            self.L = L
+            if C is not None:
+                self.W = torch.cholesky_solve(C.transpose(-1, -2).expand(H.shape[0], -1, -1), L)
+        if C is not None:
+            self.Q = C @ self.W
+
+    def hinv(self, r):
+        if self.shared:
+            return r @ self.Hinv
+        return torch.cholesky_solve(r.unsqueeze(-1), self.L).squeeze(-1)
+
+
+def h_is_pd(H: torch.Tensor) -> torch.Tensor:
+    """Per-member (or shared) positive definiteness of H, by a Cholesky attempt."""
+    return torch.linalg.cholesky_ex(H)[1] == 0
+
+
+# ----------------------------------------------------------------------------- PDAS
+def pdas(d: QPData, a0: torch.Tensor, rho: float, tol: float, max_iter: int, base=None):
+    """Primal–dual active-set iteration from the guess a0 (M, m).
+
+    Returns z, lam, nu, active, iterations (M,), verified (M,) and the last factorization.
+    """
+    M, m, p = d.M, d.m, d.p
+    C, dvec = stack_constraints(d)
+    dt = d.q.dtype
+    noise = 100 * torch.finfo(dt).eps
+    ones_p = torch.ones(M, p, dtype=torch.bool, device=d.q.device)
+    a = a0
+    iters = torch.zeros(M, dtype=torch.long, device=d.q.device)
+    done = torch.zeros(M, dtype=torch.bool, device=d.q.device)
+    hscale = (1 + d.h.abs()) if m else None
+    for it in range(max_iter):
+        mask = torch.cat([a, ones_p], 1) if p else a
+        kkt = ActiveSetKKT(d, C, dvec, mask, rho, base)
+        if rho == 0.0:
+            base = kkt.base
+        z, y = kkt.solve(*kkt.primal_rhs())
+        iters = iters + (~done).long()
+        if m == 0:
+            done = kkt.ok
+            break
+        lam = y[:, :m]
+        viol = mv(d.G, z) - d.h
+        lscale = noise * (1 + lam.abs().amax(-1, keepdim=True) + d.q.abs().amax(-1, keepdim=True))
+        a_new = torch.where(a, lam > -lscale, viol > noise * hscale)
+        done = kkt.ok & (a_new == a).all(-1)
+        if bool(done.all()):
+            break
+        a = a_new
+    z, y = kkt.refine(z, y)
+    lam = y[:, :m] if m else z.new_zeros(M, 0)
+    nu = y[:, m:] if p else z.new_zeros(M, 0)
+    # verify: feasibility, sign of λ, and relative KKT residuals
+    pres, dres = residuals(d, z, lam.clamp(min=0), nu)
+    ok = done & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
+    if m:
+        ok = ok & (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
+    return z, lam.clamp(min=0), nu, a, iters, ok, kkt
+
+
+# ----------------------------------------------------------------------------- separable closed form
+def separable_structure(d: QPData):
+    """Detect diag(H) with bound-only shared G (≤ one upper and one lower row per variable), no E.
+
+    Returns (Hdiag, col (m,), coef (m,)) or None.
+    """
+    if d.E is not None or d.G is None or d.G.dim() != 2:
+        return None
+    H = d.H
+    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
+    if bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()):
+        return None
+    G = d.G
+    nz = G != 0
+    if not bool((nz.sum(1) == 1).all()):
+        return None
+    col = nz.to(torch.int64).argmax(1)
+    coef = G.gather(1, col[:, None]).squeeze(1)
+    n = d.n
+    up = torch.bincount(col[coef > 0], minlength=n)
+    lo = torch.bincount(col[coef < 0], minlength=n)
+    if bool((up > 1).any()) or bool((lo > 1).any()):
+        return None
+    return Hd, col, coef
+
+
+def separable_solve(d: QPData, struct, tol: float):
+    """z = clamp(-q/diag(H), lower, upper), with λ from stationarity."""
+    Hd, col, coef = struct
+    M, n, m = d.M, d.n, d.m
+    dt, dev = d.q.dtype, d.q.device
+    bnd = d.h / coef  # (M, m): the bound value of each row
+    up_rows = coef > 0
+    U = torch.full((M, n), float("inf"), dtype=dt, device=dev)
+    Lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
+    if bool(up_rows.any()):
+        U[:, col[up_rows]] = bnd[:, up_rows]
+    if bool((~up_rows).any()):
+        Lo[:, col[~up_rows]] = bnd[:, ~up_rows]
+    z0 = -d.q / Hd
+    z = torch.minimum(torch.maximum(z0, Lo), U)
+    feasible = (Lo <= U).all(-1)
+    zc = z[:, col]  # (M, m)
+    active = (coef * zc - d.h) >= -10 * tol * (1 + d.h.abs())
+    r = -(Hd * z + d.q)  # (M, n): Σ coef_i λ_i on each column
+    # a variable held by both bounds: the clamp gives the multiplier to the row whose sign matches
+    lam = (r[:, col] / coef).clamp(min=0) * active
+    status = torch.where(feasible, SOLVED, PRIMAL_INFEASIBLE)
+    return z, lam, active, status
