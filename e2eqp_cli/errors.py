@@ -28,4 +28,6 @@ def did_you_mean(name: str, known: list[str] | tuple[str, ...]) -> str:
     import difflib
 
     close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    if not close and name:
+        close = [k for k in known if k.startswith(name) or name.startswith(k)][:1]
     return f" Did you mean `{close[0]}`?" if close else ""

@@ -50,10 +50,10 @@ def build_experiment(loaded) -> Experiment:
     plant = make_plant(spec.plant.kind, spec.plant.params)
     est_spec = spec.estimator
     obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
-    torch.manual_seed(spec.seed)  # policy initialization (e.g. projection weights) is seeded
     policy = make_policy(
         spec.policy, plant, obs_kind=obs_kind, base_dir=loaded.base_dir, dtype=dtype,
-        history=getattr(est_spec, "T_ini", None),
+        history=getattr(est_spec, "T_ini", None), loss=spec.objective.loss,
+        generator=torch.Generator().manual_seed(spec.seed),  # initial weights are seeded
     )
     if est_spec.kind == "none":
         est = estimators.NoEstimator()

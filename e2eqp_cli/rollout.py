@@ -49,7 +49,7 @@ def rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool = False, 
         if info is not None:
             bad = info.status != 0
             if bool(bad.any()):
-                fallback = policy.fallback_input(B).to(u)
+                fallback = _fallback_input(policy, u)
                 u = torch.where(bad[:, None], fallback, u)
                 failed = failed | bad
             iters.append(info.iterations.to(torch.int32))
@@ -74,6 +74,16 @@ def rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool = False, 
         qp_iters=torch.stack(iters), qp_status=torch.stack(stats), failed=failed,
         obs=torch.stack(obs_l) if keep_obs else None,
     )
+
+
+def _fallback_input(policy, u: torch.Tensor) -> torch.Tensor:
+    """The input a failed QP applies: the readout of z = 0 (the operating point's input)."""
+    if hasattr(policy, "fallback_input"):
+        return policy.fallback_input(u.shape[0]).to(u)
+    u_op = getattr(policy, "u_op", None)
+    if u_op is not None:
+        return torch.as_tensor(u_op).to(u).expand_as(u)
+    return torch.zeros_like(u)
 
 
 def _mat(value, n: int, dtype, device=None) -> torch.Tensor:

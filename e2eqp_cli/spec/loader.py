@@ -120,6 +120,8 @@ def _clean_loc(loc: tuple, raw: Any) -> tuple:
     out: list = []
     node = raw
     for p in loc:
+        if isinstance(node, dict) and p not in node and p in (node.get("structure"), node.get("kind")):
+            continue  # a discriminated union's member tag
         if isinstance(node, dict) and p in node:
             out.append(p)
             node = node[p]

@@ -34,6 +34,13 @@ def _check_tag(v: Any, key: str, allowed: tuple[str, ...], what: str, default: s
     return v
 
 
+def _tag_or_raise(v: Any, key: str, allowed: tuple[str, ...], what: str, default: str | None) -> Any:
+    try:
+        return _check_tag(v, key, allowed, what, default)
+    except ValueError as exc:
+        raise PathError((key,), str(exc)) from None
+
+
 # --------------------------------------------------------------------------------------- plant
 class PlantSpec(Strict):
     """The simulated plant: a registered kind, its parameters, and per-rollout randomization."""
@@ -348,6 +355,12 @@ Loss = Annotated[QuadraticLoss | GainRatioLoss, Field(discriminator="kind")]
 
 class ObjectiveSpec(Strict):
     horizon: PositiveInt = Field(description="rollout horizon T (control steps)")
+
+    @field_validator("loss", mode="before")
+    @classmethod
+    def _loss_tag(cls, v: Any) -> Any:
+        return _tag_or_raise(v, "kind", LOSSES, "loss kind", "quadratic")
+
     loss: Loss = Field(default_factory=QuadraticLoss)
     over_disturbances: RiskOp = Field(default_factory=RiskOp, description="ρ_w over the rollouts of one plant")
     over_plants: RiskOp = Field(default_factory=RiskOp, description="ρ_p over plant instances")
@@ -432,32 +445,44 @@ class Spec(Strict):
     log: LogSpec = Field(default_factory=LogSpec)
     sweep: SweepSpec | None = None
 
-    @model_validator(mode="before")
+    @field_validator("policy", mode="before")
     @classmethod
-    def _tags(cls, v: Any) -> Any:
-        if isinstance(v, dict):
-            for key, tag, allowed, what, default in (
-                ("policy", "structure", STRUCTURES, "policy structure", None),
-                ("estimator", "kind", ESTIMATORS, "estimator kind", "none"),
-                ("disturbance", "kind", DISTURBANCES, "disturbance kind", "none"),
-            ):
-                if key in v:
-                    try:
-                        _check_tag(v[key], tag, allowed, what, default)
-                    except ValueError as exc:
-                        raise PathError((key, tag), str(exc)) from None
-            obj = v.get("objective")
-            if isinstance(obj, dict) and isinstance(obj.get("loss"), dict):
-                try:
-                    _check_tag(obj["loss"], "kind", LOSSES, "loss kind", "quadratic")
-                except ValueError as exc:
-                    raise PathError(("objective", "loss", "kind"), str(exc)) from None
-        return v
+    def _policy_tag(cls, v: Any) -> Any:
+        return _tag_or_raise(v, "structure", STRUCTURES, "policy structure", None)
+
+    @field_validator("estimator", mode="before")
+    @classmethod
+    def _estimator_tag(cls, v: Any) -> Any:
+        return _tag_or_raise(v, "kind", ESTIMATORS, "estimator kind", "none")
+
+    @field_validator("disturbance", mode="before")
+    @classmethod
+    def _disturbance_tag(cls, v: Any) -> Any:
+        return _tag_or_raise(v, "kind", DISTURBANCES, "disturbance kind", "none")
 
     @model_validator(mode="after")
     def _cross(self) -> Spec:
+        from e2eqp_cli.plants import PLANTS
+
+        cls = PLANTS[self.plant.kind]
+        states = list(cls.state_names)
+        checks = [(("initial_state", "states", n), n) for n in self.initial_state.states]
+        if self.eval.initial_state is not None:
+            checks += [(("eval", "initial_state", "states", n), n) for n in self.eval.initial_state.states]
+        if self.objective.loss.kind == "quadratic":
+            checks += [(("objective", "loss", "wrap"), n) for n in self.objective.loss.wrap]
+        for path, n in checks:
+            if n not in states:
+                raise PathError(path, f"`{self.plant.kind}` has no state `{n}`; states: {', '.join(states)}.{did_you_mean(n, states)}")
+        for n in self.eval.randomize or {}:
+            if n not in cls.randomizable:
+                known = list(cls.randomizable)
+                raise PathError(("eval", "randomize", n), f"`{self.plant.kind}` cannot randomize `{n}`; allowed: {', '.join(known) or '(none)'}.{did_you_mean(n, known)}")
         if self.sweep is not None:
-            _resolve_path(self, self.sweep.path)
+            try:
+                _resolve_path(self, self.sweep.path)
+            except ValueError as exc:
+                raise PathError(("sweep", "path"), str(exc)) from None
         return self
 
 

@@ -1,0 +1,3 @@
+name: bad_yaml
+plant: {kind: double_integrator
+policy: {structure: mpc}

@@ -1,0 +1,4 @@
+name: bad_structure
+plant: {kind: double_integrator}
+policy: {structure: mcp}
+objective: {horizon: 10}
