@@ -161,7 +161,9 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
     its = spec.train.iterations
     last_loss = math.nan
     consecutive_bad = 0
-    mlog = None
+    from e2eqp_cli.logs.mcap import RolloutLog
+
+    mlog = RolloutLog.resume(run.mcap, metadata) if resume is not None else None
 
     def save_checkpoint(it: int) -> None:
         atomic_torch_save({

@@ -74,6 +74,33 @@ class RolloutLog:
         self.metadata = {k: str(v) for k, v in (metadata or {}).items()}
         self.rollouts: list[LoggedRollout] = []
 
+    @classmethod
+    def resume(cls, path: str | Path, metadata: dict[str, str] | None = None) -> RolloutLog:
+        """A log that keeps the rollouts already in `path` (a resumed run appends to them)."""
+        log = cls(path, metadata)
+        if not Path(path).exists():
+            return log
+        back = read_mcap(path)
+        found: dict[tuple[str, int], LoggedRollout] = {}
+        for topic, rec in back["topics"].items():
+            head, idx, group = topic.rsplit("/", 2)
+            label = head.removeprefix("/rollout").strip("/")
+            key = (label, int(idx))
+            t = rec.get("t")
+            dt = float(t[1] - t[0]) if t is not None and len(t) > 1 else 0.0
+            r = found.setdefault(key, LoggedRollout(index=int(idx), dt=dt, label=label))
+            if dt:
+                r.dt = dt
+            if group == "loss":
+                r.loss = float(rec["J"][0])
+            elif group == "pose":
+                r.pose = np.concatenate([rec["position"], rec["orientation"]], axis=1)
+            else:
+                names = [k for k in rec if k not in ("t", "log_time")]
+                r.series[group] = _Series(names, np.stack([rec[k] for k in names], axis=1))
+        log.rollouts = list(found.values())
+        return log
+
     def add(self, index: int, dt: float, signals: dict[str, tuple[list[str], np.ndarray]], *,
             loss: float | None = None, pose: np.ndarray | None = None, label: str = "") -> None:
         r = LoggedRollout(index=index, dt=float(dt), loss=loss, pose=pose, label=label)

@@ -1,0 +1,119 @@
+"""Training end to end: the loss falls, determinism, gradients of the whole rollout loss against
+finite differences, MCAP round trip, and kill + resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from e2eqp_cli.experiment import build_experiment
+from e2eqp_cli.logs.mcap import read_mcap
+from e2eqp_cli.sampling import sample_batch
+from e2eqp_cli.spec import load_spec
+from e2eqp_cli.train import batch_loss, log_rollouts, run_training
+
+ROOT = Path(__file__).resolve().parents[2]
+SPEC = ROOT / "tests" / "assets" / "di_projection.yaml"
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_same_spec_and_seed_give_identical_metrics(tmp_path):
+    a = run_training(load_spec(SPEC, ["train.iterations=6"]), tmp_path / "a")
+    b = run_training(load_spec(SPEC, ["train.iterations=6"]), tmp_path / "b")
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
+    assert strip(metrics(a.run_dir)) == strip(metrics(b.run_dir))
+    c = run_training(load_spec(SPEC, ["train.iterations=6", "seed=2"]), tmp_path / "c")
+    assert strip(metrics(c.run_dir)) != strip(metrics(a.run_dir))
+
+
+def test_projection_policy_loss_falls(tmp_path):
+    res = run_training(load_spec(SPEC, ["train.iterations=40"]), tmp_path)
+    rows = metrics(res.run_dir)
+    assert rows[-1]["loss"] < 0.5 * rows[0]["loss"], (rows[0]["loss"], rows[-1]["loss"])
+
+
+def test_rollout_loss_gradient_matches_finite_differences():
+    ls = load_spec(SPEC, ["objective.horizon=8", "train.rollouts=4"])
+    exp = build_experiment(ls)
+    gen = torch.Generator().manual_seed(3)
+    batch = sample_batch(ls.spec, exp.plant, n_plants=1, n_rollouts=4, T=8, gen=gen)
+    params = exp.parameters()
+    L, *_ = batch_loss(exp, batch, 8)
+    grads = torch.autograd.grad(L, list(params.values()))
+    h = 1e-6
+    for (name, p), g in zip(params.items(), grads):
+        flat = p.detach().view(-1)
+        for k in range(0, flat.numel(), max(1, flat.numel() // 4)):
+            with torch.no_grad():
+                old = flat[k].item()
+                flat[k] = old + h
+                Lp = float(batch_loss(exp, batch, 8)[0])
+                flat[k] = old - h
+                Lm = float(batch_loss(exp, batch, 8)[0])
+                flat[k] = old
+            fd = (Lp - Lm) / (2 * h)
+            assert abs(fd - g.view(-1)[k].item()) <= 1e-6 * max(1.0, abs(fd)), (name, k, fd, g.view(-1)[k].item())
+
+
+def test_mcap_round_trip(tmp_path):
+    ls = load_spec(SPEC, ["objective.horizon=12"])
+    exp = build_experiment(ls)
+    batch = sample_batch(ls.spec, exp.plant, n_plants=1, n_rollouts=3, T=12, gen=torch.Generator().manual_seed(0))
+    L, J, traj, _ = batch_loss(exp, batch, 12)
+    path = tmp_path / "r.mcap"
+    log_rollouts(exp, traj, J.detach(), path, {"spec": "x: 1"}, "test", 3)
+    back = read_mcap(path)
+    assert back["metadata"]["e2eqp"]["spec"] == "x: 1"
+    for i in range(3):
+        st = back["topics"][f"/rollout/test/{i}/state"]
+        arr = np.stack([st["position"], st["velocity"]], 1)
+        np.testing.assert_array_equal(arr, traj.x[:, i].detach().numpy())
+        u = back["topics"][f"/rollout/test/{i}/input"]
+        np.testing.assert_array_equal(u["u"], traj.u[:, i, 0].detach().numpy())
+        assert back["schemas"][f"/rollout/test/{i}/state"] == "e2eqp.state"
+        assert back["topics"][f"/rollout/test/{i}/loss"]["J"][0] == pytest.approx(float(J[i].detach()))
+        assert np.allclose(np.diff(st["log_time"]), 0.1e9)
+
+
+def test_kill_midway_then_resume(tmp_path):
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "e2eqp_cli.cli", "train", str(SPEC), "--out", str(out), "-q",
+           "--set", "train.iterations=150", "--set", "train.checkpoint_every=5", "--set", "log.every=5"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    run_dir = None
+    while time.time() < deadline:
+        runs = list((out / "di_projection").glob("*")) if (out / "di_projection").exists() else []
+        if runs and (runs[0] / "checkpoint.pt").exists() and len((runs[0] / "metrics.jsonl").read_text().splitlines()) > 12:
+            run_dir = runs[0]
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert run_dir is not None, "training did not start in time"
+    rows = metrics(run_dir)
+    assert len(rows) >= 12
+    back = read_mcap(run_dir / "rollouts.mcap")
+    assert any(t.endswith("/state") for t in back["topics"])
+    ck = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ck["iteration"] % 5 == 0 and ck["iteration"] > 0
+    res = run_training(load_spec(SPEC, ["train.iterations=150", "train.checkpoint_every=5", "log.every=5"]),
+                       out, resume=run_dir)
+    rows = metrics(run_dir)
+    its = [r["iteration"] for r in rows if "iteration" in r]
+    assert its == list(range(150)), "resumed run continues exactly where the checkpoint was"
+    assert res.final_loss < rows[0]["loss"]
+    topics = read_mcap(run_dir / "rollouts.mcap")["topics"]
+    assert "/rollout/train/it0/0/state" in topics, "rollouts logged before the kill survive the resume"
+    assert "/rollout/train/it149/0/state" in topics
