@@ -6,10 +6,11 @@ from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.plants.base import ContinuousPlant, Plant, PlantParams
 from e2eqp_cli.plants.cartpole import CartPole
 from e2eqp_cli.plants.double_integrator import DoubleIntegrator
+from e2eqp_cli.plants.lander import Lander
 from e2eqp_cli.plants.lti import LTI
 from e2eqp_cli.plants.mass_spring_damper import MassSpringDamper
 
-PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole)}
+PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander)}
 
 
 def get_plant_class(name: str) -> type[Plant]:

@@ -1,0 +1,233 @@
+"""Planar lunar lander with a fuel-slosh pendulum, after the rocket-with-slosh model of Howell,
+Fu & Manchester, "Direct Policy Optimization using Deterministic Sampling and Collocation"
+(ICRA 2021), with a gimballed engine and a damped slosh hinge.
+
+Coordinates (world frame: y horizontal, z up; angles in rad):
+    y, z  position of the rigid body's centre of mass (CoM), m;
+    φ     pitch: tilt of the body axis b = (sin φ, cos φ) from the vertical, positive toward +y;
+    ψ     slosh angle: ABSOLUTE angle of the fuel pendulum from the downward vertical, in the
+          same sense as φ (ψ = φ: the pendulum lies along the body axis; ψ = 0 at hover).
+State x = [y, z, φ, ψ, ẏ, ż, φ̇, ψ̇] (nx = 8). Input u = [F, δ]: thrust magnitude F (N) and
+gimbal angle δ (rad); the thrust acts at the gimbal point r_c − l₁ b along the body axis turned
+by δ, i.e. along (sin(φ+δ), cos(φ+δ)). A positive δ therefore pushes the tail toward +y and
+pitches the nose toward −y (moment −F l₁ sin δ). Disturbance w = [w_y, w_z] (nw = 2): a world-
+frame force (N) on the rigid body's CoM (zero for a nominal rollout). Output y = [y, z, φ, ẏ,
+ż, φ̇] (ny = 6): the rigid-body states a navigation system measures; the slosh is unmeasured.
+
+Bodies: rigid body of mass m₁, pitch inertia J about its CoM; fuel point mass m_f on a massless
+pendulum of length l₃ hinged l₂ below the CoM on the body axis, so
+    r_f = (y − l₂ sin φ − l₃ sin ψ, z − l₂ cos φ − l₃ cos ψ).
+Lagrangian L = ½m₁|ṙ_c|² + ½Jφ̇² + ½m_f|ṙ_f|² − g(m₁ z + m_f r_f,z) gives, with m = m₁ + m_f,
+q = [y, z, φ, ψ] and M(q) q̈ + h(q, q̇) = Q:
+    M = [[m, 0, −m_f l₂ cφ, −m_f l₃ cψ],
+         [0, m,  m_f l₂ sφ,  m_f l₃ sψ],
+         [·, ·, J + m_f l₂², m_f l₂ l₃ cos(φ−ψ)],
+         [·, ·, ·, m_f l₃²]]                                (symmetric),
+    h = [m_f (l₂ sφ φ̇² + l₃ sψ ψ̇²),
+         m_f (l₂ cφ φ̇² + l₃ cψ ψ̇²) + m g,
+         m_f l₂ l₃ sin(φ−ψ) ψ̇² + m_f g l₂ sφ,
+         m_f l₂ l₃ sin(ψ−φ) φ̇² + m_f g l₃ sψ],
+    Q = [F sin(φ+δ) + w_y, F cos(φ+δ) + w_z, −F l₁ sin δ + c (ψ̇−φ̇), −c (ψ̇−φ̇)].
+The hinge damper is a torque −c(ψ̇ − φ̇) on the pendulum (and its reaction on the body), with
+    c = 2 ζ m_f l₃² ω_n,   ω_n = √(g / l₃),
+the damping of the isolated pendulum at its natural frequency under the nominal thrust
+acceleration, which at hover equals g (F/m = g). c follows ζ, m_f and l₃ per rollout. M q̈ = Q − h
+is solved in closed form (Schur complement on the (y, z) block, no LAPACK call); RK4 at
+``substeps`` sub-steps.
+
+The MPC's model (`rigid_step`, `rigid_model`) is the rigid body with the fuel lumped at its CoM:
+mass m = m₁ + m_f, inertia J, lever arm l₁, no slosh coordinate:
+    m ÿ = F sin(φ+δ) + w_y,   m z̈ = F cos(φ+δ) + w_z − m g,   J φ̈ = −F l₁ sin δ.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import torch
+from pydantic import Field, model_validator
+
+from e2eqp_cli.errors import ShapeError
+from e2eqp_cli.plants.base import ContinuousParams, ContinuousPlant, ParamValues, Tensor, rk4
+
+
+class LanderParams(ContinuousParams):
+    dry_mass: float = Field(1000.0, gt=0, description="rigid-body mass m1 in kg (> 0): structure, engine, payload and non-sloshing propellant; 1000 nominal; randomizable")
+    inertia: float = Field(1500.0, gt=0, description="rigid-body pitch inertia J about its CoM in kg·m^2 (> 0), 1500 nominal; randomizable")
+    slosh_mass: float = Field(1000.0, gt=0, description="sloshing propellant mass m_f in kg (> 0), 1000 nominal (propellant fraction 0.5 at touchdown); randomizable")
+    thrust_arm: float = Field(1.5, gt=0, description="distance l1 from the CoM down the body axis to the engine gimbal in m (> 0), 1.5 nominal; randomizable")
+    slosh_hinge: float = Field(0.3, ge=0, description="distance l2 from the CoM down the body axis to the slosh pendulum hinge in m (>= 0), 0.3 nominal; randomizable")
+    slosh_length: float = Field(0.5, gt=0, description="slosh pendulum length l3 in m (> 0), 0.5 nominal (natural frequency sqrt(g/l3) = 1.8 rad/s); randomizable")
+    slosh_damping_ratio: float = Field(0.05, ge=0, description="damping ratio zeta of the slosh hinge (dimensionless, >= 0), 0.05 nominal (baffled tank); randomizable")
+    gravity: float = Field(1.62, ge=0, description="gravitational acceleration g in m/s^2 (>= 0), 1.62 nominal (Moon)")
+    thrust_min: float = Field(800.0, gt=0, description="minimum thrust of the lit engine in N (> 0), 800 nominal (about 1/4 of the 3240 N hover thrust)")
+    thrust_max: float = Field(8000.0, gt=0, description="maximum thrust in N (> thrust_min), 8000 nominal (thrust-to-weight 2.5)")
+    gimbal_max: float = Field(math.radians(10.0), gt=0, lt=math.pi / 2, description="gimbal limit |delta| <= gimbal_max in rad (0 < . < pi/2), 0.1745 (10 deg) nominal")
+    dt: float = Field(0.1, gt=0, description="control period in s (> 0), 0.1 nominal")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.thrust_min >= self.thrust_max:
+            raise ValueError(f"thrust_min = {self.thrust_min} N must be below thrust_max = {self.thrust_max} N")
+        weight = (self.dry_mass + self.slosh_mass) * self.gravity
+        if self.gravity > 0 and not (self.thrust_min <= weight <= self.thrust_max):
+            raise ValueError(
+                f"the hover thrust (dry_mass + slosh_mass)·gravity = {weight:.6g} N must lie within "
+                f"[thrust_min, thrust_max] = [{self.thrust_min:.6g}, {self.thrust_max:.6g}] N"
+            )
+        return self
+
+
+class Lander(ContinuousPlant):
+    """Planar lander (y, z, φ) with a damped fuel-slosh pendulum ψ; inputs thrust F and gimbal δ."""
+
+    name = "lander"
+    Params = LanderParams
+    state_names = ("y", "z", "phi", "psi", "y_dot", "z_dot", "phi_dot", "psi_dot")
+    input_names = ("thrust", "gimbal")
+    disturbance_names = ("force_y", "force_z")
+    output_names = ("y", "z", "phi", "y_dot", "z_dot", "phi_dot")
+    rigid_state_names: ClassVar[tuple[str, ...]] = ("y", "z", "phi", "y_dot", "z_dot", "phi_dot")
+    randomizable: ClassVar[tuple[str, ...]] = (
+        "dry_mass",
+        "inertia",
+        "slosh_mass",
+        "thrust_arm",
+        "slosh_hinge",
+        "slosh_length",
+        "slosh_damping_ratio",
+    )
+    _RIGID = (0, 1, 2, 4, 5, 6)  # indices of the rigid-body states in x
+
+    def hinge_damping(self, P: ParamValues) -> Tensor:
+        """c = 2 ζ m_f l₃² √(g / l₃) in N·m·s/rad, per batch member."""
+        l3 = P["slosh_length"]
+        return 2.0 * P["slosh_damping_ratio"] * P["slosh_mass"] * l3**2 * torch.sqrt(self.params.gravity / l3)
+
+    def _xdot(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
+        g = self.params.gravity
+        m1, J, mf = P["dry_mass"], P["inertia"], P["slosh_mass"]
+        l1, l2, l3 = P["thrust_arm"], P["slosh_hinge"], P["slosh_length"]
+        m = m1 + mf
+        phi, psi = x[:, 2], x[:, 3]
+        vel = x[:, 4:]
+        phid, psid = x[:, 6], x[:, 7]
+        F, delta = u[:, 0], u[:, 1]
+        sphi, cphi, spsi, cpsi = torch.sin(phi), torch.cos(phi), torch.sin(psi), torch.cos(psi)
+        s_rel, c_rel = torch.sin(phi - psi), torch.cos(phi - psi)
+        b = (
+            F * torch.sin(phi + delta) + w[:, 0] - mf * (l2 * sphi * phid**2 + l3 * spsi * psid**2),
+            F * torch.cos(phi + delta) + w[:, 1] - mf * (l2 * cphi * phid**2 + l3 * cpsi * psid**2) - m * g,
+            -F * l1 * torch.sin(delta) - mf * l2 * l3 * s_rel * psid**2 - mf * g * l2 * sphi,
+            mf * l2 * l3 * s_rel * phid**2 - mf * g * l3 * spsi,
+        )  # Q − h without the damper
+        damper = self.hinge_damping(P) * (psid - phid)
+        b3, b4 = b[2] + damper, b[3] - damper
+        # M = [[m I, C], [Cᵀ, D]]: eliminate (y, z); the Schur complement D − CᵀC/m is
+        # [[J + μ l₂², μ l₂ l₃ cos(φ−ψ)], [·, μ l₃²]] with the reduced mass μ = m₁ m_f / m.
+        c13, c14, c23, c24 = -mf * l2 * cphi, -mf * l3 * cpsi, mf * l2 * sphi, mf * l3 * spsi
+        mu = m1 * mf / m
+        s11, s12, s22 = J + mu * l2**2, mu * l2 * l3 * c_rel, mu * l3**2
+        e1 = b3 - (c13 * b[0] + c23 * b[1]) / m
+        e2 = b4 - (c14 * b[0] + c24 * b[1]) / m
+        det = mu * l3**2 * (J + mu * l2**2 * s_rel**2)  # = s11 s22 − s12², > 0
+        phidd = (s22 * e1 - s12 * e2) / det
+        psidd = (s11 * e2 - s12 * e1) / det
+        ydd = (b[0] - c13 * phidd - c14 * psidd) / m
+        zdd = (b[1] - c23 * phidd - c24 * psidd) / m
+        qdd = torch.stack((ydd, zdd, phidd, psidd), dim=1)
+        return torch.cat((vel, qdd), dim=1)
+
+    def output(self, x: Tensor) -> Tensor:
+        self._check_x(x)
+        return x[:, self._RIGID]
+
+    def energy(self, x: Tensor, p=None) -> Tensor:
+        """Kinetic plus gravitational energy in J (zero potential at z = 0)."""
+        self._check_x(x)
+        P = self._resolve(p, x)
+        g = self.params.gravity
+        m1, J, mf = P["dry_mass"], P["inertia"], P["slosh_mass"]
+        l2, l3 = P["slosh_hinge"], P["slosh_length"]
+        z, phi, psi, yd, zd, phid, psid = x[:, 1], x[:, 2], x[:, 3], x[:, 4], x[:, 5], x[:, 6], x[:, 7]
+        vfy = yd - l2 * torch.cos(phi) * phid - l3 * torch.cos(psi) * psid
+        vfz = zd + l2 * torch.sin(phi) * phid + l3 * torch.sin(psi) * psid
+        T = 0.5 * m1 * (yd**2 + zd**2) + 0.5 * J * phid**2 + 0.5 * mf * (vfy**2 + vfz**2)
+        V = g * (m1 * z + mf * (z - l2 * torch.cos(phi) - l3 * torch.cos(psi)))
+        return T + V
+
+    def input_bounds(self):
+        P = self.params
+        lo = torch.tensor([P.thrust_min, -P.gimbal_max], dtype=torch.float64)
+        hi = torch.tensor([P.thrust_max, P.gimbal_max], dtype=torch.float64)
+        return lo, hi
+
+    def hover_thrust(self) -> float:
+        """Nominal total weight (m₁ + m_f) g in N."""
+        return (self.params.dry_mass + self.params.slosh_mass) * self.params.gravity
+
+    def operating_points(self):
+        return {
+            "hover": lambda: (
+                torch.zeros(8, dtype=torch.float64),
+                torch.tensor([self.hover_thrust(), 0.0], dtype=torch.float64),
+            )
+        }
+
+    # ------------------------------------------------------------ the MPC's rigid model
+    def _rigid_args(self, xr, u, w, p):
+        if not isinstance(xr, Tensor) or xr.ndim != 2 or xr.shape[1] != 6:
+            raise ShapeError(
+                "xr: expected shape (M, 6) = [y, z, phi, y_dot, z_dot, phi_dot], "
+                f"got {tuple(getattr(xr, 'shape', ()))}"
+            )
+        x8 = xr.new_zeros(xr.shape[0], 8)  # only to reuse the shape checks and parameter lookup
+        _, u, w = self._check_xuw(x8, u, w)
+        return u, w, self._resolve(p, x8)
+
+    def rigid_xdot(self, xr: Tensor, u: Tensor, w: Tensor | None = None, p=None) -> Tensor:
+        """Rigid-body model (fuel lumped at the CoM): xr (M, 6) = [y, z, φ, ẏ, ż, φ̇] -> ẋr (M, 6)."""
+        u, w, P = self._rigid_args(xr, u, w, p)
+        return self._rigid_xdot(xr, u, w, P)
+
+    def _rigid_xdot(self, xr: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
+        m = P["dry_mass"] + P["slosh_mass"]
+        F, delta = u[:, 0], u[:, 1]
+        a = xr[:, 2] + delta
+        return torch.stack(
+            (
+                xr[:, 3],
+                xr[:, 4],
+                xr[:, 5],
+                (F * torch.sin(a) + w[:, 0]) / m,
+                (F * torch.cos(a) + w[:, 1]) / m - self.params.gravity,
+                -F * P["thrust_arm"] * torch.sin(delta) / P["inertia"],
+            ),
+            1,
+        )
+
+    def rigid_step(self, xr: Tensor, u: Tensor, w: Tensor | None = None, p=None) -> Tensor:
+        """One control period of the rigid model (same RK4 as `step`): xr (M, 6) -> (M, 6)."""
+        u, w, P = self._rigid_args(xr, u, w, p)
+        return rk4(lambda z: self._rigid_xdot(z, u, w, P), xr, self.dt, self.params.substeps)
+
+    def rigid_model(self, p=None) -> tuple[Tensor, Tensor]:
+        """Discrete rigid-body linearization at hover: xr⁺ ≈ A xr + B (u − u_hover).
+
+        The MPC's model: xr = [y, z, φ, ẏ, ż, φ̇] (6 states), u = [F, δ], about φ = 0 and
+        u_hover = [(m₁ + m_f) g, 0] (the `hover` operating point of the full plant). For this
+        chain of integrators the RK4 step is exact, so (A, B) is the zero-order-hold
+        discretization of the continuous linearization. Returns A (6, 6), B (6, 2), float64.
+        """
+        p1 = {k: torch.as_tensor(v, dtype=torch.float64).detach().reshape(1) for k, v in (p or {}).items()}
+        m = float(p1.get("dry_mass", self.params.dry_mass)) + float(p1.get("slosh_mass", self.params.slosh_mass))
+        u0 = torch.tensor([m * self.params.gravity, 0.0], dtype=torch.float64)
+        x0 = torch.zeros(6, dtype=torch.float64)
+        w0 = torch.zeros(1, 2, dtype=torch.float64)
+
+        def f(xr, u):
+            return self.rigid_step(xr[None], u[None], w0, p1)[0]
+
+        A, B = torch.autograd.functional.jacobian(f, (x0, u0))
+        return A, B
