@@ -9,8 +9,9 @@ from e2eqp_cli.plants.double_integrator import DoubleIntegrator
 from e2eqp_cli.plants.lander import Lander
 from e2eqp_cli.plants.lti import LTI
 from e2eqp_cli.plants.mass_spring_damper import MassSpringDamper
+from e2eqp_cli.plants.quadrotor import Quadrotor
 
-PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander)}
+PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander, Quadrotor)}
 
 
 def get_plant_class(name: str) -> type[Plant]:

@@ -22,6 +22,7 @@ PLANT_CASES: dict[str, dict | None] = {
     "mass_spring_damper": {"force_max": 5.0},
     "cartpole": {"force_max": 20.0},
     "lander": None,
+    "quadrotor": None,
 }
 KINDS = sorted(PLANTS)
 
