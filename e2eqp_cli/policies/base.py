@@ -109,6 +109,7 @@ class QPPolicy(Policy):
     """A policy whose action is read out of the solution of a parametric QP."""
 
     solver_options: dict
+    nz: int  # number of QP variables
 
     def build(self, obs: Tensor) -> QPData:
         raise NotImplementedError
@@ -134,6 +135,11 @@ class QPPolicy(Policy):
     def forward(self, obs: Tensor, warm_start=None):
         z, info = self.solve(obs, warm_start)
         return self.readout(z), info
+
+    def fallback_input(self, M: int) -> Tensor:
+        """The action for members whose QP failed: the readout of z = 0 (MPC: the operating input)."""
+        with torch.no_grad():
+            return self.readout(torch.zeros(M, self.nz, dtype=self.dtype))
 
 
 # ------------------------------------------------------------------------- shared helpers

@@ -80,7 +80,7 @@ class ProjectionPolicy(OneHiddenLayer, QPPolicy):
     def __init__(self, spec, plant, *, obs_kind: str = "state", dtype=torch.float64, generator=None):
         super().__init__()
         self._init_layer(spec, plant, obs_kind, dtype, generator)
-        h = self.hidden
+        h = self.nz = self.hidden
         self.register_buffer("H", torch.eye(h, dtype=dtype), persistent=False)
         self.register_buffer("G", -torch.eye(h, dtype=dtype), persistent=False)
         self.register_buffer("h", torch.zeros(h, dtype=dtype), persistent=False)

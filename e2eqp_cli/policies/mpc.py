@@ -1,0 +1,394 @@
+"""Trajectory-optimization QP (linear MPC), condensed: the states are eliminated.
+
+Prediction model in deviation coordinates x = x_plant[states] − x_op, u = u_plant − u_op:
+
+    x_{k+1} = A x_k + B u_k + E c,         E = [0; dt·I] (nc = n//2, acts on the last nc states)
+
+c is the disturbance estimate ĉ (offset-free MPC, `disturbance_input: true`): with the paper's
+quadrotor x = [p; v], so ĉ is an unknown acceleration. The stacked prediction of x_1..x_N is
+X = Φ x_0 + Γ U + Ψ c. The QP, with decision z = [U (N·nu); s (nb)], is
+
+    min  Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R + ρ (1ᵀs + sᵀs)
+    s.t. lo_u ≤ u_k + u_op ≤ hi_u                                   (input bounds, hard)
+         lo_x − s ≤ x_k[b] + x_op[b] ≤ hi_x + s,   s ≥ 0,  k = 1..N  (state bounds, soft)
+
+i.e. H = 2 blkdiag(ΓᵀQ̄Γ + R̄, ρI) (unbatched), q = [2ΓᵀQ̄(Φx_0 + Ψc − r̄); ρ1] (batched, affine in
+the observation). One slack per bounded state coordinate, shared over the horizon, so the QP is
+always feasible and the slack count does not grow with N. The action is u = z[:nu] + u_op.
+
+Observation: `state` → the plant state (M, plant.nx) (the model's states are selected and x_op
+subtracted); `estimate` → [x̂ (n, model coordinates); ĉ (nc)] from the disturbance observer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from e2eqp_cli.errors import SpecError, did_you_mean
+from e2eqp_cli.policies.base import (
+    CvxpyForm,
+    PDWeight,
+    QPData,
+    QPPolicy,
+    as_matrix,
+    as_rect,
+    pick_learned,
+    resolve_input_bounds,
+    state_indices,
+)
+
+Tensor = torch.Tensor
+
+
+def resolve_model(mspec, plant, dtype=torch.float64):
+    """(A, B, state_idx, x_op (n,), u_op (nu,), state names) of an MPC's prediction model."""
+    nu = plant.nu
+    x_full = torch.zeros(plant.nx, dtype=torch.float64)
+    u_op = torch.zeros(nu, dtype=torch.float64)
+    if mspec.operating_point is not None:
+        x_full, u_op = (t.to(torch.float64) for t in plant.operating_point(mspec.operating_point))
+    if mspec.source == "plant":
+        src = plant
+        if mspec.reduced is not None:
+            fn = getattr(plant, "reduced_model", None)
+            if fn is None:
+                raise SpecError(
+                    f"policy.model.reduced: plant `{getattr(plant, 'name', '?')}` provides no reduced models"
+                )
+            src = fn(mspec.reduced)
+        names = list(src.state_names)
+        x0 = x_full[state_indices(names, plant.state_names, "policy.model.reduced")] if src is not plant else x_full
+        A, B, _ = src.linearize(x0, u_op)
+        A, B = torch.as_tensor(A, dtype=torch.float64), torch.as_tensor(B, dtype=torch.float64)
+        if mspec.states is not None:
+            keep = state_indices(mspec.states, names, "policy.model.states")
+            A, B, names = A[keep][:, keep], B[keep], [names[i] for i in keep]
+    else:
+        n = len(mspec.A) if isinstance(mspec.A, list) and isinstance(mspec.A[0], list) else None
+        if n is None:
+            raise SpecError("policy.model.A: expected a list of rows (n × n)")
+        A = as_rect(mspec.A, n, n, "policy.model.A")
+        B = as_rect(mspec.B, n, nu, "policy.model.B") if isinstance(mspec.B[0], list) else None
+        if B is None:
+            raise SpecError(f"policy.model.B: expected a list of rows ({n} × {nu})")
+        if mspec.states is not None:
+            names = list(mspec.states)
+            if len(names) != n:
+                raise SpecError(f"policy.model.states: {len(names)} names given for a model with {n} states")
+        elif n == plant.nx:
+            names = list(plant.state_names)
+        else:
+            raise SpecError(
+                f"policy.model: the model has {n} states but the plant has {plant.nx}; "
+                "name the plant states it uses in policy.model.states"
+            )
+    idx = state_indices(names, plant.state_names, "policy.model.states")
+    return A.to(dtype), B.to(dtype), idx, x_full[idx].to(dtype), u_op.to(dtype), names
+
+
+def condense(A: Tensor, B: Tensor, E: Tensor, N: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Φ (N, n, n), Γ (N, n, N·nu), Ψ (N, n, nc) with x_k = Φ_{k-1} x_0 + Γ_{k-1} U + Ψ_{k-1} c."""
+    n, nu = B.shape
+    Phi, Psi, cols = [], [], []
+    Ak, S = torch.eye(n, dtype=A.dtype), torch.zeros_like(E)
+    AkB = []  # A^k B
+    for k in range(N):
+        S = S + Ak @ E
+        AkB.append(Ak @ B)
+        Ak = A @ Ak
+        Phi.append(Ak)
+        Psi.append(S)
+    zero = torch.zeros(n, nu, dtype=A.dtype)
+    for k in range(N):  # row block k is x_{k+1}: column j holds A^{k-j} B for j ≤ k
+        cols.append(torch.cat([AkB[k - j] if j <= k else zero for j in range(N)], dim=1))
+    return torch.stack(Phi), torch.stack(cols), torch.stack(Psi)
+
+
+def dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> Tensor:
+    from scipy.linalg import solve_discrete_are
+
+    try:
+        P = solve_discrete_are(A.double().numpy(), B.double().numpy(), Q.double().numpy(), R.double().numpy())
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise SpecError(f"policy.cost.P: dare has no stabilizing solution for this model and Q, R ({exc})") from None
+    return torch.tensor(0.5 * (P + P.T), dtype=A.dtype)
+
+
+class MPCPolicy(QPPolicy):
+    """Condensed linear MPC (see the module docstring for the QP)."""
+
+    structure = "mpc"
+
+    def __init__(self, spec, plant, *, obs_kind: str = "state", dtype=torch.float64):
+        super().__init__()
+        if obs_kind == "history":
+            raise SpecError("the mpc policy needs the state or a state estimate, not `history` (use deepc)")
+        if spec.disturbance_input and obs_kind != "estimate":
+            raise SpecError(
+                "policy.disturbance_input: true needs a disturbance estimate ĉ: use estimator.kind: luenberger"
+            )
+        if spec.features is not None:
+            raise SpecError("policy.features: the mpc policy takes its model's states, not features (use model.states)")
+        A, B, idx, x_op, u_op, names = resolve_model(spec.model, plant, dtype)
+        n, nu, N = A.shape[0], B.shape[1], spec.horizon
+        nc = n // 2
+        self.n, self.nu, self.N, self.nc, self.obs_kind = n, nu, N, nc, obs_kind
+        self.state_idx, self.state_names = idx, names
+        self.disturbance_input = bool(spec.disturbance_input)
+        self.n_obs = plant.nx if obs_kind == "state" else n + nc
+        self.register_buffer("x_op", x_op)
+        self.register_buffer("u_op", u_op)
+        E = torch.zeros(n, nc, dtype=dtype)
+        E[n - nc:] = plant.dt * torch.eye(nc, dtype=dtype)
+        self.register_buffer("E", E)
+
+        model_learn = list(spec.model.learn)
+        tied = spec.cost.P == "Q"
+        allowed = ["Q", "R", "A", "B"] + ([] if tied else ["P"])
+        learn = pick_learned(spec.learn, allowed, ["Q", "R"] + ([] if tied else ["P"]), "mpc")
+        learn = learn + [k for k in model_learn if k not in learn]
+        self.learn_names = learn
+        self.A_param = torch.nn.Parameter(A.clone(), requires_grad="A" in learn)
+        self.B_param = torch.nn.Parameter(B.clone(), requires_grad="B" in learn)
+        self.model_learned = "A" in learn or "B" in learn
+
+        par = spec.cost.parametrization
+        Q0 = as_matrix(spec.cost.Q, n, "policy.cost.Q", dtype)
+        R0 = as_matrix(spec.cost.R, nu, "policy.cost.R", dtype)
+        self.Qw = PDWeight(Q0, "Q" in learn, par, "policy.cost.Q")
+        self.Rw = PDWeight(R0, "R" in learn, par, "policy.cost.R")
+        if tied:
+            self.Pw = None
+        else:
+            P0 = dare(A, B, Q0, R0) if spec.cost.P == "dare" else as_matrix(spec.cost.P, n, "policy.cost.P", dtype)
+            # a DARE solution is not diagonal: learn it through its Cholesky factor
+            ppar = "cholesky" if spec.cost.P == "dare" else par
+            self.Pw = PDWeight(P0, "P" in learn, ppar, "policy.cost.P")
+        self.P_source = spec.cost.P if isinstance(spec.cost.P, str) else "given"
+
+        r = torch.zeros(n, dtype=dtype)
+        if spec.reference is not None:
+            if len(spec.reference) != n:
+                raise SpecError(f"policy.reference: expected {n} values (model states {', '.join(names)}), got {len(spec.reference)}")
+            r = torch.tensor(spec.reference, dtype=dtype)
+        self.register_buffer("r", r)
+
+        # input bounds (deviation coordinates); infinite sides are dropped
+        lo, hi = (torch.full((nu,), -math.inf, dtype=dtype), torch.full((nu,), math.inf, dtype=dtype))
+        if spec.input_bounds is not None:
+            lo, hi = resolve_input_bounds(spec.input_bounds, plant, "policy.input_bounds", dtype)
+        self.u_lo, self.u_hi = lo, hi
+        self.iu_hi = [i for i in range(nu) if math.isfinite(hi[i])]
+        self.iu_lo = [i for i in range(nu) if math.isfinite(lo[i])]
+
+        # soft state bounds
+        self.nb = 0
+        self.ix_hi, self.ix_lo, self.bound_idx = [], [], []
+        sb = spec.state_bounds
+        if sb is not None:
+            bidx = state_indices(sb.states, names, "policy.state_bounds.states")
+            if len(sb.lo) != len(bidx) or len(sb.hi) != len(bidx):
+                raise SpecError(
+                    f"policy.state_bounds: lo and hi need {len(bidx)} values (one per listed state), "
+                    f"got {len(sb.lo)} and {len(sb.hi)}"
+                )
+            self.bound_idx, self.nb, self.rho = bidx, len(bidx), float(sb.slack_weight)
+            xlo = torch.tensor(sb.lo, dtype=dtype) - x_op[bidx]
+            xhi = torch.tensor(sb.hi, dtype=dtype) - x_op[bidx]
+            self.ix_hi = [j for j in range(self.nb) if math.isfinite(xhi[j])]
+            self.ix_lo = [j for j in range(self.nb) if math.isfinite(xlo[j])]
+            self.x_lo_dev, self.x_hi_dev = xlo, xhi
+        self.nz = N * nu + self.nb
+        self._build_constant_blocks(dtype)
+        if not self.model_learned:
+            Phi, Gam, Psi = condense(A, B, E, N)
+            self.register_buffer("Phi", Phi, persistent=False)
+            self.register_buffer("Gam", Gam, persistent=False)
+            self.register_buffer("Psi", Psi, persistent=False)
+
+    # ------------------------------------------------------------------ model access
+    @property
+    def A(self) -> Tensor:
+        return self.A_param
+
+    @property
+    def B(self) -> Tensor:
+        return self.B_param
+
+    @property
+    def Q(self) -> Tensor:
+        return self.Qw()
+
+    @property
+    def R(self) -> Tensor:
+        return self.Rw()
+
+    @property
+    def P(self) -> Tensor:
+        return self.Qw() if self.Pw is None else self.Pw()
+
+    def _build_constant_blocks(self, dtype):
+        """Input-bound rows of G and h (constant), and the block layout used to shift warm starts."""
+        N, nu, nz = self.N, self.nu, self.nz
+        eye = torch.eye(N * nu, nz, dtype=dtype)
+        rows, h, self.blocks = [], [], []  # blocks: (offset, width) of time-indexed groups, N rows each
+        off = 0
+        for sign, ii, bound in ((1.0, self.iu_hi, self.u_hi), (-1.0, self.iu_lo, self.u_lo)):
+            if ii:
+                sel = torch.tensor([k * nu + i for k in range(N) for i in ii])
+                rows.append(sign * eye[sel])
+                h.append((sign * (bound[ii] - self.u_op[ii])).repeat(N))
+                self.blocks.append((off, len(ii)))
+                off += N * len(ii)
+        self.m_input = off
+        G_u = torch.cat(rows) if rows else torch.zeros(0, nz, dtype=dtype)
+        h_u = torch.cat(h) if h else torch.zeros(0, dtype=dtype)
+        self.register_buffer("G_u", G_u, persistent=False)
+        self.register_buffer("h_u", h_u, persistent=False)
+        if self.nb:
+            for ii in (self.ix_hi, self.ix_lo):
+                if ii:
+                    self.blocks.append((off, len(ii)))
+                    off += N * len(ii)
+            off += self.nb  # s ≥ 0
+        self.m = off
+
+    # ------------------------------------------------------------------ QP
+    def _split_obs(self, obs: Tensor) -> tuple[Tensor, Tensor | None]:
+        if self.obs_kind == "state":
+            return obs[:, self.state_idx] - self.x_op, None
+        x0 = obs[:, : self.n]
+        return x0, (obs[:, self.n:] if self.disturbance_input else None)
+
+    def build(self, obs: Tensor) -> QPData:
+        N, n, nu, nb = self.N, self.n, self.nu, self.nb
+        x0, c = self._split_obs(obs)
+        M = obs.shape[0]
+        if self.model_learned:
+            Phi, Gam, Psi = condense(self.A, self.B, self.E, N)
+        else:
+            Phi, Gam, Psi = self.Phi, self.Gam, self.Psi
+        Q, R, P = self.Q, self.R, self.P
+        # Q̄Γ block-wise: Q on x_1..x_{N-1}, P on x_N
+        QG = torch.cat([torch.matmul(Q, Gam[:-1]), (P @ Gam[-1])[None]], dim=0)  # (N, n, N·nu)
+        Huu = 2.0 * torch.einsum("kiu,kiv->uv", Gam, QG) + 2.0 * torch.block_diag(*([R] * N))
+        Fx = 2.0 * torch.einsum("kiu,kij->uj", QG, Phi)  # q_u = Fx x0 + Fc c + f0
+        f0 = -2.0 * torch.einsum("kiu,i->u", QG, self.r)
+        q_u = x0 @ Fx.T + f0
+        if c is not None:
+            q_u = q_u + c @ (2.0 * torch.einsum("kiu,kij->uj", QG, Psi)).T
+        if nb == 0:
+            H, q = 0.5 * (Huu + Huu.T), q_u
+            G = self.G_u if self.m else None
+            h = self.h_u if self.m else None
+            return QPData(H, q, G, h)
+        rho = self.rho
+        H = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * rho * torch.eye(nb, dtype=Huu.dtype))
+        q = torch.cat([q_u, torch.full((M, nb), rho, dtype=q_u.dtype)], dim=1)
+        # predicted bounded states: Xb = Phi_b x0 + Gam_b U + Psi_b c, (N, nb) per member
+        bi = self.bound_idx
+        free = (Phi[:, bi] @ x0.T).permute(2, 0, 1)  # (M, N, nb)
+        if c is not None:
+            free = free + (Psi[:, bi] @ c.T).permute(2, 0, 1)
+        Gb = Gam[:, bi]  # (N, nb, N·nu)
+        eye_s = torch.eye(nb, dtype=H.dtype)
+        rows, hs = [self.G_u], [self.h_u.expand(M, -1)]
+        for sign, ii, bound in ((1.0, self.ix_hi, self.x_hi_dev), (-1.0, self.ix_lo, self.x_lo_dev)):
+            if ii:
+                Gx = sign * Gb[:, ii].reshape(N * len(ii), N * nu)
+                S = -eye_s[ii].repeat(N, 1)
+                rows.append(torch.cat([Gx, S], dim=1))
+                hs.append((sign * (bound[ii] - free[:, :, ii])).reshape(M, -1))
+        rows.append(torch.cat([torch.zeros(nb, N * nu, dtype=H.dtype), -eye_s], dim=1))
+        hs.append(torch.zeros(M, nb, dtype=H.dtype))
+        return QPData(H, q, torch.cat(rows), torch.cat(hs, dim=1))
+
+    def readout(self, z: Tensor) -> Tensor:
+        return z[:, : self.nu] + self.u_op
+
+    def next_warm_start(self, info):
+        """The active set shifted one step along the horizon (the last step repeated)."""
+        if info is None or info.active is None or self.m == 0:
+            return None
+        a = info.active.clone()
+        N = self.N
+        for off, w in self.blocks:
+            blk = info.active[:, off: off + N * w].reshape(-1, N, w)
+            a[:, off: off + N * w] = torch.cat([blk[:, 1:], blk[:, -1:]], dim=1).reshape(-1, N * w)
+        return a
+
+    # ------------------------------------------------------------------ cvxpy statement
+    def to_cvxpy(self) -> CvxpyForm:
+        import cvxpy as cp
+
+        N, n, nu, nb, nc = self.N, self.n, self.nu, self.nb, self.nc
+        npf = lambda t: t.detach().double().numpy()  # noqa: E731
+        obs = cp.Parameter(self.n_obs, name="obs")
+        theta = {
+            "Q": cp.Parameter((n, n), name="Q_sqrt", value=self.Qw.sqrt_factor()),
+            "R": cp.Parameter((nu, nu), name="R_sqrt", value=self.Rw.sqrt_factor()),
+        }
+        theta["P"] = theta["Q"] if self.Pw is None else cp.Parameter((n, n), name="P_sqrt", value=self.Pw.sqrt_factor())
+        A = cp.Parameter((n, n), name="A", value=npf(self.A)) if self.A.requires_grad else npf(self.A)
+        B = cp.Parameter((n, nu), name="B", value=npf(self.B)) if self.B.requires_grad else npf(self.B)
+        for k, v in (("A", A), ("B", B)):
+            if isinstance(v, cp.Parameter):
+                theta[k] = v
+        z = cp.Variable(self.nz, name="z")
+        X = [cp.Variable(n, name=f"x{k}") for k in range(N + 1)]
+        U = [z[k * nu:(k + 1) * nu] for k in range(N)]
+        r, x_op = npf(self.r), npf(self.x_op)
+        if self.obs_kind == "state":
+            S = np.zeros((n, self.n_obs))
+            S[np.arange(n), self.state_idx] = 1.0
+            cons = [X[0] == S @ obs - x_op]
+        else:
+            cons = [X[0] == obs[:n]]
+        Ec = npf(self.E) @ obs[n:n + nc] if self.disturbance_input else 0.0
+        for k in range(N):
+            cons.append(X[k + 1] == A @ X[k] + B @ U[k] + Ec)
+        cost = sum(cp.sum_squares(theta["Q"] @ (X[k] - r)) for k in range(1, N))
+        cost += cp.sum_squares(theta["P"] @ (X[N] - r))
+        cost += sum(cp.sum_squares(theta["R"] @ U[k]) for k in range(N))
+        for i in self.iu_hi:
+            cons += [U[k][i] <= float(self.u_hi[i] - self.u_op[i]) for k in range(N)]
+        for i in self.iu_lo:
+            cons += [U[k][i] >= float(self.u_lo[i] - self.u_op[i]) for k in range(N)]
+        if nb:
+            s = z[N * nu:]
+            bi = self.bound_idx
+            cost += self.rho * (cp.sum(s) + cp.sum_squares(s))
+            for j in self.ix_hi:
+                cons += [X[k][bi[j]] <= float(self.x_hi_dev[j]) + s[j] for k in range(1, N + 1)]
+            for j in self.ix_lo:
+                cons += [X[k][bi[j]] >= float(self.x_lo_dev[j]) - s[j] for k in range(1, N + 1)]
+            cons.append(s >= 0)
+        return CvxpyForm(cp.Problem(cp.Minimize(cost), cons), obs, z, theta)
+
+    def describe(self) -> str:
+        N, n, nu, nb = self.N, self.n, self.nu, self.nb
+        learned = ", ".join(self.learn_names) or "(none)"
+        dep_H = "θ (" + ", ".join(k for k in ("Q", "R", "P", "A", "B") if k in self.learn_names) + ")"
+        lines = [
+            f"mpc (condensed): {self.nz} variables (N·nu = {N}·{nu} inputs + {nb} slacks), "
+            f"{self.m} inequalities, 0 equalities; horizon N = {N}",
+            f"  model: {n} states [{', '.join(self.state_names)}], {nu} inputs, "
+            f"x_op = {self.x_op.tolist()}, u_op = {self.u_op.tolist()}"
+            + (", offset-free: x⁺ = A x + B u + E ĉ, E = [0; dt·I]" if self.disturbance_input else ""),
+            "  min Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R"
+            + (" + ρ(1ᵀs + sᵀs)" if nb else "")
+            + f"   (P: {self.P_source})",
+            f"  s.t. input bounds lo ≤ u_k + u_op ≤ hi ({len(self.iu_lo) + len(self.iu_hi)} per step)"
+            + (f"; soft state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] with slack s ≥ 0, ρ = {self.rho:g}" if nb else ""),
+            f"  H = 2(ΓᵀQ̄Γ + R̄) depends on {dep_H if dep_H != 'θ ()' else 'nothing learned'}, not on the observation (unbatched)",
+            "  q = 2ΓᵀQ̄(Φx₀ + Ψĉ − r̄) depends on θ and the observation; G "
+            + ("and h depend on the observation (predicted bounded states)" if nb else "and h are constant"),
+            f"  u = z[:nu] + u_op;  θ (learned): {learned} ({self.Qw.parametrization} weights)",
+        ]
+        return "\n".join(lines)
+
+
+__all__ = ["MPCPolicy", "condense", "dare", "resolve_model", "did_you_mean"]
