@@ -16,7 +16,7 @@ policy:
   structure: mpc
   horizon: 10
   model: {source: plant, operating_point: origin}
-  cost: {Q: [1.0, 1.0], R: 1.0, P: Q}
+  cost: {Q: [1.0, 1.0], R: 1.0, P: [1.0, 1.0]}
   learn: [Q, R, P]
 objective:
   horizon: 600               # steps; the first 300 are discarded (transient)
