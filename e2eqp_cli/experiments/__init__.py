@@ -1,0 +1,1 @@
+"""One module per paper experiment, each with `reproduce(ctx)` (see e2eqp_cli/reproduce.py)."""
