@@ -80,6 +80,13 @@ def _load(spec: Path, set_: list[str] | None, seed: int | None):
     return load_spec(spec, _overrides(set_, seed))
 
 
+def _edge_defaults() -> None:
+    """Global torch state is set here, at the edge, never on import."""
+    import torch
+
+    torch.set_default_dtype(torch.float64)
+
+
 def _summary(ls) -> str:
     s = ls.spec
     pol = s.policy
@@ -162,6 +169,7 @@ def train(
     """Train the spec's policy; writes a run directory (spec, metrics, checkpoint, MCAP)."""
     from e2eqp_cli.train import run_training
 
+    _edge_defaults()
     ls = _load(spec, set_, seed)
     with _progress(quiet, ls.spec.train.iterations, f"training {ls.spec.name}") as progress:
         result = run_training(ls, out_dir, resume=resume, progress=progress)
@@ -183,6 +191,7 @@ def eval_(
     """Evaluate a policy on a fresh seeded fleet; writes eval.json and prints a summary table."""
     from e2eqp_cli.evaluate import run_evaluation
 
+    _edge_defaults()
     res = run_evaluation(target, out_dir, overrides=_overrides(set_, seed), fleet=fleet, untrained=untrained)
     _print_eval(res)
 

@@ -238,7 +238,20 @@ def load_spec(path: str | Path | None = None, overrides: list[str] | None = None
     return LoadedSpec(spec=spec, path=Path(path) if path is not None else None, raw=merged, text=text, overrides=overrides)
 
 
+class _Dumper(yaml.SafeDumper):
+    """Block style for sections, flow style for lists of numbers (matrices stay readable)."""
+
+
+def _repr_list(dumper: yaml.SafeDumper, data: list):
+    flat = all(not isinstance(v, (dict, list)) for v in data)
+    rows = all(isinstance(v, list) and all(not isinstance(a, (dict, list)) for a in v) for v in data) and data
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=bool(flat or rows))
+
+
+_Dumper.add_representer(list, _repr_list)
+
+
 def resolved_yaml(spec: Spec) -> str:
     """The spec with every default filled in, as YAML."""
     data = spec.model_dump(mode="json")
-    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=100)

@@ -493,9 +493,9 @@ def _resolve_path(spec: Spec, path: str) -> Any:
             if part not in obj:
                 raise ValueError(f"sweep.path `{path}`: no field `{part}`")
             obj = obj[part]
-        elif hasattr(obj, "model_fields") and part in type(obj).model_fields:
+        elif hasattr(type(obj), "model_fields") and part in type(obj).model_fields:
             obj = getattr(obj, part)
         else:
-            fields = list(type(obj).model_fields) if hasattr(obj, "model_fields") else []
+            fields = list(type(obj).model_fields) if hasattr(type(obj), "model_fields") else []
             raise ValueError(f"sweep.path `{path}`: no field `{part}`{'; allowed: ' + ', '.join(fields) if fields else ''}")
     return obj
