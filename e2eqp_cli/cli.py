@@ -81,10 +81,13 @@ def _load(spec: Path, set_: list[str] | None, seed: int | None):
 
 
 def _edge_defaults() -> None:
-    """Global torch state is set here, at the edge, never on import."""
+    """Global torch state is set here, at the edge, never on import. One intra-op thread by
+    default: the batched QPs here are small, and a second thread that contends with another
+    process for a core slowed training ~8x on a 2-core machine (E2EQP_THREADS overrides)."""
     import torch
 
     torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(max(1, int(os.environ.get("E2EQP_THREADS", "1"))))
 
 
 def _summary(ls) -> str:
@@ -220,6 +223,7 @@ def report(
     """Plot the training curve and sample trajectories into the run's figures/ (PNG)."""
     from e2eqp_cli.report import make_report
 
+    _edge_defaults()
     files = make_report(target, out_dir)
     for f in files:
         out.print(f"wrote {f}", highlight=False)
@@ -238,6 +242,7 @@ def sweep(
     """Train one run per value of the spec's sweep (parallel processes, or Ray tasks)."""
     from e2eqp_cli.sweep import run_sweep
 
+    _edge_defaults()
     ls = _load(spec, set_, seed)
     for line in run_sweep(ls, out_dir, workers=workers, address=address):
         out.print(line, highlight=False)
@@ -254,6 +259,7 @@ def reproduce(
     """Train and evaluate every paper experiment and write REPORT.md with figures and a claims table."""
     from e2eqp_cli.reproduce import run_reproduce
 
+    _edge_defaults()
     path = run_reproduce(out_dir, quick=quick, only=only, force=force, console=out)
     out.print(f"[green]report[/]: {path}", highlight=False)
 

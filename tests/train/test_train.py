@@ -117,3 +117,18 @@ def test_kill_midway_then_resume(tmp_path):
     topics = read_mcap(run_dir / "rollouts.mcap")["topics"]
     assert "/rollout/train/it0/0/state" in topics, "rollouts logged before the kill survive the resume"
     assert "/rollout/train/it149/0/state" in topics
+
+
+def test_constrained_mpc_trains_below_threshold(tmp_path):
+    """Issue contract: a small double-integrator MPC spec trains from `e2eqp train` quickly and its
+    loss falls below a threshold that the untrained policy does not meet (fixed seed)."""
+    from e2eqp_cli.evaluate import run_evaluation
+
+    spec = ROOT / "tests" / "assets" / "di_mpc.yaml"
+    untrained = run_evaluation(spec, tmp_path, fleet=256, untrained=True).summary["metrics"]["J"]["mean"]
+    res = run_training(load_spec(spec), tmp_path)
+    trained = run_evaluation(res.run_dir, tmp_path, fleet=256).summary["metrics"]["J"]["mean"]
+    assert untrained > 80.0, untrained
+    assert trained < 40.0, trained
+    rows = metrics(res.run_dir)
+    assert all(r["qp_failures"] == 0 for r in rows)
