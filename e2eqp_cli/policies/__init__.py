@@ -44,6 +44,7 @@ def make_policy(
     dtype: torch.dtype = torch.float64,
     history: int | None = None,
     loss=None,
+    family=None,
     generator: torch.Generator | None = None,
 ) -> Policy:
     """Build the policy a spec's `policy` section describes.
@@ -56,7 +57,9 @@ def make_policy(
         base_dir: directory the spec file lives in (a cvxpy problem path is relative to it).
         dtype: parameter dtype (float64 by default).
         history: T_ini of the history estimator (DeePC checks it matches its own T_ini).
-        loss: the objective's loss spec; a `linear_gain` with K: lqr takes its Q, R from it.
+        loss: the objective's loss spec; a `linear_gain` with K: lqr/hinf takes its weights from it
+            (identity when None).
+        family: plant family [(A_i, B_i), ...] for a `linear_gain` with K: lmi.
         generator: random generator for the initial weights of projection/mlp.
     """
     if obs_kind not in ("state", "estimate", "history"):
@@ -68,6 +71,7 @@ def make_policy(
         kw["generator"] = generator
     elif s == "linear_gain":
         kw["loss"] = loss
+        kw["family"] = family
     elif s == "deepc":
         kw["history"] = history
     elif s == "cvxpy":
