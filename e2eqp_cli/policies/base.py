@@ -50,7 +50,8 @@ class CvxpyForm:
 
     Attributes:
         problem: the DPP `cp.Problem`.
-        obs: `cp.Parameter` of shape (n_obs,); set `obs.value` and solve.
+        obs: `cp.Parameter` of shape (n_obs,); set `obs.value` and solve (None when a cvxpy-structure
+            problem observes several parameters: then `obs_params` lists them and `solve` splits obs).
         z: the decision `cp.Variable` whose optimum equals the torch QP's z*.
         theta: name -> `cp.Parameter` holding θ (for the PD weights: a square-root factor F with
             weight = FᵀF, since a DPP quadratic form needs the parameter inside the norm).
@@ -60,13 +61,22 @@ class CvxpyForm:
     obs: Any
     z: Any
     theta: dict[str, Any] = field(default_factory=dict)
+    obs_params: list | None = None  # (cvxpy structure) several observed parameters, filled in order
 
     def solve(self, obs, **kwargs):
         """z* (numpy) at one observation, solved by Clarabel."""
         import cvxpy as cp
         import numpy as np
 
-        self.obs.value = np.asarray(obs, dtype=float).reshape(self.obs.shape)
+        obs = np.asarray(obs, dtype=float).reshape(-1)
+        if self.obs_params is None:
+            self.obs.value = obs.reshape(self.obs.shape)
+        else:
+            off = 0
+            for p in self.obs_params:
+                s = int(np.prod(p.shape)) if p.shape else 1
+                p.value = obs[off:off + s].reshape(p.shape) if p.shape else float(obs[off])
+                off += s
         self.problem.solve(solver=cp.CLARABEL, **kwargs)
         if self.problem.status not in ("optimal", "optimal_inaccurate"):
             raise RuntimeError(f"cvxpy status {self.problem.status}")
