@@ -261,11 +261,16 @@ def main():
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--peers-1024", action="store_true", help="also run cvxpylayers/qpth at batch > 128")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--only", nargs="+", default=None, help="problem letters to run, e.g. a b c-condensed")
+    ap.add_argument("--no-training", action="store_true")
     args = ap.parse_args()
     print(f"torch {torch.__version__}, float64, medians of {args.reps} (peers: fewer), load not controlled")
     for M in args.batches:
         data_all = problems(M)
         for name, data in data_all.items():
+            key = name.split()[0].strip("()") + ("-sparse" if "sparse" in name else "-condensed" if "condensed" in name else "")
+            if args.only and key not in args.only:
+                continue
             H, q, G, h, E, b = data
             zref, acts = batch_reference(H, q[:8], G, h, E, None if b is None else b[:8])
             nact = float(np.mean([a.mean() for a in acts]))
@@ -304,7 +309,7 @@ def main():
             print("| problem | M | threads | solver | fwd ms | fwd+bwd ms | proxsuite/ours (fwd+bwd) | max rel err z |")
             print("|---|---|---|---|---|---|---|---|")
             print("\n".join(rows), flush=True)
-    for th in args.threads:
+    for th in [] if args.no_training else args.threads:
         torch.set_num_threads(th)
         to = statistics.median([training_step("ours") for _ in range(3)])
         tp = training_step("proxsuite")
