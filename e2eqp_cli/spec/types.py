@@ -22,7 +22,7 @@ class PathError(ValueError):
 class Strict(BaseModel):
     """Base of every spec model: unknown keys are errors, never silently dropped."""
 
-    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=False)
+    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=False, allow_inf_nan=False)
 
 
 class Distribution(BaseModel):
@@ -72,6 +72,8 @@ def _parse_distribution(v: Any) -> Any:
     if isinstance(v, bool):
         raise ValueError(f"expected a number or a distribution, got {v!r}")
     if isinstance(v, (int, float)):
+        if not math.isfinite(v):
+            raise ValueError(f"expected a finite number, got {v}")
         return Distribution(kind="constant", args=(float(v),))
     if isinstance(v, dict):
         if set(v) == {"kind", "args"}:
@@ -93,6 +95,8 @@ def _parse_distribution(v: Any) -> Any:
         ):
             raise ValueError(f"{kind}: expected a list of numbers, got {args!r}")
         args = tuple(float(a) for a in args)
+        if not all(math.isfinite(a) for a in args):
+            raise ValueError(f"{kind}: values must be finite, got {list(args)}")
         if kind in ("uniform", "loguniform", "normal") and len(args) != 2:
             raise ValueError(f"{kind}: expected 2 numbers, got {len(args)}")
         if kind in ("uniform", "loguniform") and args[0] > args[1]:
@@ -116,6 +120,14 @@ Dist = Annotated[
 
 def _parse_matrix(v: Any) -> Any:
     """A matrix is a scalar (× identity), a list (the diagonal) or a list of rows."""
+    out = _parse_matrix_shape(v)
+    flat = [out] if isinstance(out, float) else [a for r in out for a in (r if isinstance(r, list) else [r])]
+    if not all(math.isfinite(a) for a in flat):
+        raise ValueError("matrix entries must be finite (no nan/inf)")
+    return out
+
+
+def _parse_matrix_shape(v: Any) -> Any:
     if isinstance(v, bool):
         raise ValueError(f"expected a number, a list (diagonal) or a list of rows, got {v!r}")
     if isinstance(v, (int, float)):

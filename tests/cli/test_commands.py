@@ -76,3 +76,13 @@ def test_sweep_runs_each_point(tmp_path):
     assert lrs == [0.01, 0.05]
     res = runner.invoke(app, ["sweep", SPEC, "--out", str(tmp_path)])
     assert res.exit_code == 2 and "no `sweep:` section" in res.output
+
+
+def test_diverged_run_exits_1(tmp_path, monkeypatch):
+    from e2eqp_cli import rollout as ro
+
+    monkeypatch.setattr(ro.Loss, "__call__", lambda self, traj: traj.x[-1, :, 0] * float("nan"))
+    res = runner.invoke(app, ["train", SPEC, "--out", str(tmp_path), "-q", "--set", "train.iterations=12"])
+    assert res.exit_code == 1
+    assert "run failed" in res.output and "training diverged" in res.output
+    assert "Traceback" not in res.output

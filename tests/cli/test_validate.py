@@ -88,3 +88,14 @@ def test_explain_lists_fields_and_plants():
     assert res.exit_code == 0
     for needle in ("objective.horizon", "over_plants", "double_integrator", "params.dt"):
         assert needle in res.output
+
+
+def test_non_finite_values_are_rejected():
+    spec = str(ROOT / "specs" / "di_h2.yaml")
+    res = run("validate", spec, "--set", "policy.cost.Q=[.nan, 1]", "--set", "train.lr=.inf",
+              "--set", "plant.randomize.damping={uniform: [0, .inf]}")
+    assert res.exit_code == 2
+    msg = " ".join(res.output.split())
+    assert "policy.cost.Q (from --set): matrix entries must be finite" in msg
+    assert "train.lr (from --set): Input should be a finite number" in msg
+    assert "plant.randomize.damping (from --set): uniform: values must be finite" in msg

@@ -132,3 +132,34 @@ def test_constrained_mpc_trains_below_threshold(tmp_path):
     assert trained < 40.0, trained
     rows = metrics(res.run_dir)
     assert all(r["qp_failures"] == 0 for r in rows)
+
+
+def test_nan_guard_skips_the_step_and_keeps_parameters(tmp_path, monkeypatch):
+    """A non-finite loss never trains on: the step is skipped, θ kept, the lr halved, and it is said."""
+    from e2eqp_cli import rollout as ro
+
+    real = ro.Loss.__call__
+    calls = {"n": 0}
+
+    def flaky(self, traj):
+        calls["n"] += 1
+        J = real(self, traj)
+        return J * float("nan") if calls["n"] in (3, 4) else J
+
+    monkeypatch.setattr(ro.Loss, "__call__", flaky)
+    res = run_training(load_spec(SPEC, ["train.iterations=6", "log.rollouts=0"]), tmp_path)
+    rows = metrics(res.run_dir)
+    assert [r.get("skipped") for r in rows][2:4] == ["non-finite loss", "non-finite loss"]
+    assert rows[3]["lr_scale"] == 0.25
+    assert any("step skipped" in n for n in res.notes)
+    ck = torch.load(res.run_dir / "checkpoint.pt", weights_only=False)
+    assert all(torch.isfinite(v).all() for v in ck["params"].values())
+
+
+def test_divergence_is_a_failed_run(tmp_path, monkeypatch):
+    from e2eqp_cli import rollout as ro
+    from e2eqp_cli.errors import RunError
+
+    monkeypatch.setattr(ro.Loss, "__call__", lambda self, traj: traj.x[-1, :, 0] * float("nan"))
+    with pytest.raises(RunError, match="training diverged: 10 consecutive iterations skipped"):
+        run_training(load_spec(SPEC, ["train.iterations=20", "log.rollouts=0"]), tmp_path)
