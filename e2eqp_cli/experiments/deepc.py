@@ -26,7 +26,6 @@ Measured:
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +47,7 @@ EQUIV_TOL = 1e-4
 FIG_X0 = 3  # trajectories drawn per plant
 
 
-def build(ctx_or_none, spec: str, overrides: list[str] | None = None, checkpoint: Path | None = None):
+def build(spec: str, overrides: list[str] | None = None, checkpoint: Path | None = None):
     """Experiment from a spec in specs/ (optionally with a trained checkpoint loaded)."""
     from e2eqp_cli.experiment import build_experiment
     from e2eqp_cli.reproduce import SPECS_DIR
@@ -73,9 +72,9 @@ def fleet_costs(exp, fleet: int, seed: int, T: int | None = None, keep: bool = F
 def equivalence(fleet: int, seed: int = 12345, T: int | None = None) -> dict:
     """Noise-free double integrator: DeePC (exact data, tiny λ_g, large λ_y) vs true-model MPC."""
     spec, mpc_spec = PLANTS["double_integrator"]
-    dp = build(None, spec, EXACT)
+    dp = build(spec, EXACT)
     dp.policy.solver_options = {"tol": 1e-12}  # large λ_y makes H ill-conditioned
-    mp = build(None, mpc_spec)
+    mp = build(mpc_spec)
     Jd, td = fleet_costs(dp, fleet, seed, T)
     Jm, tm = fleet_costs(mp, fleet, seed, T)
     if not torch.equal(td.x[0], tm.x[0]):
@@ -97,9 +96,9 @@ def compare(ctx, key: str) -> dict:
     over = QUICK_TRAIN if ctx.quick else []
     run = ctx.train(spec, over, label=f"deepc {key}")
     fleet = QUICK_FLEET if ctx.quick else FULL_FLEET
-    hand = build(ctx, spec)
-    learned = build(ctx, spec, checkpoint=run / "checkpoint.pt")
-    mpc = build(ctx, mpc_spec)
+    hand = build(spec)
+    learned = build(spec, checkpoint=run / "checkpoint.pt")
+    mpc = build(mpc_spec)
     seed = hand.spec.eval.seed
     out = {"run": str(run), "fleet": fleet, "seed": seed, "data": hand.policy.data_report,
            "w_hand": weights(hand), "w_learned": weights(learned)}
