@@ -58,7 +58,7 @@ def test_closed_loop_gradient_matches_finite_differences():
     L = loss()
     grads = torch.autograd.grad(L, params)
     eps = 1e-4
-    for p, g in zip(params, grads):
+    for p, g in zip(params, grads, strict=True):
         with torch.no_grad():
             p += eps
             Lp = loss()
