@@ -88,7 +88,7 @@ def equivalence(fleet: int, seed: int = 12345, T: int | None = None) -> dict:
 def weights(exp) -> dict:
     p = exp.policy
     return {"Q": np.diag(p.Qw().detach().numpy()).round(4).tolist(), "R": np.diag(p.Rw().detach().numpy()).round(4).tolist(),
-            "lambda_g": float(p.lambda_g.detach()), "lambda_y": float(p.lambda_y.detach())}
+            "lambda_g": float(f"{float(p.lambda_g.detach()):.4g}"), "lambda_y": float(f"{float(p.lambda_y.detach()):.4g}")}
 
 
 def compare(ctx, key: str) -> dict:
@@ -190,7 +190,9 @@ def reproduce(ctx) -> dict:
     notes.append(
         "MPC sees the true state (no measurement noise) and, on the msd, the linearization at the origin; DeePC sees "
         "only the last T_ini inputs and (noisy) outputs. Hand-picked = the spec's initial weights; learned = the same "
-        "spec after training; both evaluated on the same seeded initial conditions and noise."
+        "spec after training; both evaluated on the same seeded initial conditions and noise. The MPC baseline is "
+        "not trained and its cost (Q, R, N, P = Q) is not the loss's cost-to-go, so it is a reference, not a lower "
+        "bound: a learned DeePC (larger Q/R, i.e. a shorter effective horizon penalty) can end below it."
     )
     fig = figure(results, Path(ctx.out_dir) / "figures" / "deepc_trajectories.png")
     return {"figures": [fig], "claims": claims, "notes": "\n\n".join(notes)}
