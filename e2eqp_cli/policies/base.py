@@ -207,7 +207,6 @@ class FeatureMap(torch.nn.Module):
             m = _FEATURE.match(f.replace(" ", ""))
             kind, nm = (m.group(1), m.group(2)) if m else ("id", f)
             if nm not in names:
-                allowed = names + [f"sin({n})" for n in names] + [f"cos({n})" for n in names]
                 raise SpecError(
                     f"policy.features: unknown feature `{f}`; allowed: a state name ({', '.join(names)}) "
                     f"or sin(name)/cos(name).{did_you_mean(nm, names)}"

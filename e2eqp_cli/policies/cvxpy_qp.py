@@ -94,7 +94,7 @@ class CvxpyQPPolicy(QPPolicy):
                 f"the plant state has {plant.nx}"
             )
         self.theta = torch.nn.ParameterDict()
-        for nm, p in zip(self.theta_names, tparams):
+        for nm, p in zip(self.theta_names, tparams, strict=False):
             if nm in spec.init:
                 v = np.asarray(spec.init[nm], dtype=float)
                 if v.shape != p.shape and v.size == int(np.prod(p.shape)):
@@ -141,16 +141,14 @@ class CvxpyQPPolicy(QPPolicy):
         return u
 
     def to_cvxpy(self) -> CvxpyForm:
-        import cvxpy as cp
-
-        for nm, p in zip(self.theta_names, self._tparams):
+        for nm, p in zip(self.theta_names, self._tparams, strict=False):
             v = self.theta[nm].detach().double().numpy()
             p.value = v if p.shape else float(v)
         if len(self._oparams) == 1 and self._oparams[0].ndim == 1:
             obs = self._oparams[0]
-            return CvxpyForm(self.problem, obs, self.out_var, dict(zip(self.theta_names, self._tparams)))
+            return CvxpyForm(self.problem, obs, self.out_var, dict(zip(self.theta_names, self._tparams, strict=False)))
         # several observed parameters: `solve` splits the stacked observation over them
-        return CvxpyForm(self.problem, None, self.out_var, dict(zip(self.theta_names, self._tparams)),
+        return CvxpyForm(self.problem, None, self.out_var, dict(zip(self.theta_names, self._tparams, strict=False)),
                          obs_params=list(self._oparams))
 
     def learnable(self) -> dict[str, torch.nn.Parameter]:

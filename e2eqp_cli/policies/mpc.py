@@ -95,7 +95,7 @@ def condense(A: Tensor, B: Tensor, E: Tensor, N: int) -> tuple[Tensor, Tensor, T
     Phi, Psi, cols = [], [], []
     Ak, S = torch.eye(n, dtype=A.dtype), torch.zeros_like(E)
     AkB = []  # A^k B
-    for k in range(N):
+    for _ in range(N):
         S = S + Ak @ E
         AkB.append(Ak @ B)
         Ak = A @ Ak
@@ -264,7 +264,7 @@ class MPCPolicy(QPPolicy):
         return x0, (obs[:, self.n:] if self.disturbance_input else None)
 
     def build(self, obs: Tensor) -> QPData:
-        N, n, nu, nb = self.N, self.n, self.nu, self.nb
+        N, nu, nb = self.N, self.nu, self.nb
         x0, c = self._split_obs(obs)
         M = obs.shape[0]
         if self.model_learned:

@@ -15,7 +15,14 @@ import math
 import torch
 
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.policies.base import CvxpyForm, FeatureMap, QPData, QPPolicy, pick_learned, resolve_input_bounds
+from e2eqp_cli.policies.base import (
+    CvxpyForm,
+    FeatureMap,
+    QPData,
+    QPPolicy,
+    pick_learned,
+    resolve_input_bounds,
+)
 
 Tensor = torch.Tensor
 LAYER_PARAMS = ["W1", "b1", "W2", "b2"]
@@ -41,7 +48,7 @@ class OneHiddenLayer(torch.nn.Module):
         W2 = s * torch.randn(self.nu, h, generator=g, dtype=dtype) / math.sqrt(h)
         b2 = torch.zeros(self.nu, dtype=dtype)
         learned = pick_learned(spec.learn, LAYER_PARAMS, LAYER_PARAMS, spec.structure)
-        for nm, v in zip(LAYER_PARAMS, (W1, b1, W2, b2)):
+        for nm, v in zip(LAYER_PARAMS, (W1, b1, W2, b2), strict=False):
             setattr(self, nm, torch.nn.Parameter(v, requires_grad=nm in learned))
         self.output_scale = float(spec.output_scale)
         self.bounds = None

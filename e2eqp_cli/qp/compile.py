@@ -116,7 +116,7 @@ def compile_qp(problem, params: list, *, check: bool = True, dtype=torch.float64
 
     def at(pi: np.ndarray):
         off = 0
-        for p, s in zip(params, sizes):
+        for p, s in zip(params, sizes, strict=False):
             _vec_value(p, pi[off:off + s])
             off += s
         data, dims, P = _data(problem)
@@ -149,12 +149,12 @@ def compile_qp(problem, params: list, *, check: bool = True, dtype=torch.float64
                 if not np.allclose(pred, t, atol=1e-9 * (1 + np.abs(t).max())):
                     raise RuntimeError("extracted QP data is not affine in the parameters (cvxpy canonicalization changed?)")
     finally:
-        for p, v in zip(params, old):
+        for p, v in zip(params, old, strict=False):
             p.value = v
     pp = data0[cp.settings.PARAM_PROB]
     offsets = dict(pp.var_id_to_col)
     t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)  # noqa: E731
-    maps = [Affine(t(c), t(L)) for c, L in zip(base, lin)]
+    maps = [Affine(t(c), t(L)) for c, L in zip(base, lin, strict=False)]
     H, q, G, h, E, b = maps
     # cvxpy's P is symmetric already; keep it exactly symmetric
     H = Affine(0.5 * (H.const + H.const.T), 0.5 * (H.lin + H.lin.transpose(1, 2)))

@@ -13,6 +13,7 @@ from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
+from e2eqp_cli.policies.base import QPData
 from e2eqp_cli.qp.compile import compile_qp
 from e2eqp_cli.spec.schema import CvxpyPolicy
 
@@ -42,14 +43,13 @@ def test_compiled_maps_match_cvxpy_on_random_parameters():
     rng = np.random.default_rng(1)
     for _ in range(5):
         vals = [rng.standard_normal((3, 3)), rng.uniform(0.1, 1, 2), 3 * rng.standard_normal(3)]
-        for p, v in zip(params, vals):
+        for p, v in zip(params, vals, strict=False):
             p.value = v
         prob.solve(solver=cp.CLARABEL)
         pi = torch.tensor(np.concatenate([v.reshape(-1) for v in vals]))
-        ev = lambda A: None if A is None else A(pi, slice(0, len(pi)), None, slice(0, 0))[None] if A.const.dim() == 1 else A(pi, slice(0, len(pi)), None, slice(0, 0)) # noqa: E731,E501
-        from e2eqp_cli.policies.base import QPData
-
-        d = QPData(ev(c.H), ev(c.q), ev(c.G), ev(c.h), ev(c.E), ev(c.b))
+        full = slice(0, len(pi))
+        H, q, G, h, E, b = (A(pi, full, None, slice(0, 0)) for A in (c.H, c.q, c.G, c.h, c.E, c.b))
+        d = QPData(H, q[None], G, h, E, b)
         z = ref_solve(d)[0]
         assert np.allclose(z[c.var_slice(u)].numpy(), u.value, atol=1e-6)
         # the QP objective is cvxpy's (up to the constant term)
@@ -91,7 +91,7 @@ def test_forward_and_gradcheck():
     names = ["theta.Fq", "theta.fr"]
     p0 = [dict(p.named_parameters())[k].detach().clone().requires_grad_() for k in names]
     xs = obs[pick]
-    f = lambda *ps: functional_call(p, dict(zip(names, ps)), (xs,))[0]  # noqa: E731
+    f = lambda *ps: functional_call(p, dict(zip(names, ps, strict=False)), (xs,))[0]  # noqa: E731
     assert torch.autograd.gradcheck(f, p0, atol=1e-6)
 
 

@@ -94,7 +94,7 @@ def test_gradcheck():
     assert set(names) == {"Qw.log_diag", "Rw.log_diag", "log_lambda_g", "log_lambda_y"}
     p0 = [dict(pol.named_parameters())[k].detach().clone().requires_grad_() for k in names]
     xs = obs[pick]
-    f = lambda *ps: functional_call(pol, dict(zip(names, ps)), (xs,))[0]  # noqa: E731
+    f = lambda *ps: functional_call(pol, dict(zip(names, ps, strict=False)), (xs,))[0]  # noqa: E731
     assert torch.autograd.gradcheck(f, p0, atol=1e-6)
 
 

@@ -108,7 +108,7 @@ def test_constrained_forward_matches_cvxpy_and_gradcheck():
     p0 = [dict(pol.named_parameters())[k].detach().clone().requires_grad_() for k in names]
 
     def f(*ps):
-        return functional_call(pol, dict(zip(names, ps)), (xs,))[0]
+        return functional_call(pol, dict(zip(names, ps, strict=False)), (xs,))[0]
 
     assert torch.autograd.gradcheck(f, p0, atol=1e-6)
 
@@ -134,7 +134,7 @@ def test_learned_A_condensing_matches_fixed():
     _, learned = constrained(learn=["Q", "A"])
     x = torch.randn(4, 3, dtype=torch.float64)
     a, b = fixed.build(x), learned.build(x)
-    for u, v in zip(a.as_args(), b.as_args()):
+    for u, v in zip(a.as_args(), b.as_args(), strict=False):
         assert (u is None and v is None) or torch.allclose(u, v, atol=1e-12)
 
 

@@ -76,7 +76,7 @@ def test_projection_equals_mlp_actions_and_gradients():
     assert ((pre > 0).any(1) & (pre < 0).any(1)).all()  # different hidden units active per state
     gp = torch.autograd.grad(up.square().sum(), [proj.W1, proj.b1, proj.W2, proj.b2])
     gm = torch.autograd.grad(um.square().sum(), [mlp.W1, mlp.b1, mlp.W2, mlp.b2])
-    for a, b in zip(gp, gm):
+    for a, b in zip(gp, gm, strict=False):
         assert torch.allclose(a, b, atol=1e-8, rtol=1e-8)
 
 
@@ -92,7 +92,7 @@ def test_projection_gradcheck():
     from torch.func import functional_call
 
     def f(*ps):
-        return functional_call(proj, dict(zip(names, ps)), (obs,))[0]
+        return functional_call(proj, dict(zip(names, ps, strict=False)), (obs,))[0]
 
     assert torch.autograd.gradcheck(f, [p.requires_grad_() for p in p0], atol=1e-6)
 
