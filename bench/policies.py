@@ -67,11 +67,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 1000])
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (1 on a loaded machine)")
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float64, median of {a.reps}")
     print(f"{'structure':38s} {'sizes (n, m, p)':16s} {'M':>5s} {'build ms':>9s} {'fwd ms':>9s} {'fwd+bwd ms':>11s} {'iters':>6s}")
-    for name, pol, nobs in policies():
+    for name, pol, _ in policies():
         n_obs = pol.n_obs
         for M in a.batches:
             obs = 0.5 * torch.randn(M, n_obs, dtype=f64)
@@ -79,16 +82,16 @@ def main():
             if hasattr(pol, "build") and pol.structure not in ("mlp",):
                 d = pol.build(obs)
                 size = f"({d.q.shape[1]}, {0 if d.G is None else d.G.shape[-2]}, {0 if d.E is None else d.E.shape[-2]})"
-                tb = timed(lambda: pol.build(obs), a.reps) * 1e3
+                tb = timed(lambda pol=pol, obs=obs: pol.build(obs), a.reps) * 1e3
             else:
                 tb = float("nan")
             out = {}
 
-            def fwd():
+            def fwd(pol=pol, obs=obs, out=out):
                 with torch.no_grad():
                     out["u"], out["info"] = pol(obs)
 
-            def fwd_bwd():
+            def fwd_bwd(pol=pol, obs=obs):
                 u, _ = pol(obs)
                 ps = list(pol.learnable().values())
                 if ps:
@@ -99,7 +102,7 @@ def main():
             tfb = timed(fwd_bwd, a.reps) * 1e3
             info = out["info"]
             it = f"{float(info.iterations.double().mean()):.1f}" if info is not None else "-"
-            print(f"{name:38s} {size:16s} {M:5d} {tb:9.2f} {tf:9.2f} {tfb:11.2f} {it:>6s}")
+            print(f"{name:38s} {size:16s} {M:5d} {tb:9.2f} {tf:9.2f} {tfb:11.2f} {it:>6s}", flush=True)
 
 
 if __name__ == "__main__":

@@ -285,6 +285,7 @@ class PDWeight(torch.nn.Module):
                 raise SpecError(f"learned {what} must be positive definite (its Cholesky factor failed)") from None
             self.log_diag = torch.nn.Parameter(torch.log(torch.diagonal(L)).clone())
             self.lower = torch.nn.Parameter(torch.tril(L, -1).clone())
+            self.register_buffer("strict_lower", torch.ones(n, n, dtype=W0.dtype).tril(-1), persistent=False)
 
     def forward(self) -> Tensor:
         if not self.learned:
@@ -297,7 +298,7 @@ class PDWeight(torch.nn.Module):
     def factor_lower(self) -> Tensor:
         if self.parametrization == "log_diag":
             return torch.diag(torch.exp(0.5 * self.log_diag))
-        return torch.tril(self.lower, -1) + torch.diag(torch.exp(self.log_diag))
+        return self.lower * self.strict_lower + torch.diag(torch.exp(self.log_diag))
 
     def sqrt_factor(self):
         """F (numpy) with W = FᵀF (for the DPP form)."""

@@ -132,6 +132,7 @@ class DeePCPolicy(QPPolicy):
         self.register_buffer("Uf", t(Hu[Ti * nu :]))
         self.register_buffer("Yp", t(Hy[: Ti * ny]))
         self.register_buffer("Yf", t(Hy[Ti * ny :]))
+        self.register_buffer("YpTYp", t(Hy[: Ti * ny].T @ Hy[: Ti * ny]), persistent=False)
         self.nz = D.shape[1]
 
         learn = pick_learned(spec.learn, PARAMS, PARAMS, "deepc")
@@ -176,16 +177,12 @@ class DeePCPolicy(QPPolicy):
         N, Ti, nu, ny = self.N, self.T_ini, self.nu, self.ny
         u_ini, y_ini = obs[:, : Ti * nu], obs[:, Ti * nu :]
         Q, R, lg, ly = self.Qw(), self.Rw(), self.lambda_g, self.lambda_y
-        Yf3, Uf3 = self.Yf.reshape(N, ny, -1), self.Uf.reshape(N, nu, -1)
-        QY = torch.matmul(Q, Yf3)  # (N, ny, g)
-        RU = torch.matmul(R, Uf3)
+        QY = torch.matmul(Q, self.Yf.reshape(N, ny, -1)).reshape(N * ny, -1)  # Q̄ Y_f
+        RU = torch.matmul(R, self.Uf.reshape(N, nu, -1)).reshape(N * nu, -1)
         H = 2.0 * (
-            torch.einsum("kig,kih->gh", Yf3, QY)
-            + torch.einsum("kig,kih->gh", Uf3, RU)
-            + ly * self.Yp.T @ self.Yp
-            + lg * torch.eye(self.nz, dtype=Q.dtype)
+            self.Yf.T @ QY + self.Uf.T @ RU + ly * self.YpTYp + lg * torch.eye(self.nz, dtype=Q.dtype)
         )
-        q = -2.0 * (torch.einsum("kig,i->g", QY, self.r) + ly * (y_ini @ self.Yp))
+        q = -2.0 * (self.r.repeat(N) @ QY + ly * (y_ini @ self.Yp))
         G = self.G if self.m else None
         h = self.h if self.m else None
         return QPData(0.5 * (H + H.T), q, G, h, self.Up, u_ini)

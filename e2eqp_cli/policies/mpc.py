@@ -273,13 +273,14 @@ class MPCPolicy(QPPolicy):
             Phi, Gam, Psi = self.Phi, self.Gam, self.Psi
         Q, R, P = self.Q, self.R, self.P
         # Q̄Γ block-wise: Q on x_1..x_{N-1}, P on x_N
-        QG = torch.cat([torch.matmul(Q, Gam[:-1]), (P @ Gam[-1])[None]], dim=0)  # (N, n, N·nu)
-        Huu = 2.0 * torch.einsum("kiu,kiv->uv", Gam, QG) + 2.0 * torch.block_diag(*([R] * N))
-        Fx = 2.0 * torch.einsum("kiu,kij->uj", QG, Phi)  # q_u = Fx x0 + Fc c + f0
-        f0 = -2.0 * torch.einsum("kiu,i->u", QG, self.r)
+        n, Nn = self.n, N * self.n
+        QG = torch.cat([torch.matmul(Q, Gam[:-1]), (P @ Gam[-1])[None]], dim=0).reshape(Nn, -1)  # Q̄Γ
+        Huu = 2.0 * (Gam.reshape(Nn, -1).T @ QG) + 2.0 * torch.kron(torch.eye(N, dtype=R.dtype), R)
+        Fx = 2.0 * (QG.T @ Phi.reshape(Nn, n))  # q_u = Fx x0 + Fc c + f0
+        f0 = -2.0 * (self.r.repeat(N) @ QG)
         q_u = x0 @ Fx.T + f0
         if c is not None:
-            q_u = q_u + c @ (2.0 * torch.einsum("kiu,kij->uj", QG, Psi)).T
+            q_u = q_u + c @ (2.0 * (QG.T @ Psi.reshape(Nn, -1))).T
         if nb == 0:
             H, q = 0.5 * (Huu + Huu.T), q_u
             G = self.G_u if self.m else None
