@@ -207,7 +207,6 @@ class FeatureMap(torch.nn.Module):
             m = _FEATURE.match(f.replace(" ", ""))
             kind, nm = (m.group(1), m.group(2)) if m else ("id", f)
             if nm not in names:
-                allowed = names + [f"sin({n})" for n in names] + [f"cos({n})" for n in names]
                 raise SpecError(
                     f"policy.features: unknown feature `{f}`; allowed: a state name ({', '.join(names)}) "
                     f"or sin(name)/cos(name).{did_you_mean(nm, names)}"
@@ -286,6 +285,7 @@ class PDWeight(torch.nn.Module):
                 raise SpecError(f"learned {what} must be positive definite (its Cholesky factor failed)") from None
             self.log_diag = torch.nn.Parameter(torch.log(torch.diagonal(L)).clone())
             self.lower = torch.nn.Parameter(torch.tril(L, -1).clone())
+            self.register_buffer("strict_lower", torch.ones(n, n, dtype=W0.dtype).tril(-1), persistent=False)
 
     def forward(self) -> Tensor:
         if not self.learned:
@@ -298,7 +298,7 @@ class PDWeight(torch.nn.Module):
     def factor_lower(self) -> Tensor:
         if self.parametrization == "log_diag":
             return torch.diag(torch.exp(0.5 * self.log_diag))
-        return torch.tril(self.lower, -1) + torch.diag(torch.exp(self.log_diag))
+        return self.lower * self.strict_lower + torch.diag(torch.exp(self.log_diag))
 
     def sqrt_factor(self):
         """F (numpy) with W = FᵀF (for the DPP form)."""
