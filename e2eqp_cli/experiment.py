@@ -50,9 +50,12 @@ def build_experiment(loaded) -> Experiment:
     plant = make_plant(spec.plant.kind, spec.plant.params)
     est_spec = spec.estimator
     obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
+    family = None
+    if spec.policy.structure == "linear_gain" and spec.policy.K == "lmi":
+        family = plant_family_vertices(plant, spec.plant.randomize)
     policy = make_policy(
         spec.policy, plant, obs_kind=obs_kind, base_dir=loaded.base_dir, dtype=dtype,
-        history=getattr(est_spec, "T_ini", None), loss=spec.objective.loss,
+        history=getattr(est_spec, "T_ini", None), loss=spec.objective.loss, family=family,
         generator=torch.Generator().manual_seed(spec.seed),  # initial weights are seeded
     )
     if est_spec.kind == "none":
@@ -70,6 +73,25 @@ def build_experiment(loaded) -> Experiment:
     loss = Loss(spec, plant, dtype)
     return Experiment(spec=spec, plant=plant, policy=policy, estimator=est, loss=loss, dtype=dtype,
                       data_report=getattr(policy, "data_report", None))
+
+
+def plant_family_vertices(plant, randomize) -> list:
+    """(A_i, B_i) of the plant linearized at its first operating point at every vertex of the
+    randomized parameters' supports (the LMI design's family; affine families are certified by
+    their vertices)."""
+    import itertools
+
+    names = list(randomize)
+    if not names:
+        raise SpecError("policy.K: lmi needs plant.randomize (the plant family) to design over")
+    ops = plant.operating_points() if hasattr(plant, "operating_points") else {}
+    x0, u0 = next(iter(ops.values()))() if ops else (torch.zeros(plant.nx), torch.zeros(plant.nu))
+    out = []
+    for corner in itertools.product(*(randomize[n].support for n in names)):
+        A, B, _ = plant.linearize(torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(u0, dtype=torch.float64),
+                                  {n: float(v) for n, v in zip(names, corner)})
+        out.append((A.numpy(), B.numpy()))
+    return out
 
 
 def _luenberger(est_spec, plant, policy, dtype):
