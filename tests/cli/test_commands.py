@@ -86,3 +86,16 @@ def test_diverged_run_exits_1(tmp_path, monkeypatch):
     assert res.exit_code == 1
     assert "run failed" in res.output and "training diverged" in res.output
     assert "Traceback" not in res.output
+
+
+def test_sweep_as_ray_tasks_in_local_mode(tmp_path):
+    """The Ray path (the `ray` extra; installed by CI's dev setup) in local mode."""
+    import importlib.util
+
+    assert importlib.util.find_spec("ray") is not None, "ray is part of the dev install (make install)"
+    res = runner.invoke(app, ["sweep", SPEC, "--out", str(tmp_path), "--address", "local", "--workers", "2",
+                              "--set", "train.iterations=2", "--set", "sweep.path=seed", "--set", "sweep.values=[3, 4]"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "di_projection" / "sweep.json").read_text())
+    assert [s["point"] for s in summary] == ["seed=3", "seed=4"]
+    assert all(Path(s["run"], "checkpoint.pt").exists() for s in summary)
