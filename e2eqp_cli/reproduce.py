@@ -30,6 +30,7 @@ class Context:
     log: object = print
     stages: dict[str, float] = field(default_factory=dict)
     seeds: dict[str, int] = field(default_factory=dict)
+    summaries: dict[str, dict] = field(default_factory=dict)
 
     @property
     def runs(self) -> Path:
@@ -72,7 +73,9 @@ class Context:
 
         t0 = time.perf_counter()
         res = run_evaluation(run, self.runs, overrides=overrides, fleet=fleet)
-        self.stages[f"eval {label or run.parent.name}"] = time.perf_counter() - t0
+        key = label or run.parent.name
+        self.stages[f"eval {key}"] = time.perf_counter() - t0
+        self.summaries[key] = res.summary
         return res.summary
 
 
@@ -105,6 +108,12 @@ def run_reproduce(out_dir: Path, *, quick: bool = False, only: list[str] | None 
             res = {"figures": [], "claims": [{"claim": f"{n} ran to completion", "paper": "—", "measured": f"failed: {type(exc).__name__}: {exc}", "holds": False}], "notes": ""}
         res["wall_s"] = time.perf_counter() - t0
         sections.append((n, getattr(mod, "TITLE", n), res))
+    summ = out_dir / "summaries"
+    summ.mkdir(exist_ok=True)
+    for key, data in ctx.summaries.items():  # eval summaries beside the report (runs/ holds the rest)
+        (summ / f"{key.replace('/', '_')}.json").write_text(json.dumps(data, indent=2, default=float))
+    claims = [{"experiment": n, **c} for n, _t, r in sections for c in r.get("claims", [])]
+    (out_dir / "claims.json").write_text(json.dumps(claims, indent=2, default=str))
     path = out_dir / "REPORT.md"
     path.write_text(_report(sections, ctx, quick, time.perf_counter() - t_all))
     return path
