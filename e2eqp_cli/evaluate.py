@@ -60,7 +60,7 @@ def cartpole_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
     """Upright over the last second: |θ − π| < 0.1 rad and |θ̇| < 0.5 rad/s at every step."""
     plant = exp.plant
     x = traj.x.detach().cpu().numpy()
-    ith, ithd = _idx(plant, "theta"), _idx(plant, "thetadot")
+    ith, ithd = _idx(plant, "theta"), _idx(plant, "theta_dot")
     n_last = max(1, int(round(1.0 / plant.dt)))
     th = x[-n_last:, :, ith]
     dev = np.abs(np.arctan2(np.sin(th - np.pi), np.cos(th - np.pi)))
