@@ -1,0 +1,57 @@
+# The paper's §IV-B (Fig. cartpole-phase): CartPole swing-up with the one-hidden-layer ReLU
+# network u = s·(W2 relu(W1 φ(x) + b1) + b2), the baseline the projection QP is equivalent to.
+# Same layout, loss, curriculum and seed as cartpole_projection.yaml; only `structure` differs.
+name: cartpole_relu
+description: CartPole swing-up from hanging, one-hidden-layer ReLU network (same layout as the projection QP)
+seed: 0
+plant:
+  kind: cartpole
+  params: {dt: 0.05, force_max: 20.0, substeps: 1}   # s; N; one RK4 step per period (training speed)
+initial_state:                            # training: anywhere on the circle, so short rollouts see every phase of the swing
+  operating_point: down
+  states:
+    p: {uniform: [-1.0, 1.0]}
+    p_dot: {uniform: [-1.0, 1.0]}
+    theta: {uniform: [-3.14159, 3.14159]}
+    theta_dot: {uniform: [-3.0, 3.0]}
+policy:
+  structure: mlp
+  hidden: 32
+  features: [p, p_dot, sin(theta), cos(theta), theta_dot]
+  init_scale: 0.5
+  output_scale: 10.0
+  input_bounds: {from_plant: true}
+objective:
+  horizon: 80
+  loss:
+    kind: quadratic
+    reference: [0.0, 0.0, 3.141592653589793, 0.0]   # upright
+    wrap: [theta]
+    Q: [0.5, 0.05, 5.0, 0.05]
+    R: 0.001
+    terminal: dare
+    terminal_operating_point: upright
+    terminal_gate: 0.5                    # rad: the LQR cost-to-go only near upright
+  over_disturbances: mean
+  over_plants: mean
+train:
+  iterations: 300
+  rollouts: 128
+  lr: 0.01
+  lr_schedule: cosine
+  grad_clip: 10.0
+  curriculum: {horizons: [20, 40, 80], iterations: [100, 100, 100]}
+  checkpoint_every: 50
+eval:
+  fleet: 1000
+  seed: 12345
+  horizon: 200                            # 10 s
+  initial_state:                          # near hanging
+    operating_point: down
+    states:
+      p: {uniform: [-0.1, 0.1]}
+      p_dot: {uniform: [-0.1, 0.1]}
+      theta: {uniform: [-0.2, 0.2]}
+      theta_dot: {uniform: [-0.2, 0.2]}
+  metrics: [cartpole_upright]
+log: {rollouts: 4, every: 100}
