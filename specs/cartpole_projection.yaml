@@ -36,12 +36,12 @@ objective:
   over_disturbances: mean
   over_plants: mean
 train:
-  iterations: 300
+  iterations: 400
   rollouts: 128
-  lr: 0.01
+  lr: 0.03
   lr_schedule: cosine
   grad_clip: 10.0
-  curriculum: {horizons: [20, 40, 80], iterations: [100, 100, 100]}
+  curriculum: {horizons: [20, 40, 80], iterations: [100, 100, 200]}   # 1 s, 2 s, 4 s
   checkpoint_every: 50
 eval:
   fleet: 1000
