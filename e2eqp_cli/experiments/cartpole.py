@@ -146,14 +146,16 @@ def phase_portrait(trajs: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(trajs), figsize=(5.2 * len(trajs), 4.2), sharey=True)
-    for ax, (label, tr) in zip(np.atleast_1d(axes), trajs.items()):
+    for ax, (label, tr) in zip(np.atleast_1d(axes), trajs.items(), strict=True):
         x = tr.x.detach().cpu().numpy()
         for b in range(x.shape[1]):
             ax.plot(x[:, b, 2], x[:, b, 3], lw=1.0)
             ax.plot(x[0, b, 2], x[0, b, 3], "ko", ms=3)
-        for k in (-1, 1, 3):
+        for k in (-1, 1):
             ax.axvline(k * math.pi, color="0.6", ls="--", lw=0.8)
-        ax.set_xlabel("θ (rad; 0 hanging, ±π upright)")
+        if np.abs(x[:, :, 2]).max() > 2 * math.pi + 0.5:  # a spinning (failed) policy: keep ±2π in view
+            ax.set_xlim(-2 * math.pi - 0.5, 2 * math.pi + 0.5)
+        ax.set_xlabel("θ (rad, unwrapped; 0 hanging, ±π upright)")
         ax.set_title(label)
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].set_ylabel("θ̇ (rad/s)")
@@ -223,8 +225,18 @@ def _reproduce(ctx) -> dict:
                            fig_dir / "cartpole_phase.png")]
     figs.append(training_curves({k: runs[k] for k in SPECS}, fig_dir / "cartpole_training.png"))
 
-    # distinct active sets along the five trajectories and over the eval fleet's first 200 rollouts
+    # distinct active sets along the five trajectories and along every evaluation rollout
     regions5 = {k: count_regions(active_patterns(exps[k].policy, trajs[k].obs)) for k in SPECS}
+    from e2eqp_cli.evaluate import evaluate_experiment
+
+    regions_fleet = {}
+    for k in SPECS:
+        tr_f, _, _ = evaluate_experiment(exps[k], fleet=spec0.eval.fleet, seed=spec0.eval.seed, keep=True)
+        regions_fleet[k] = count_regions(active_patterns(exps[k].policy, tr_f.obs))
+    # same seed, same loss, and the QP's implicit gradient is the ReLU's: the two trainings should
+    # follow one path up to rounding (chaotic rollouts may amplify it)
+    w_gap = max(float((exps["projection"].policy.state_dict()[n] - exps["relu"].policy.state_dict()[n]).abs().max())
+                for n in exps["projection"].policy.state_dict())
 
     # equivalence of the trained weights in the other structure, both ways (fresh experiments)
     from e2eqp_cli.experiment import build_experiment
@@ -263,7 +275,8 @@ def _reproduce(ctx) -> dict:
         {"claim": "the learned law is piecewise affine with several active sets in use",
          "paper": "constraints become active in different regions, producing different affine laws",
          "measured": f"distinct active sets along the 5 trajectories: projection {regions5['projection']}, "
-                     f"ReLU {regions5['relu']} (of 2^{spec0.policy.hidden} possible)",
+                     f"ReLU {regions5['relu']}; along all {n_fleet} evaluation rollouts: projection "
+                     f"{regions_fleet['projection']}, ReLU {regions_fleet['relu']} (of 2^{spec0.policy.hidden} sign patterns)",
          "holds": bool(min(regions5.values()) > 1)},
     ]
     notes = (
@@ -274,7 +287,9 @@ def _reproduce(ctx) -> dict:
         f"{spec0.train.rollouts}, lr {spec0.train.lr} ({spec0.train.lr_schedule}), hidden {spec0.policy.hidden}, "
         f"|u| ≤ {exps['projection'].plant.params.force_max} N. Closed loops with copied weights differ by at most "
         f"{max(e['max_state_gap'] for e in eq.values()):.1e} in the state over 10 s. "
-        f"Both trainings start from the same seeded weights."
+        f"Both trainings start from the same seeded weights; the trained weights differ by at most "
+        f"{w_gap:.1e} (max |Δθ|) between the two structures."
     )
     return {"figures": figs, "claims": claims, "notes": notes,
-            "measured": {"success_rate": sr, "train_s": times, "regions_5": regions5, "equivalence": eq}}
+            "measured": {"success_rate": sr, "train_s": times, "regions_5": regions5, "regions_fleet": regions_fleet,
+                         "equivalence": eq, "trained_weight_gap": w_gap}}
