@@ -35,6 +35,10 @@ objective:
     terminal_gate: 0.5                    # rad: the LQR cost-to-go only near upright
   over_disturbances: mean
   over_plants: mean
+# Training as the paper: B = 128 rollouts, short horizons (a curriculum 1 s -> 2 s -> 4 s), the
+# DARE cost-to-go of the upright linearization when the terminal angle is within 0.5 rad. With
+# lr 0.01 (300 iterations) no rollout near hanging was upright after 10 s; lr 0.03 swings up from
+# about iteration 200 (success 1.0 on a 200-IC check). No restarts are needed with seed 0.
 train:
   iterations: 400
   rollouts: 128

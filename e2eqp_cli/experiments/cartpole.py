@@ -130,6 +130,28 @@ def train_seconds(run: Path) -> tuple[float, float, int]:
     return float(done.get("wall_s", math.nan)), float(sum(r.get("time_s", 0.0) for r in rows)), len(rows)
 
 
+def step_seconds(exps: dict, T: int = 40, reps: int = 5) -> dict:
+    """Median wall time of one training step (rollout, loss, backward) per structure, interleaved
+    on one fixed batch so that both see the same machine load."""
+    import time
+
+    from e2eqp_cli.sampling import sample_batch
+    from e2eqp_cli.train import batch_loss
+
+    e0 = next(iter(exps.values()))
+    b = sample_batch(e0.spec, e0.plant, n_plants=1, n_rollouts=e0.spec.train.rollouts, T=T,
+                     gen=torch.Generator().manual_seed(0), dtype=e0.dtype)
+    t: dict = {k: [] for k in exps}
+    for _ in range(reps):
+        for k, e in exps.items():
+            t0 = time.perf_counter()
+            L, *_ = batch_loss(e, b, T)
+            L.backward()
+            t[k].append(time.perf_counter() - t0)
+            e.policy.zero_grad(set_to_none=True)
+    return {k: float(np.median(v)) for k, v in t.items()}
+
+
 def load_trained(ctx, spec: str, overrides, run: Path):
     from e2eqp_cli.experiment import build_experiment
 
@@ -174,10 +196,10 @@ def training_curves(runs: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for label, run in runs.items():
+    for (label, run), style in zip(runs.items(), ("-", "--"), strict=False):
         rows = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines() if line.strip()]
         rows = [r for r in rows if "iteration" in r]
-        ax.semilogy([r["iteration"] for r in rows], [r["loss"] / r["T"] for r in rows], label=label, lw=1)
+        ax.semilogy([r["iteration"] for r in rows], [r["loss"] / r["T"] for r in rows], style, label=label, lw=1)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss / horizon")
     ax.legend()
@@ -249,6 +271,8 @@ def _reproduce(ctx) -> dict:
     gap = max(e["max_action_gap"] for e in eq.values())
 
     times = {k: train_seconds(runs[k]) for k in SPECS}
+    T_step = max(spec0.train.curriculum.horizons) if spec0.train.curriculum else spec0.objective.horizon
+    step_s = step_seconds(exps, T=T_step)
     sr = {k: evals[k]["experiment"]["success_rate"] for k in SPECS}
     n_fleet = evals["projection"]["fleet"]
     budget = "quick budget (reduced training): " if ctx.quick else ""
@@ -282,7 +306,10 @@ def _reproduce(ctx) -> dict:
     notes = (
         f"Training wall time on this machine (single thread): projection QP {times['projection'][0]:.0f} s, "
         f"ReLU {times['relu'][0]:.0f} s ({times['projection'][2]} iterations each; summed step time "
-        f"{times['projection'][1]:.0f} s vs {times['relu'][1]:.0f} s). Curriculum of horizons "
+        f"{times['projection'][1]:.0f} s vs {times['relu'][1]:.0f} s; the machine is shared, so these move with its "
+        f"load). One training step at T = {T_step}, B = {spec0.train.rollouts}, timed interleaved: projection QP "
+        f"{step_s['projection']:.2f} s, ReLU {step_s['relu']:.2f} s ({step_s['projection'] / step_s['relu']:.1f}× for "
+        f"the QP solver and its implicit backward). Curriculum of horizons "
         f"{spec0.train.curriculum.horizons if spec0.train.curriculum else spec0.objective.horizon}, B = "
         f"{spec0.train.rollouts}, lr {spec0.train.lr} ({spec0.train.lr_schedule}), hidden {spec0.policy.hidden}, "
         f"|u| ≤ {exps['projection'].plant.params.force_max} N. Closed loops with copied weights differ by at most "
@@ -292,4 +319,4 @@ def _reproduce(ctx) -> dict:
     )
     return {"figures": figs, "claims": claims, "notes": notes,
             "measured": {"success_rate": sr, "train_s": times, "regions_5": regions5, "regions_fleet": regions_fleet,
-                         "equivalence": eq, "trained_weight_gap": w_gap}}
+                         "equivalence": eq, "trained_weight_gap": w_gap, "step_s": step_s}}
