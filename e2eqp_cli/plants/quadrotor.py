@@ -24,7 +24,8 @@ holding position needs a tilt of atan(0.05/0.314) = 9.0°, 36 % of the ±25° ti
 `hover_model` is what the MPC uses: the 6-state translational model x = [p, v] about hover with
 inputs [φ, θ, T − m g], the lags ignored (commands taken as achieved):
     v̇ = g [θ, −φ, 0] + [0, 0, (T − m g)/m] − (k_d/m) v,
-discretized exactly (zero-order hold) at dt.
+discretized exactly (zero-order hold) at dt. `reduced_model("hover")` is the same model in the
+form `policy.model: {reduced: hover}` takes (state names and a `linearize`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import ClassVar
 import torch
 from pydantic import Field, model_validator
 
+from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.plants.base import ContinuousParams, ContinuousPlant, ParamValues, Tensor
 
 
@@ -129,3 +131,29 @@ class Quadrotor(ContinuousPlant):
         big[5, 8] = 1.0 / m
         E = torch.linalg.matrix_exp(big * self.dt)
         return E[:6, :6], E[:6, 6:]
+
+    def reduced_model(self, name: str) -> HoverModel:
+        """A named reduced model for the MPC: `hover` (the 6-state `hover_model`, drag included)."""
+        known = ["hover"]
+        if name not in known:
+            raise SpecError(
+                f"unknown reduced model `{name}` of plant `quadrotor`; known: {', '.join(known)}.{did_you_mean(name, known)}"
+            )
+        return HoverModel(self)
+
+
+class HoverModel:
+    """`Quadrotor.hover_model` as a reduced model: state names (a subset of the plant's) and
+    `linearize(x0, u0) -> (A, B, Bw)`; the model is linear, so the point is ignored."""
+
+    state_names = ("px", "py", "pz", "vx", "vy", "vz")
+
+    def __init__(self, plant: Quadrotor):
+        self.plant = plant
+
+    def linearize(self, x0=None, u0=None, p=None) -> tuple[Tensor, Tensor, Tensor]:
+        """A (6, 6), B (6, 3) of `hover_model`, Bw (6, 3) the ZOH map of the wind velocity."""
+        A, B = self.plant.hover_model(p)
+        A0, _ = self.plant.hover_model(p, drag=False)
+        # the drag acts on v − w, so the wind's ZOH column is what the drag takes off the v column
+        return A, B, (A0 - A)[:, 3:6]
