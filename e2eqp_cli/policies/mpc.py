@@ -8,12 +8,19 @@ c is the disturbance estimate ĉ (offset-free MPC, `disturbance_input: true`): w
 quadrotor x = [p; v], so ĉ is an unknown acceleration. The stacked prediction of x_1..x_N is
 X = Φ x_0 + Γ U + Ψ c. The QP, with decision z = [U (N·nu); s (nb)], is
 
-    min  Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R + ρ (1ᵀs + sᵀs)
+    min  Σ_{k=1}^{N-1} ‖x_k − x_s‖²_Q + ‖x_N − x_s‖²_P + Σ_{k=0}^{N-1} ‖u_k − u_s‖²_R + ρ (1ᵀs + sᵀs)
     s.t. lo_u ≤ u_k + u_op ≤ hi_u                                   (input bounds, hard)
          lo_x − s ≤ x_k[b] + x_op[b] ≤ hi_x + s,   s ≥ 0,  k = 1..N  (state bounds, soft)
 
-i.e. H = 2 blkdiag(ΓᵀQ̄Γ + R̄, ρI) (unbatched), q = [2ΓᵀQ̄(Φx_0 + Ψc − r̄); ρ1] (batched, affine in
-the observation). One slack per bounded state coordinate, shared over the horizon, so the QP is
+i.e. H = 2 blkdiag(ΓᵀQ̄Γ + R̄, ρI) (unbatched), q = [2ΓᵀQ̄(Φx_0 + Ψc − x̄_s) − 2R̄ū_s; ρ1] (batched,
+affine in the observation). Without a disturbance input (x_s, u_s) = (r, 0). With one, (x_s, u_s)
+is the steady-state target of offset-free MPC (Pannocchia): the model's equilibrium under ĉ whose
+first n − nc coordinates (the `position` half, the one E does not drive) equal r's,
+
+    x_s = A x_s + B u_s + E ĉ,   x_s[:n−nc] = r[:n−nc]   (minimum-norm (x_s − r, u_s) if not unique),
+
+so that at a closed-loop steady state the regulated coordinates sit on r exactly; penalizing
+‖u‖²_R instead would trade a steady offset against the input that holds off the disturbance. One slack per bounded state coordinate, shared over the horizon, so the QP is
 always feasible and the slack count does not grow with N. The action is u = z[:nu] + u_op.
 
 Observation: `state` → the plant state (M, plant.nx) (the model's states are selected and x_op
@@ -107,6 +114,24 @@ def condense(A: Tensor, B: Tensor, E: Tensor, N: int) -> tuple[Tensor, Tensor, T
     return torch.stack(Phi), torch.stack(cols), torch.stack(Psi)
 
 
+def steady_state_target(A: Tensor, B: Tensor, E: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Offset-free target (x_s, u_s) = (x_r + K_x c, u_r + K_u c), affine in the disturbance c.
+
+    Solves (A − I) x_s + B u_s = −E c with x_s[:n−nc] = r[:n−nc] for the minimum-norm
+    (x_s − r, u_s). A (n, n), B (n, nu), E (n, nc), r (n,) -> x_r (n,), K_x (n, nc), u_r (nu,),
+    K_u (nu, nc). Differentiable in A and B (a learned model)."""
+    n, nu = B.shape
+    nc = E.shape[1]
+    nt = n - nc
+    eye = torch.eye(n, dtype=A.dtype)
+    M = torch.cat([torch.cat([A - eye, B], 1), torch.cat([eye[:nt], torch.zeros(nt, nu, dtype=A.dtype)], 1)], 0)
+    Mp = torch.linalg.pinv(M)  # (n + nu, n + nt)
+    rhs_r = torch.cat([-(A - eye) @ r, torch.zeros(nt, dtype=A.dtype)])
+    rhs_c = torch.cat([-E, torch.zeros(nt, nc, dtype=A.dtype)], 0)
+    d_r, K = Mp @ rhs_r, Mp @ rhs_c
+    return r + d_r[:n], K[:n], d_r[n:], K[n:]
+
+
 def dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> Tensor:
     from scipy.linalg import solve_discrete_are
 
@@ -175,6 +200,9 @@ class MPCPolicy(QPPolicy):
                 raise SpecError(f"policy.reference: expected {n} values (model states {', '.join(names)}), got {len(spec.reference)}")
             r = torch.tensor(spec.reference, dtype=dtype)
         self.register_buffer("r", r)
+        if self.disturbance_input and not self.model_learned:
+            for k, t in zip(("x_r", "K_x", "u_r", "K_u"), steady_state_target(A, B, E, r)):
+                self.register_buffer(k, t, persistent=False)
 
         # input bounds (deviation coordinates); infinite sides are dropped
         lo, hi = (torch.full((nu,), -math.inf, dtype=dtype), torch.full((nu,), math.inf, dtype=dtype))
@@ -276,10 +304,14 @@ class MPCPolicy(QPPolicy):
         QG = torch.cat([torch.matmul(Q, Gam[:-1]), (P @ Gam[-1])[None]], dim=0)  # (N, n, N·nu)
         Huu = 2.0 * torch.einsum("kiu,kiv->uv", Gam, QG) + 2.0 * torch.block_diag(*([R] * N))
         Fx = 2.0 * torch.einsum("kiu,kij->uj", QG, Phi)  # q_u = Fx x0 + Fc c + f0
-        f0 = -2.0 * torch.einsum("kiu,i->u", QG, self.r)
-        q_u = x0 @ Fx.T + f0
-        if c is not None:
-            q_u = q_u + c @ (2.0 * torch.einsum("kiu,kij->uj", QG, Psi)).T
+        if c is None:
+            f0 = -2.0 * torch.einsum("kiu,i->u", QG, self.r)
+            q_u = x0 @ Fx.T + f0
+        else:  # x_s = x_r + K_x c, u_s = u_r + K_u c (the offset-free target)
+            x_r, K_x, u_r, K_u = self._target()
+            f0 = -2.0 * torch.einsum("kiu,i->u", QG, x_r) - 2.0 * (R @ u_r).repeat(N)
+            Fc = 2.0 * torch.einsum("kiu,kij->uj", QG, Psi - K_x) - 2.0 * (R @ K_u).repeat(N, 1)
+            q_u = x0 @ Fx.T + f0 + c @ Fc.T
         if nb == 0:
             H, q = 0.5 * (Huu + Huu.T), q_u
             G = self.G_u if self.m else None
@@ -305,6 +337,11 @@ class MPCPolicy(QPPolicy):
         rows.append(torch.cat([torch.zeros(nb, N * nu, dtype=H.dtype), -eye_s], dim=1))
         hs.append(torch.zeros(M, nb, dtype=H.dtype))
         return QPData(H, q, torch.cat(rows), torch.cat(hs, dim=1))
+
+    def _target(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        if self.model_learned:
+            return steady_state_target(self.A, self.B, self.E, self.r)
+        return self.x_r, self.K_x, self.u_r, self.K_u
 
     def readout(self, z: Tensor) -> Tensor:
         return z[:, : self.nu] + self.u_op
@@ -350,9 +387,14 @@ class MPCPolicy(QPPolicy):
         Ec = npf(self.E) @ obs[n:n + nc] if self.disturbance_input else 0.0
         for k in range(N):
             cons.append(X[k + 1] == A @ X[k] + B @ U[k] + Ec)
-        cost = sum(cp.sum_squares(theta["Q"] @ (X[k] - r)) for k in range(1, N))
-        cost += cp.sum_squares(theta["P"] @ (X[N] - r))
-        cost += sum(cp.sum_squares(theta["R"] @ U[k]) for k in range(N))
+        xs, us = r, np.zeros(nu)
+        if self.disturbance_input:  # target variables keep θ·(affine in obs) DPP
+            x_r, K_x, u_r, K_u = (npf(t) for t in steady_state_target(self.A, self.B, self.E, self.r))
+            xs, us = cp.Variable(n, name="x_s"), cp.Variable(nu, name="u_s")
+            cons += [xs == x_r + K_x @ obs[n:n + nc], us == u_r + K_u @ obs[n:n + nc]]
+        cost = sum(cp.sum_squares(theta["Q"] @ (X[k] - xs)) for k in range(1, N))
+        cost += cp.sum_squares(theta["P"] @ (X[N] - xs))
+        cost += sum(cp.sum_squares(theta["R"] @ (U[k] - us)) for k in range(N))
         for i in self.iu_hi:
             cons += [U[k][i] <= float(self.u_hi[i] - self.u_op[i]) for k in range(N)]
         for i in self.iu_lo:
@@ -377,18 +419,20 @@ class MPCPolicy(QPPolicy):
             f"{self.m} inequalities, 0 equalities; horizon N = {N}",
             f"  model: {n} states [{', '.join(self.state_names)}], {nu} inputs, "
             f"x_op = {self.x_op.tolist()}, u_op = {self.u_op.tolist()}"
-            + (", offset-free: x⁺ = A x + B u + E ĉ, E = [0; dt·I]" if self.disturbance_input else ""),
-            "  min Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R"
+            + (", offset-free: x⁺ = A x + B u + E ĉ, E = [0; dt·I], target (x_s, u_s)(ĉ) with "
+               f"x_s[{', '.join(self.state_names[: n - self.nc])}] = r" if self.disturbance_input else ""),
+            ("  min Σ_{k=1}^{N-1} ‖x_k − x_s‖²_Q + ‖x_N − x_s‖²_P + Σ_{k=0}^{N-1} ‖u_k − u_s‖²_R"
+             if self.disturbance_input else "  min Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R")
             + (" + ρ(1ᵀs + sᵀs)" if nb else "")
             + f"   (P: {self.P_source})",
             f"  s.t. input bounds lo ≤ u_k + u_op ≤ hi ({len(self.iu_lo) + len(self.iu_hi)} per step)"
             + (f"; soft state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] with slack s ≥ 0, ρ = {self.rho:g}" if nb else ""),
             f"  H = 2(ΓᵀQ̄Γ + R̄) depends on {dep_H if dep_H != 'θ ()' else 'nothing learned'}, not on the observation (unbatched)",
-            "  q = 2ΓᵀQ̄(Φx₀ + Ψĉ − r̄) depends on θ and the observation; G "
+            "  q = 2ΓᵀQ̄(Φx₀ + Ψĉ − x̄_s) − 2R̄ū_s depends on θ and the observation; G "
             + ("and h depend on the observation (predicted bounded states)" if nb else "and h are constant"),
             f"  u = z[:nu] + u_op;  θ (learned): {learned} ({self.Qw.parametrization} weights)",
         ]
         return "\n".join(lines)
 
 
-__all__ = ["MPCPolicy", "condense", "dare", "resolve_model", "did_you_mean"]
+__all__ = ["MPCPolicy", "condense", "dare", "resolve_model", "steady_state_target", "did_you_mean"]
