@@ -126,7 +126,8 @@ def evaluate_experiment(exp, *, fleet: int, seed: int, T: int | None = None, kee
     randomize = spec.eval.randomize if spec.eval.randomize is not None else spec.plant.randomize
     n_plants = fleet if n_roll == 1 else max(1, fleet // n_roll)
     batch = sample_batch(spec, exp.plant, n_plants=n_plants, n_rollouts=n_roll, T=T, gen=gen,
-                         randomize=randomize, init=spec.eval.initial_state, plant_sampling="random", dtype=exp.dtype)
+                         randomize=randomize, init=spec.eval.initial_state, plant_sampling="random", dtype=exp.dtype,
+                         disturbance=spec.eval.disturbance)
     with torch.no_grad():
         traj = rollout(exp.plant, exp.policy, exp.estimator, batch, T, keep_obs=keep)
         J = exp.loss(traj)

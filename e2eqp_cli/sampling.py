@@ -153,8 +153,9 @@ def rollouts_per_plant(spec) -> int:
 
 def sample_batch(spec, plant, *, n_plants: int, n_rollouts: int, T: int, gen: torch.Generator,
                  randomize=None, init=None, plant_sampling: str | None = None, dtype=torch.float64,
-                 device=None) -> Batch:
-    """Draw a full batch (plant-major grid). `randomize`/`init` override the spec's (evaluation)."""
+                 device=None, disturbance=None) -> Batch:
+    """Draw a full batch (plant-major grid). `randomize`/`init`/`disturbance` override the spec's
+    (evaluation)."""
     randomize = spec.plant.randomize if randomize is None else randomize
     init = spec.initial_state if init is None else init
     mode = plant_sampling or spec.plant.sampling
@@ -162,7 +163,7 @@ def sample_batch(spec, plant, *, n_plants: int, n_rollouts: int, T: int, gen: to
     B = n_plants * n_rollouts
     p = {k: v.repeat_interleave(n_rollouts) for k, v in pvals.items()}
     x0 = initial_states(plant, init, B, gen, dtype)
-    w, omega = disturbances(spec.disturbance, plant, B, n_rollouts, T, gen, dtype)
+    w, omega = disturbances(spec.disturbance if disturbance is None else disturbance, plant, B, n_rollouts, T, gen, dtype)
     v = torch.randn(T, B, plant.ny, generator=gen, dtype=dtype)
     to = (lambda t: t.to(device)) if device is not None else (lambda t: t)
     return Batch(

@@ -409,6 +409,7 @@ class EvalSpec(Strict):
     seed: int = 12345
     horizon: PositiveInt | None = Field(None, description="rollout horizon (default: the objective's)")
     randomize: dict[str, Dist] | None = Field(None, description="plant dispersion for evaluation (default: training's)")
+    disturbance: Disturbance | None = Field(None, description="disturbance for evaluation (default: training's)")
     initial_state: InitialState | None = None
     metrics: list[str] = Field(default_factory=list, description="experiment metrics (e.g. landing, cartpole_upright)")
     radii: list[float] = Field(default_factory=lambda: [0.5, 1, 2, 5, 10], description="landing radii (m)")
