@@ -67,7 +67,7 @@ def plot(curves: dict, path: Path) -> Path:
     axes[0].set(xlabel="time (s)", ylabel="position error ‖p − p*‖ (m)", title="5 m/s crosswind, five trials each")
     axes[0].legend()
     t_end = curves[next(iter(curves))][0].shape[0] * curves[next(iter(curves))][1]
-    axes[1].set(xlim=(t_end / 2, t_end), yscale="log", xlabel="time (s)", title="hold (log scale)")
+    axes[1].set(xlim=(t_end / 2, t_end), ylim=(1e-3, 0.5), yscale="log", xlabel="time (s)", title="hold (log scale)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -183,3 +183,15 @@ def test_tracking_metrics_on_a_synthetic_trajectory():
     assert abs(per["time_to_10cm"][0] - math.log(19)) < dt and np.isnan(per["time_to_10cm"][1])
     assert np.isclose(per["steady_state_error"][1], 0.2) and agg["fraction_settled_10cm"] == 0.5
     assert np.isclose(per["control_effort"][1], 0.0) and per["control_effort"][0] > 0
+
+
+@pytest.mark.slow
+def test_reproduce_quick_runs_end_to_end(tmp_path):
+    from e2eqp_cli.experiments import quadrotor
+    from e2eqp_cli.reproduce import Context
+
+    res = quadrotor.reproduce(Context(out_dir=tmp_path, quick=True, force=False, log=lambda s: None))
+    assert [Path(f).exists() for f in res["figures"]] == [True]
+    assert len(res["claims"]) == 3 and all(c["holds"] in (True, False) for c in res["claims"])
+    assert all(k in res["claims"][0]["measured"] for k in ("learned", "Bryson 10 cm", "Bryson 5 cm"))
+    assert torch.get_num_threads() == 1  # restored to the fixture's
