@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
+from e2eqp_cli.qp._bounds import bound_pdas, bound_structure
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._ipm import ipm
 from e2eqp_cli.qp.solver import (
@@ -25,68 +26,105 @@ from e2eqp_cli.qp.solver import (
 
 _PDAS_COLD = 25  # active-set iterations before falling back to the interior-point method
 _PDAS_POLISH = 8
+BOUNDS_FAST_PATH = True  # the bound-only fast path (a switch for A/B benchmarks)
 
 
 class _State:
     """What the backward pass needs from the forward pass."""
 
-    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep")
+    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep", "bfac", "rest")
 
 
 def _weakly_active(d: QPData, z, tol):
     return (mv(d.G, z) - d.h) >= -10 * tol * (1 + d.h.abs())
 
 
+def _general(d: QPData, tol: float, max_iter: int, warm):
+    """PDAS on the (m+p) Schur complement, IPM fallback and polish. Returns
+    z, lam, nu, active, iters, status, kkt (None when the backward must rebuild it), rho."""
+    M, m = d.M, d.m
+    dev = d.q.device
+    pd = h_is_pd(d.H)
+    rho = 0.0 if bool(pd.all()) else 1.0
+    a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
+    z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, _PDAS_COLD)
+    status = torch.where(ok, SOLVED, MAX_ITER)
+    fresh_kkt = kkt
+    if not bool(ok.all()):
+        idx = torch.nonzero(~ok).squeeze(1)
+        sub = d.subset(idx)
+        z2, lam2, s2, nu2, st2, it2 = ipm(sub, tol, max_iter)
+        if m:
+            a2 = lam2 > s2
+            zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, _PDAS_POLISH)
+            okp = okp & (st2 != PRIMAL_INFEASIBLE) & (st2 != DUAL_INFEASIBLE)
+        else:
+            okp = torch.zeros_like(idx, dtype=torch.bool)
+            zp, lp, npol, ap, itp = z2, lam2, nu2, lam2 > s2, it2 * 0
+        k = okp[:, None]
+        z[idx] = torch.where(k, zp, z2)
+        lam[idx] = torch.where(k, lp, lam2)
+        nu[idx] = torch.where(k, npol, nu2)
+        active[idx] = torch.where(k, ap, lam2 > s2)
+        status[idx] = torch.where(okp, SOLVED, st2)
+        iters[idx] = iters[idx] + it2 + itp
+        fresh_kkt = None
+    if m:
+        active = active | _weakly_active(d, z, tol)
+    if fresh_kkt is not None and m and not bool((fresh_kkt.mask[:, :m] == active).all()):
+        fresh_kkt = None
+    return z, lam, nu, active, iters, status, fresh_kkt, rho
+
+
 def _forward(d: QPData, tol: float, max_iter: int, warm):
-    M, m, p = d.M, d.m, d.p
+    M = d.M
     dev, dt = d.q.device, d.q.dtype
     if dt != torch.float64:
         tol = max(tol, 1e-5)
     st = _State()
-    st.d, st.sep, st.kkt = d, None, None
+    st.d, st.sep, st.kkt, st.bfac, st.rest, st.rho = d, None, None, None, None, 0.0
 
     sep = separable_structure(d)
+    bs = bound_structure(d) if sep is None and BOUNDS_FAST_PATH else None
     if sep is not None:
         z, lam, active, status = separable_solve(d, sep, tol)
         nu = z.new_zeros(M, 0)
         iters = torch.ones(M, dtype=torch.long, device=dev)
-        st.sep, st.rho = sep, 0.0
-    else:
-        pd = h_is_pd(d.H)
-        rho = 0.0 if bool(pd.all()) else 1.0
-        st.rho = rho
-        a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
-        z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, _PDAS_COLD)
+        st.sep = sep
+    elif bs is not None:
+        # bounds on variables only: primal active set on the n×n masked system
+        z, lam, active, iters, ok, bfac = bound_pdas(d, bs, warm, tol, _PDAS_COLD)
+        nu = z.new_zeros(M, 0)
+        active = active | _weakly_active(d, z, tol)
         status = torch.where(ok, SOLVED, MAX_ITER)
-        fresh_kkt = kkt
+        st.bfac = bfac
         if not bool(ok.all()):
             idx = torch.nonzero(~ok).squeeze(1)
             sub = d.subset(idx)
-            z2, lam2, s2, nu2, st2, it2 = ipm(sub, tol, max_iter)
-            if m:
-                a2 = lam2 > s2
-                zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, _PDAS_POLISH)
-                okp = okp & (st2 != PRIMAL_INFEASIBLE) & (st2 != DUAL_INFEASIBLE)
-            else:
-                okp = torch.zeros_like(idx, dtype=torch.bool)
-                zp, lp, npol, ap, itp = z2, lam2, nu2, lam2 > s2, it2 * 0
-            k = okp[:, None]
-            z[idx] = torch.where(k, zp, z2)
-            lam[idx] = torch.where(k, lp, lam2)
-            nu[idx] = torch.where(k, npol, nu2)
-            active[idx] = torch.where(k, ap, lam2 > s2)
-            status[idx] = torch.where(okp, SOLVED, st2)
-            iters[idx] = iters[idx] + it2 + itp
-            fresh_kkt = None
-        if m:
-            active = active | _weakly_active(d, z, tol)
-        if fresh_kkt is not None and m and not bool((fresh_kkt.mask[:, :m] == active).all()):
-            fresh_kkt = None
-        st.kkt = fresh_kkt
+            z2, lam2, _, act2, it2, st2, kkt2, rho2 = _general(sub, tol, max_iter,
+                                                               None if warm is None else warm[idx])
+            z[idx], lam[idx], active[idx], status[idx] = z2, lam2, act2, st2
+            iters[idx] = iters[idx] + it2
+            st.rest = (idx, sub, kkt2, rho2)
+    else:
+        z, lam, nu, active, iters, status, st.kkt, st.rho = _general(d, tol, max_iter, warm)
     pres, dres = residuals(d, z, lam, nu)
     info = QPInfo(status, iters, pres, dres, lam, nu, active)
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
     return z, info, st
+
+
+def _general_adjoint(d: QPData, kkt, active, rho, gz):
+    C, dvec = stack_constraints(d)
+    if kkt is None:
+        mask = active
+        if d.p:
+            mask = torch.cat([mask, torch.ones(d.M, d.p, dtype=torch.bool, device=gz.device)], 1)
+        if C is None:
+            mask = torch.zeros(d.M, 0, dtype=torch.bool, device=gz.device)
+        kkt = ActiveSetKKT(d, C, dvec, mask, rho)
+    u, v = kkt.solve(gz, torch.zeros_like(kkt.fm))
+    return u, v, kkt.ok
 
 
 def _adjoint(st: _State, gz):
@@ -101,17 +139,16 @@ def _adjoint(st: _State, gz):
         u = torch.where(cnt > 0, torch.zeros_like(gz), gz / Hd)
         v = own * gz[:, col] / coef
         return u, v, torch.ones_like(st.solved)
-    C, dvec = stack_constraints(d)
-    kkt = st.kkt
-    if kkt is None:
-        mask = st.active
-        if d.p:
-            mask = torch.cat([mask, torch.ones(d.M, d.p, dtype=torch.bool, device=gz.device)], 1)
-        if C is None:
-            mask = torch.zeros(d.M, 0, dtype=torch.bool, device=gz.device)
-        kkt = ActiveSetKKT(d, C, dvec, mask, st.rho)
-    u, v = kkt.solve(gz, torch.zeros_like(kkt.fm))
-    return u, v, kkt.ok
+    if st.bfac is not None:
+        u, v = st.bfac.adjoint(gz, st.active)
+        ok = torch.ones_like(st.solved)
+        if st.rest is not None:
+            idx, sub, kkt2, rho2 = st.rest
+            u2, v2, ok2 = _general_adjoint(sub, kkt2, st.active[idx], rho2, gz[idx])
+            u, v, ok = u.clone(), v.clone(), ok.clone()
+            u[idx], v[idx], ok[idx] = u2, v2, ok2
+        return u, v, ok
+    return _general_adjoint(d, st.kkt, st.active, st.rho, gz)
 
 
 class _QPFunction(torch.autograd.Function):
