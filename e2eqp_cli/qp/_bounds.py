@@ -82,48 +82,110 @@ def _hmv(H, x):
     return x @ H if H.dim() == 2 else torch.matmul(H, x.unsqueeze(-1)).squeeze(-1)
 
 
-def _masked_factor(H, held):
-    """Cholesky of M = D_F H D_F + D_A for each member (held = A as a bool (k, n))."""
-    f = (~held).to(H.dtype)
-    Hb = H if H.dim() == 3 else H.expand(held.shape[0], -1, -1)
-    Mm = Hb * (f.unsqueeze(-1) * f.unsqueeze(-2)) + torch.diag_embed(1.0 - f)
-    L, info = torch.linalg.cholesky_ex(Mm)
-    return L, info == 0
+def _compress(sel):
+    """Indices (k, kk) of the selected variables first (distinct, padded with unselected ones)
+    and the validity mask (k, kk), kk = the largest count."""
+    cnt = sel.sum(-1)
+    kk = int(cnt.max())
+    idx = torch.argsort((~sel).to(torch.int8), dim=1, stable=True)[:, :kk]
+    valid = torch.arange(kk, device=sel.device) < cnt[:, None]
+    return idx, valid
 
 
-def _csolve(L, r):
-    if L.dim() == 2:
-        return torch.cholesky_solve(r.T, L).T
-    return torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
+def _gather_sq(H, idx, valid):
+    """H[idx, idx] per member, identity on padded slots."""
+    if H.dim() == 2:
+        P = H[idx.unsqueeze(-1), idx.unsqueeze(-2)]
+    else:
+        P = torch.gather(torch.gather(H, 1, idx.unsqueeze(-1).expand(-1, -1, H.shape[-1])), 2,
+                         idx.unsqueeze(-2).expand(-1, idx.shape[1], -1))
+    vf = valid.to(H.dtype)
+    return P * (vf.unsqueeze(-1) * vf.unsqueeze(-2)) + torch.diag_embed(1.0 - vf)
+
+
+class SetFactor:
+    """Solves  z_A = zb_A,  H_FF z_F = r_F − H_FA zb_A  for members `rows` with set `held`.
+
+    A member with |F| ≤ |A| (or a batched H) factors the reduced |F|×|F| matrix H_FF; one with
+    |A| < |F| and a shared H factors the |A|×|A| Schur complement (H⁻¹)_AA instead:
+    z = H⁻¹r + (H⁻¹)_{:,A} ν with (H⁻¹)_AA ν = zb_A − (H⁻¹r)_A. Sizes are padded to the
+    largest count in each group (identity on padded slots).
+    """
+
+    def __init__(self, H, Hinv, held, rows):
+        self.H, self.Hinv, self.held, self.rows = H, Hinv, held, rows
+        nf = (~held).sum(-1)
+        useF = (nf <= held.shape[1] - nf) if Hinv is not None else torch.ones_like(nf, dtype=torch.bool)
+        self.parts = []
+        self.ok = torch.ones(held.shape[0], dtype=torch.bool, device=held.device)
+        for kind, sel_m in (("F", useF), ("A", ~useF)):
+            if not bool(sel_m.any()):
+                continue
+            mi = torch.nonzero(sel_m).squeeze(1)
+            sub = ~held[mi] if kind == "F" else held[mi]
+            if not bool(sub.any()):  # nothing to solve for: z = zb (F empty) or z = H⁻¹r (A empty)
+                self.parts.append((kind, mi, None, None, None))
+                continue
+            idx, valid = _compress(sub)
+            Hs = H if H.dim() == 2 else H[rows[mi]]
+            P = _gather_sq(Hs if kind == "F" else Hinv, idx, valid)
+            L, info = torch.linalg.cholesky_ex(P)
+            self.ok[mi] = info == 0
+            self.parts.append((kind, mi, idx, valid, L))
+
+    def solve(self, r, zb):
+        """r, zb: (k, n) for the members `rows` (in that order)."""
+        z = torch.empty_like(r)
+        H = self.H if self.H.dim() == 2 else self.H[self.rows]
+        for kind, mi, idx, valid, L in self.parts:
+            rr, zz = r[mi], zb[mi]
+            if kind == "F":
+                Hm = H if H.dim() == 2 else H[mi]
+                if idx is None:
+                    z[mi] = zz
+                    continue
+                rhs = (rr - _hmv(Hm, zz)).gather(1, idx) * valid
+                y = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+                z[mi] = zz.scatter(1, idx, torch.where(valid, y, zz.gather(1, idx)))
+            else:
+                z0 = rr @ self.Hinv
+                if idx is None:
+                    z[mi] = z0
+                    continue
+                rhs = (zz - z0).gather(1, idx) * valid
+                nu = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1) * valid
+                zm = z0 + torch.bmm(nu.unsqueeze(1), self.Hinv[idx]).squeeze(1)
+                z[mi] = torch.where(self.held[mi], zz, zm)
+        return z
 
 
 class BoundFactor:
-    """Per-member factors of the masked system on the final set `held` (M, n)."""
+    """The factors of the final sets, as a list of (members, SetFactor) from the iterations."""
 
-    def __init__(self, bs: BoundStructure, H, held, L, use_shared):
-        self.bs, self.H, self.held, self.L, self.use_shared = bs, H, held, L, use_shared
+    def __init__(self, bs: BoundStructure, H, Hinv, held, M):
+        self.bs, self.H, self.Hinv, self.held, self.M = bs, H, Hinv, held, M
+        self.pieces = []
+
+    def solve(self, r, zb):
+        z = torch.full_like(r, float("nan"))
+        for rows, f in self.pieces:
+            z[rows] = f.solve(r[rows], zb[rows])
+        return z
 
     def refactor(self, held):
         """Re-factor the members whose set differs from `held` (weakly active rows added)."""
         diff = (held != self.held).any(-1)
         if bool(diff.any()):
             idx = torch.nonzero(diff).squeeze(1)
-            Hs = self.H if self.H.dim() == 2 else self.H[idx]
-            L, _ = _masked_factor(Hs, held[idx])
-            self.L = self.L.clone()
-            self.L[idx] = L
-            self.use_shared = self.use_shared & ~diff
-            self.held = held
-
-    def solve_free(self, r):
-        """u = M⁻¹ D_F r for every member."""
-        f = (~self.held).to(r.dtype)
-        rf = r * f
-        u = _csolve(self.L, rf)
-        if self.bs.shared and bool(self.use_shared.any()):
-            us = _csolve(self.bs.LH, rf)
-            u = torch.where(self.use_shared[:, None], us, u)
-        return u * f
+            keep = []
+            for rows, f in self.pieces:
+                k = ~diff[rows]
+                if bool(k.all()):
+                    keep.append((rows, f))
+                elif bool(k.any()):
+                    keep.append((rows[k], SetFactor(self.H, self.Hinv, held[rows[k]], rows[k])))
+            keep.append((idx, SetFactor(self.H, self.Hinv, held[idx], idx)))
+            self.pieces, self.held = keep, held
 
     def adjoint(self, gz, active):
         """[u; v] for the KKT system on the row set `active` (M, m)."""
@@ -132,7 +194,8 @@ class BoundFactor:
         a_lo, a_hi = bs.vars_from_rows(active, n)
         held = a_lo | a_hi
         self.refactor(held)
-        u = self.solve_free(gz)
+        u = self.solve(gz * ~held, torch.zeros_like(gz))
+        u = torch.nan_to_num(u, nan=0.0)  # members not on this path are overwritten
         w = gz - _hmv(self.H, u)
         # a variable held by two rows (both weakly active): the upper row takes the adjoint
         both = a_lo & a_hi
@@ -160,60 +223,54 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     z = torch.zeros_like(q)
     iters = torch.zeros(M, dtype=torch.long, device=dev)
     conv = torch.zeros(M, dtype=torch.bool, device=dev)
-    L_all = None
-    use_shared = torch.zeros(M, dtype=torch.bool, device=dev)
+    Hinv = torch.cholesky_inverse(bs.LH) if bs.shared else None
+    if Hinv is not None:
+        Hinv = 0.5 * (Hinv + Hinv.T)
+    fac = BoundFactor(bs, H, Hinv, a_lo | a_hi, M)
     work = torch.nonzero(bs.eligible).squeeze(1)
-    Hinv = None
+    last = None
     for it in range(max_iter if work.numel() else 0):
-        al, ah = a_lo[work], a_hi[work]
+        full = work.numel() == M
+        pick = (lambda x: x) if full else (lambda x: x[work])
+        al, ah = pick(a_lo), pick(a_hi)
         held = al | ah
-        qw, low, hiw = q[work], lo[work], hi[work]
+        qw, low, hiw = pick(q), pick(lo), pick(hi)
         zb = torch.where(al, low, torch.where(ah, hiw, torch.zeros_like(qw)))
-        if bs.shared and not bool(held.any()):
-            # no member holds a bound: one shared solve
-            if Hinv is None:
-                Hinv = torch.cholesky_inverse(bs.LH)
-            zw = -qw @ Hinv
-            okw = torch.ones_like(held[:, 0])
-            Lw = None
-        else:
-            Hw = H if H.dim() == 2 else H[work]
-            Lw, okw = _masked_factor(Hw, held)
-            f = (~held).to(dt)
-            rhs = f * (-qw - _hmv(Hw, zb)) + zb
-            zw = torch.cholesky_solve(rhs.unsqueeze(-1), Lw).squeeze(-1)
-        Hw = H if H.dim() == 2 else H[work]
-        mu = -(_hmv(Hw, zw) + qw)  # Σ_j c_j λ_j per variable; zero (up to rounding) on F
-        ls = noise * (1 + (mu * held).abs().amax(-1, keepdim=True) + qmax[work])
-        n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > hi_s[work]))
-        n_lo = torch.where(al, mu < ls, ~ah & (low - zw > lo_s[work]))
-        same = (n_hi == ah).all(-1) & (n_lo == al).all(-1)
-        stop = okw & same
+        sf = SetFactor(H, Hinv, held, work)
+        zw = sf.solve(-qw, zb)
+        mu = -(_hmv(H if H.dim() == 2 else pick(H), zw) + qw)  # Σ_j c_j λ_j per variable
+        ls = noise * (1 + (mu * held).abs().amax(-1, keepdim=True) + pick(qmax))
+        n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > pick(hi_s)))
+        n_lo = torch.where(al, mu < ls, ~ah & (low - zw > pick(lo_s)))
+        stop = sf.ok & (n_hi == ah).all(-1) & (n_lo == al).all(-1)
         iters[work] += 1
         z[work] = zw
-        if bool(stop.any()):
-            sidx = work[stop]
-            if Lw is None:
-                use_shared[sidx] = True
-            else:
-                if L_all is None:
-                    L_all = torch.zeros(M, n, n, dtype=dt, device=dev)
-                L_all[sidx] = Lw[stop]
-            conv[sidx] = True
+        conv[work] = stop
+        if bool(stop.all()):
+            last = sf if it == 0 else None
+            break
         keep = ~stop
         a_hi[work[keep]] = n_hi[keep]
         a_lo[work[keep]] = n_lo[keep]
         work = work[keep]
-        if work.numel() == 0:
-            break
-    if L_all is None:
-        L_all = torch.zeros(M, n, n, dtype=dt, device=dev)
+    if last is not None and work.numel() == M:
+        fac.pieces.append((work, last))
+    elif bool(conv.any()):
+        # one factorization of every converged member's final set (for refinement and backward)
+        cidx = torch.nonzero(conv).squeeze(1)
+        fac.pieces.append((cidx, SetFactor(H, Hinv, (a_lo | a_hi)[cidx], cidx)))
     held = a_lo | a_hi
+    fac.held = held
+    if fac.pieces:
+        # one step of iterative refinement on the final sets
+        cidx = torch.nonzero(conv).squeeze(1)
+        res = (-q[cidx] - _hmv(H if H.dim() == 2 else H[cidx], z[cidx])) * ~held[cidx]
+        dz = torch.nan_to_num(fac.solve(torch.zeros_like(q).index_copy(0, cidx, res), torch.zeros_like(q)), nan=0.0)
+        z = z + dz * conv[:, None]
     mu = -(_hmv(H, z) + q)
     active = bs.rows_from_vars(a_lo, a_hi)
     lam = (mu[:, bs.col] / bs.coef) * active
     pres, dres = residuals(d, z, lam.clamp(min=0), z.new_zeros(M, 0))
     ok = conv & bs.eligible & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
     ok = ok & (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
-    fac = BoundFactor(bs, H, held, L_all, use_shared)
     return z, lam.clamp(min=0), active, iters, ok, fac

@@ -1,0 +1,135 @@
+"""The bound-only fast path (lo ≤ z ≤ hi, dense H): exact reference, gradients, warm starts, fallback."""
+
+import pytest
+import torch
+from reference import batch_reference
+
+import e2eqp_cli.qp.layer as layer
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, solve_qp
+from e2eqp_cli.qp._bounds import bound_structure
+from e2eqp_cli.qp._checks import validate
+
+f64 = torch.float64
+
+
+def _mpc(M, N=12, seed=0, umax=1.0, scale=2.0, batched_h=False):
+    """Condensed double-integrator MPC with |u| ≤ umax: a mix of saturated and free inputs."""
+    dt = 0.1
+    A = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=f64)
+    B = torch.tensor([[0.5 * dt * dt], [dt]], dtype=f64)
+    Phi = torch.cat([torch.linalg.matrix_power(A, k + 1) for k in range(N)], 0)
+    Gam = torch.zeros(2 * N, N, dtype=f64)
+    for i in range(N):
+        for j in range(i + 1):
+            Gam[2 * i:2 * i + 2, j:j + 1] = torch.linalg.matrix_power(A, i - j) @ B
+    H = 2 * (Gam.T @ Gam + 0.1 * torch.eye(N, dtype=f64))
+    H = 0.5 * (H + H.T)
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.randn(M, 2, generator=g, dtype=f64) * scale
+    q = 2 * x0 @ (Gam.T @ Phi).T
+    I = torch.eye(N, dtype=f64)
+    G, h = torch.cat([I, -I]), torch.full((2 * N,), umax, dtype=f64)
+    if batched_h:
+        s = 1 + 0.5 * torch.rand(M, 1, 1, generator=g, dtype=f64)
+        H = H * s
+    return H, q, G, h
+
+
+def test_mpc_problem_takes_the_bound_path():
+    H, q, G, h = _mpc(4)
+    assert bound_structure(validate(H, q, G, h, None, None, None)) is not None
+
+
+@pytest.mark.parametrize("batched_h", [False, True])
+def test_matches_exact_reference_with_active_and_inactive_bounds(batched_h):
+    H, q, G, h = _mpc(16, batched_h=batched_h)
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert (info.status == SOLVED).all()
+    n_act = info.active.sum(1)
+    assert ((n_act > 0) & (n_act < 12)).sum() >= 4  # members with active and inactive bounds
+    zr, acts = batch_reference(H, q, G, h)
+    assert ((z - zr).norm(dim=1) / (1 + zr.norm(dim=1))).max() <= 1e-10
+    for i, a in enumerate(acts):
+        assert torch.equal(info.active[i], torch.as_tensor(a))
+
+
+def test_agrees_with_the_general_path_including_gradients():
+    H, q, G, h = _mpc(24, seed=3)
+    w = torch.randn(q.shape, dtype=f64, generator=torch.Generator().manual_seed(1))
+    out = {}
+    for fast in (True, False):
+        layer.BOUNDS_FAST_PATH = fast
+        try:
+            args = [x.clone().requires_grad_() for x in (H, q, G, h)]
+            z, info = solve_qp(*args, return_info=True)
+            (z * w).sum().backward()
+            out[fast] = (z.detach(), info.lam, info.active) + tuple(a.grad for a in args)
+        finally:
+            layer.BOUNDS_FAST_PATH = True
+    for a, b in zip(out[True], out[False]):
+        if a.dtype == torch.bool:
+            assert torch.equal(a, b)
+        else:
+            assert (a - b).abs().max() <= 1e-9 * (1 + b.abs().max())
+
+
+@pytest.mark.parametrize("wrt", ["H", "q", "G", "h"])
+def test_gradcheck(wrt):
+    H, q, G, h = _mpc(3, N=6, seed=3, scale=1.0)
+    _, info = solve_qp(H, q, G, h, return_info=True)
+    assert (info.active.sum(1) > 0).all() and (info.active.sum(1) < 6).all()
+    args = dict(H=H, q=q, G=G, h=h)
+    x0 = args[wrt].clone().requires_grad_()
+
+    def f(x):
+        a = dict(args)
+        a[wrt] = 0.5 * (x + x.transpose(-1, -2)) if wrt == "H" else x
+        return solve_qp(a["H"], a["q"], a["G"], a["h"])
+
+    assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_gradcheck_batched_h_and_per_member_bounds():
+    H, q, G, h = _mpc(3, N=6, seed=4, scale=1.5, batched_h=True)
+    h = h.expand(3, -1).clone()
+    h[1, :6] = 0.5  # a tighter upper bound for member 1
+    Hx, qx, hx = H.clone().requires_grad_(), q.clone().requires_grad_(), h.clone().requires_grad_()
+    f = lambda H_, q_, h_: solve_qp(0.5 * (H_ + H_.transpose(-1, -2)), q_, G, h_)
+    assert torch.autograd.gradcheck(f, (Hx, qx, hx), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_warm_start_converges_in_one_iteration_and_bad_warm_start_is_verified():
+    H, q, G, h = _mpc(32, seed=5)
+    z0, info0 = solve_qp(H, q, G, h, return_info=True)
+    z1, info1 = solve_qp(H, q + 1e-10, G, h, warm_start=info0.active, return_info=True)
+    assert (info1.iterations == 1).all() and (info0.iterations > 1).any()
+    assert (z1 - z0).abs().max() <= 1e-9
+    bad = torch.rand(32, 24, generator=torch.Generator().manual_seed(0)) < 0.5
+    z2, info2 = solve_qp(H, q, G, h, warm_start=bad, return_info=True)
+    assert (info2.status == SOLVED).all() and (z2 - z0).abs().max() <= 1e-9
+
+
+def test_infeasible_member_falls_back_to_the_general_path():
+    H, q, G, h = _mpc(3, N=6, seed=3, scale=1.0)
+    h = h.expand(3, -1).clone()
+    h[1, 0], h[1, 6] = -1.0, -1.0  # z_0 ≤ −1 and z_0 ≥ 1
+    qx, hx = q.clone().requires_grad_(), h.clone().requires_grad_()
+    z, info = solve_qp(H, qx, G, hx, return_info=True)
+    assert info.status.tolist() == [SOLVED, PRIMAL_INFEASIBLE, SOLVED]
+    zr, _ = batch_reference(H, q[[0, 2]], G, h[[0, 2]])
+    assert (z[[0, 2]] - zr).abs().max() <= 1e-10
+    z.sum().backward()
+    assert (qx.grad[1] == 0).all() and qx.grad[0].abs().sum() > 0
+
+
+def test_weakly_active_bound_is_held_in_the_gradient():
+    # unconstrained optimum exactly on the bound z_0 = 1: weakly active, held (torch's convention)
+    H = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=f64)
+    zstar = torch.tensor([[1.0, -0.3]], dtype=f64)
+    q = (-(zstar @ H)).requires_grad_()
+    G = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)
+    h = torch.tensor([1.0, 1.0], dtype=f64)
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert bool(info.active[0, 0]) and (z - zstar).abs().max() <= 1e-12
+    z[0, 0].backward()
+    assert q.grad.abs().max() == 0
