@@ -48,7 +48,7 @@ from typing import ClassVar
 import torch
 from pydantic import Field, model_validator
 
-from e2eqp_cli.errors import ShapeError
+from e2eqp_cli.errors import ShapeError, SpecError, did_you_mean
 from e2eqp_cli.plants.base import ContinuousParams, ContinuousPlant, ParamValues, Tensor, rk4
 
 
@@ -157,6 +157,18 @@ class Lander(ContinuousPlant):
         V = g * (m1 * z + mf * (z - l2 * torch.cos(phi) - l3 * torch.cos(psi)))
         return T + V
 
+    def pose(self, x: Tensor) -> Tensor:
+        """Foxglove pose per step: x (T, 8) -> (T, 7) = [px, py, pz, qx, qy, qz, qw].
+
+        The plane of motion is the world x–z plane: world x = y, world y = 0, world z = z
+        (altitude); the body is turned by φ about the world y-axis, which takes the body axis
+        (0, 0, 1) to (sin φ, 0, cos φ), the body axis b of the plant.
+        """
+        self._check_x(x)
+        half = 0.5 * x[:, 2]
+        zero = torch.zeros_like(half)
+        return torch.stack((x[:, 0], zero, x[:, 1], zero, torch.sin(half), zero, torch.cos(half)), dim=1)
+
     def input_bounds(self):
         P = self.params
         lo = torch.tensor([P.thrust_min, -P.gimbal_max], dtype=torch.float64)
@@ -176,6 +188,14 @@ class Lander(ContinuousPlant):
         }
 
     # ------------------------------------------------------------ the MPC's rigid model
+    def reduced_model(self, name: str) -> RigidModel:
+        """A named reduced model for an MPC's prediction (`policy.model.reduced`): `rigid`."""
+        if name != "rigid":
+            raise SpecError(
+                f"unknown reduced model `{name}` of plant `lander`; known: rigid.{did_you_mean(name, ['rigid'])}"
+            )
+        return RigidModel(self)
+
     def _rigid_args(self, xr, u, w, p):
         if not isinstance(xr, Tensor) or xr.ndim != 2 or xr.shape[1] != 6:
             raise ShapeError(
@@ -231,3 +251,27 @@ class Lander(ContinuousPlant):
 
         A, B = torch.autograd.functional.jacobian(f, (x0, u0))
         return A, B
+
+
+class RigidModel:
+    """The lander's rigid-body model (fuel lumped at the CoM) as a reduced model: its state names
+    and the discrete Jacobians of `Lander.rigid_step`, the interface an MPC's prediction needs."""
+
+    def __init__(self, plant: Lander):
+        self.plant = plant
+        self.state_names = Lander.rigid_state_names
+
+    def linearize(self, x0: Tensor, u0: Tensor, p=None) -> tuple[Tensor, Tensor, Tensor]:
+        """A (6, 6), B (6, 2), Bw (6, 2) = ∂ rigid_step / ∂(xr, u, w) at (x0 (6,), u0 (2,), w = 0)."""
+        x0 = torch.as_tensor(x0, dtype=torch.float64).detach()
+        if x0.shape != (6,):
+            raise ShapeError(f"x0: expected shape (6,) = [y, z, phi, y_dot, z_dot, phi_dot], got {tuple(x0.shape)}")
+        u0 = self.plant._unbatched(u0, 2, "u0")
+        w0 = torch.zeros(2, dtype=torch.float64)
+        p1 = {k: torch.as_tensor(v, dtype=torch.float64).detach().reshape(1) for k, v in (p or {}).items()}
+
+        def f(xr, u, w):
+            return self.plant.rigid_step(xr[None], u[None], w[None], p1)[0]
+
+        A, B, Bw = torch.autograd.functional.jacobian(f, (x0, u0, w0))
+        return A, B, Bw
