@@ -36,8 +36,13 @@ def stats(a: np.ndarray) -> dict:
 
 
 # ------------------------------------------------------------------------ experiment metrics
-def _idx(plant, name):
-    return list(plant.state_names).index(name)
+def _idx(plant, *names):
+    """Index of the first of `names` that is a state of the plant (spellings differ: ydot, y_dot)."""
+    states = list(plant.state_names)
+    for n in names:
+        if n in states:
+            return states.index(n)
+    raise SpecError(f"eval.metrics: plant `{plant.name}` has no state {' or '.join(f'`{n}`' for n in names)}; states: {', '.join(states)}")
 
 
 def landing_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
@@ -47,7 +52,7 @@ def landing_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
     xT = x[-1]
     ref = np.asarray(spec.objective.loss.reference or [0.0] * plant.nx)
     iy, iz, iphi = _idx(plant, "y"), _idx(plant, "z"), _idx(plant, "phi")
-    ivy, ivz = _idx(plant, "ydot"), _idx(plant, "zdot")
+    ivy, ivz = _idx(plant, "ydot", "y_dot"), _idx(plant, "zdot", "z_dot")
     err = np.abs(xT[:, iy] - ref[iy])
     speed = np.hypot(xT[:, ivy], xT[:, ivz])
     tilt = np.abs(xT[:, iphi])
