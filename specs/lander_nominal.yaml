@@ -1,0 +1,88 @@
+# The paper's §IV-A (Fig. "landing success"): a constrained MPC on the lander's rigid body
+# (y, z, φ), tuned end to end on the full plant with a fuel-slosh pendulum ψ. This spec is the
+# NOMINAL controller: trained with the slosh parameters fixed at their nominal values.
+# `lander_dr.yaml` is the same file except `plant.randomize` (slosh mass, length, damping ratio).
+#
+# Scenario (reusable lunar lander, propellant fraction 0.5 at touchdown): terminal descent from
+# 30–50 m altitude, up to ±20 m off target, with dispersed velocities and attitude, landing at
+# the final time T = 20 s (200 steps of 0.1 s). Reaching the target needs tilting: pitch
+# manoeuvres excite the slosh, whose mass equals the dry mass and whose frequency √(g/l₃)
+# (1.8 rad/s nominal) lies near the attitude loop's bandwidth.
+name: lander_nominal
+description: Lunar lander with fuel slosh, rigid-body MPC, nominal slosh model (no DR)
+seed: 0
+plant:
+  kind: lander
+  params:                       # every value in SI units (see `e2eqp validate --explain`)
+    dry_mass: 1000.0            # kg, m1: structure, engine, payload, non-sloshing propellant
+    inertia: 1500.0             # kg·m², J: pitch inertia of the rigid body about its CoM
+    slosh_mass: 1000.0          # kg, m_f: sloshing propellant (fraction 0.5 of 2000 kg)
+    thrust_arm: 1.5             # m, l1: CoM to engine gimbal along the body axis
+    slosh_hinge: 0.3            # m, l2: CoM to slosh pendulum hinge along the body axis
+    slosh_length: 0.5           # m, l3: pendulum length (ω_n = √(g/l3) = 1.80 rad/s)
+    slosh_damping_ratio: 0.05   # –, ζ: baffled tank
+    gravity: 1.62               # m/s², Moon
+    thrust_min: 800.0           # N, engine lit throughout (hover thrust 3240 N)
+    thrust_max: 8000.0          # N, thrust-to-weight 2.5
+    gimbal_max: 0.17453292519943295   # rad (10°)
+    dt: 0.1                     # s, control period
+    substeps: 2                 # RK4 sub-steps per control period (50 ms; ω·h ≤ 0.17 for l3 ≥ 0.15 m)
+  randomize: {}                 # nominal: slosh parameters fixed
+initial_state:                  # about hover (all zero) plus these draws
+  operating_point: hover
+  states:
+    y: {uniform: [-20.0, 20.0]}         # m, horizontal offset from the target
+    z: {uniform: [30.0, 50.0]}          # m, altitude
+    phi: {uniform: [-0.05, 0.05]}       # rad (±2.9°)
+    y_dot: {uniform: [-2.0, 2.0]}       # m/s
+    z_dot: {uniform: [-3.0, -1.0]}      # m/s, descending
+    phi_dot: {uniform: [-0.02, 0.02]}   # rad/s
+policy:
+  structure: mpc
+  horizon: 10                   # N steps (1 s); the learned P carries the cost beyond
+  model: {source: plant, reduced: rigid, operating_point: hover}   # 6 rigid states, u_op = hover thrust
+  cost:                         # initial weights (Bryson-like), model states [y, z, φ, ẏ, ż, φ̇]
+    Q: [0.01, 0.01, 10.0, 0.1, 0.1, 1.0]
+    R: [1.0e-7, 10.0]           # per N² and per rad²
+    P: dare
+  input_bounds: {from_plant: true}   # 800 ≤ F ≤ 8000 N, |δ| ≤ 10°: hard constraints in the QP
+  learn: [Q, R, P]
+objective:
+  horizon: 200                  # T: 20 s, touchdown at the final time
+  loss:                         # landing loss over the full 8-state plant [y, z, φ, ψ, ẏ, ż, φ̇, ψ̇]
+    kind: quadratic
+    Q: [1.0e-4, 1.0e-5, 0.01, 0.0, 1.0e-3, 1.0e-4, 0.01, 0.0]     # small running cost
+    R: [1.0e-9, 0.01]            # control effort (fuel) about hover
+    input_reference: operating_point
+    terminal_operating_point: hover
+    terminal: [100.0, 1.0, 100.0, 0.0, 10.0, 1.0, 10.0, 0.0]      # touchdown: miss distance, altitude, tilt, velocities
+  over_disturbances: mean
+  over_plants: mean
+train:
+  iterations: 24
+  plants: 32
+  rollouts: 2
+  lr: 0.1
+  checkpoint_every: 8
+eval:
+  fleet: 1000
+  seed: 2024
+  randomize:                    # the fleet: slosh dispersion wider than lander_dr's training one
+    slosh_mass: {uniform: [500.0, 1500.0]}
+    slosh_length: {uniform: [0.15, 1.2]}
+    slosh_damping_ratio: {uniform: [0.0, 0.25]}
+  initial_state:                # same as training's
+    operating_point: hover
+    states:
+      y: {uniform: [-20.0, 20.0]}
+      z: {uniform: [30.0, 50.0]}
+      phi: {uniform: [-0.05, 0.05]}
+      y_dot: {uniform: [-2.0, 2.0]}
+      z_dot: {uniform: [-3.0, -1.0]}
+      phi_dot: {uniform: [-0.02, 0.02]}
+  metrics: [landing]
+  radii: [0.1, 0.2, 0.5, 1, 2, 5, 10]
+log:
+  rollouts: 4
+  every: 12
+  signals: [state, input, qp, loss, pose]
