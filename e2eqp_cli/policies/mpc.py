@@ -307,7 +307,13 @@ class MPCPolicy(QPPolicy):
         return QPData(H, q, torch.cat(rows), torch.cat(hs, dim=1))
 
     def readout(self, z: Tensor) -> Tensor:
-        return z[:, : self.nu] + self.u_op
+        # The QP holds the input bounds to its relative KKT tolerance, which with inputs of mixed
+        # units (N and rad) can leave a bound exceeded by ~tol·max|G z|; the applied input is
+        # projected onto the box, a change no larger than that (identity inside the bounds).
+        u = z[:, : self.nu] + self.u_op
+        if self.iu_lo or self.iu_hi:
+            u = torch.clamp(u, min=self.u_lo.to(u), max=self.u_hi.to(u))
+        return u
 
     def next_warm_start(self, info):
         """The active set shifted one step along the horizon (the last step repeated)."""
