@@ -188,5 +188,11 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     else:
         path = Path(out_root) / spec.name / "eval-untrained.json"
         path.parent.mkdir(parents=True, exist_ok=True)
+    if spec.log.rollouts:  # the first vehicles of the fleet, for Foxglove (pose too if the plant has one)
+        from e2eqp_cli.spec import resolved_yaml
+        from e2eqp_cli.train import log_rollouts
+
+        summary["mcap"] = str(path.with_suffix(".mcap"))
+        log_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)
     RunDir(path.parent).write_json(path, summary)
     return EvalResult(name=spec.name, summary=summary, path=path, per_rollout=per)
