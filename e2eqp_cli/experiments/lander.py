@@ -58,10 +58,10 @@ def plot_landing(errors: dict[str, np.ndarray], path: Path, title: str = "") -> 
     ax.set_ylabel("vehicles landing within r (%)")
     ax.set_ylim(0, 101)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
-    ins = ax.inset_axes([0.58, 0.12, 0.38, 0.42])
+    ins = ax.inset_axes([0.08, 0.45, 0.4, 0.42])
     p95 = min(float(np.percentile(e, 95)) for e in errors.values())
     rt = np.linspace(p95, hi * 1.05, 400)
     for k, e in errors.items():
