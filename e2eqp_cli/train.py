@@ -19,6 +19,11 @@ from e2eqp_cli.runs import RunDir, atomic_torch_save
 from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
 
 
+#: θ with at most this many entries is written into every metrics row (`params`), so that the
+#: history of a small policy (e.g. an MPC's Q, R, P) can be replayed after training.
+SMALL_THETA = 64
+
+
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -173,6 +178,7 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         }, run.checkpoint)
 
     fixed_batch = None
+    small_theta = 0 < sum(p.numel() for p in params.values()) <= SMALL_THETA
     for it in range(start, its):
         T = horizon_at(spec, it)
         if spec.train.resample or fixed_batch is None:
@@ -186,6 +192,8 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         row = {"iteration": it, "loss": float(L.detach()), "T": T, "qp_failures": traj.qp_failures,
                "failed_rollouts": n_bad, "J_mean": float(J.detach()[torch.isfinite(J.detach())].mean()) if torch.isfinite(J.detach()).any() else None,
                "J_max": float(J.detach()[torch.isfinite(J.detach())].max()) if torch.isfinite(J.detach()).any() else None}
+        if small_theta:  # θ at which this row's loss was evaluated (before the step), for gain histories
+            row["params"] = {k: v.detach().cpu().reshape(-1).tolist() for k, v in params.items()}
         skipped = None
         if not torch.isfinite(L):
             skipped = "non-finite loss"
