@@ -10,7 +10,7 @@ plant:
 initial_state: {}            # x0 = 0: the response is the disturbance's
 disturbance:
   kind: sinusoid_bank
-  n_frequencies: 64          # uniform grid of [0, π] rad/sample
+  n_frequencies: 64          # uniform grid ω_j = jπ/63, j = 0..63, of [0, π] rad/sample
   amplitude: 1.0
 policy:
   structure: mpc
@@ -19,14 +19,20 @@ policy:
   cost: {Q: [1.0, 1.0], R: 1.0, P: [1.0, 1.0]}
   learn: [Q, R, P]
 objective:
-  horizon: 600               # steps; the first 300 are discarded (transient)
-  loss: {kind: gain_ratio, Q_e: 1.0, R_e: 1.0, discard: 300}
+  # 100 transient steps are discarded; the window of 126 = 2·63 steps holds exactly j whole
+  # periods of every bank frequency ω_j = jπ/63, so G_j is the steady-state squared gain
+  # |T(e^{iω_j})|² up to the (discarded, decayed) transient, and the trapezoid mean over the
+  # periodic |T|² is the squared H2 norm to spectral accuracy.
+  horizon: 226
+  loss: {kind: gain_ratio, Q_e: 1.0, R_e: 1.0, discard: 100}
   over_disturbances: trapezoid_mean
   over_plants: mean
 train:
-  iterations: 150
+  iterations: 60
   plants: 1
-  lr: 0.05
+  lr: 0.1
+  lr_schedule: cosine
+  resample: false            # the bank is deterministic
 eval:
   fleet: 64
 log:
