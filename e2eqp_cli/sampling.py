@@ -161,7 +161,10 @@ def sample_batch(spec, plant, *, n_plants: int, n_rollouts: int, T: int, gen: to
     pvals, n_plants = plant_instances(randomize, n_plants, mode, gen, dtype)
     B = n_plants * n_rollouts
     p = {k: v.repeat_interleave(n_rollouts) for k, v in pvals.items()}
-    x0 = initial_states(plant, init, B, gen, dtype)
+    if getattr(init, "common", False):  # rollout b has the initial state b mod n_rollouts
+        x0 = initial_states(plant, init, n_rollouts, gen, dtype).repeat(n_plants, 1)
+    else:
+        x0 = initial_states(plant, init, B, gen, dtype)
     w, omega = disturbances(spec.disturbance, plant, B, n_rollouts, T, gen, dtype)
     v = torch.randn(T, B, plant.ny, generator=gen, dtype=dtype)
     to = (lambda t: t.to(device)) if device is not None else (lambda t: t)

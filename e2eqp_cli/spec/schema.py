@@ -371,6 +371,9 @@ class InitialState(Strict):
 
     operating_point: str | None = None
     states: dict[str, Dist] = Field(default_factory=dict)
+    common: bool = Field(
+        False, description="the same initial states for every plant instance (common random numbers): per-plant costs then differ by the plant only"
+    )
 
 
 # ------------------------------------------------------------------------------ train, eval, log
