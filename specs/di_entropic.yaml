@@ -14,6 +14,7 @@ plant:
     damping: {uniform: [0.0, 0.5]}
   sampling: grid             # 3×3 grid of the family, vertices included
 initial_state:
+  common: true               # the same initial states on every plant: J_i differ by the plant only
   states:
     position: {uniform: [-1.0, 1.0]}
     velocity: {uniform: [-1.0, 1.0]}
@@ -25,7 +26,7 @@ policy:
   cost: {Q: [1.0, 1.0], R: 1.0, P: [1.0, 1.0]}
   learn: [Q, R, P]
 objective:
-  horizon: 100               # 10 s: the slowest closed loop here decays as 0.95^k
+  horizon: 80                # 8 s: the slowest closed loop here decays as 0.95^k
   loss: {kind: quadratic, Q: 1.0, R: 1.0}
   over_disturbances: mean    # over the initial states of one plant
   over_plants: {kind: entropic, beta: 1.0}

@@ -28,9 +28,9 @@ objective:
   over_disturbances: trapezoid_mean
   over_plants: mean
 train:
-  iterations: 60
+  iterations: 80
   plants: 1
-  lr: 0.1
+  lr: 0.2
   lr_schedule: cosine
   resample: false            # the bank is deterministic
 eval:

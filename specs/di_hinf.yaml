@@ -32,7 +32,7 @@ objective:
 train:
   iterations: 80
   plants: 1
-  lr: 0.1
+  lr: 0.5                    # the H∞-type gains are far from the initial one (log-weights move ~10)
   lr_schedule: cosine
   resample: false            # the bank is deterministic
 eval:

@@ -35,7 +35,7 @@ objective:
 train:
   iterations: 80
   plants: 3
-  lr: 0.1
+  lr: 0.4
   lr_schedule: cosine
   resample: false
 eval:

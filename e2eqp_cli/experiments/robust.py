@@ -430,13 +430,13 @@ def _quick_overrides(name: str) -> list[str]:
     """Reduced budgets: a coarser bank (17 frequencies; window 32 = 2·16 whole periods), fewer
     iterations. Still end to end; numbers are not the full-budget ones."""
     if name == "di_h2":
-        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=132", "train.lr=0.15"]
+        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=132"]
     if name == "di_hinf":
-        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=232", "train.lr=0.15"]
+        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=232"]
     if name == "di_robust_hinf":
-        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=232", "train.plants=2", "train.lr=0.15"]
+        return ["train.iterations=15", "disturbance.n_frequencies=17", "objective.horizon=232", "train.plants=2"]
     if name == "di_entropic":
-        return ["train.iterations=15", "train.rollouts=8", "train.lr=0.15"]
+        return ["train.iterations=15", "train.rollouts=8"]
     return []
 
 
@@ -494,6 +494,9 @@ def _reproduce(ctx) -> dict:
     # ---- Fig. 1b: the β sweep
     ls_ent = ctx.load("di_entropic.yaml", ov("di_entropic"))
     betas = list(ls_ent.spec.sweep.values) if ls_ent.spec.sweep is not None else [ls_ent.spec.objective.over_plants.beta]
+    if q and len(betas) > 3:  # quick: the smallest, a middle and the largest β
+        betas = sorted(betas)
+        betas = [betas[0], betas[len(betas) // 2], betas[-1]]
     reps_b = []
     for beta in betas:
         run = ctx.train("di_entropic.yaml", ov("di_entropic") + [f"objective.over_plants.beta={beta}"], label=f"di_entropic β={beta:g}")
@@ -555,12 +558,14 @@ def _notes(ctx, r2, rinf, reps_b, rrob, wc, base) -> str:
         f"H∞-type √L {rinf['sampled_norm']:.5f} vs ‖T‖∞ {rinf['hinf_norm']:.5f}; max-max √L {rrob['sampled_norm']:.5f} "
         f"vs true worst case {rrob['worst_case_hinf']['value']:.5f} (at b = {rrob['worst_case_hinf']['b']:.3f}, "
         f"c = {rrob['worst_case_hinf']['c']:.3f}, ω = {rrob['worst_case_hinf']['omega']:.3f}).",
-        "Entropic sweep: quadratic cost Σ xᵀx + u² from 16 fixed uniform initial states in [−1, 1]² per plant on a "
-        "3×3 plant grid; the Pareto plot shows the exact expected infinite-horizon cost tr(P_K E[x₀x₀ᵀ]) "
+        "Entropic sweep: quadratic cost Σ xᵀx + u² over 8 s from 16 fixed uniform initial states in [−1, 1]², the "
+        "same on every plant of a 3×3 plant grid (`initial_state.common`, so that the per-plant costs differ by the "
+        "plant, not by the draw); the Pareto plot shows the exact expected infinite-horizon cost tr(P_K E[x₀x₀ᵀ]) "
         f"averaged and maximized over the {FAMILY_GRID}×{FAMILY_GRID} family, and the sampled training values.",
         "Each run directory holds report.json (gain_K, true H2/H∞ norms, worst case over the family where the "
         "spec has one, the gain history) and the figure of its panel under figures/.",
     ]
     if ctx.quick:
-        lines.append("Quick budget: 15 iterations and a 17-frequency bank; the full budget is needed for the claims' tolerances.")
+        lines.append("Quick budget: 15 iterations, a 17-frequency bank, a 2×2 plant grid for the max-max spec, 8 initial "
+                     "states and three β values; the claims' tolerances need the full budget.")
     return "\n\n".join(lines)

@@ -138,6 +138,17 @@ def test_quadratic_costs_against_simulation_and_pipeline():
         assert Jp[i].mean() == pytest.approx(ref, rel=1e-6)
 
 
+def test_common_initial_states_are_shared_by_the_plants():
+    from e2eqp_cli.sampling import sample_batch
+
+    for common in (True, False):
+        ls, exp = _exp("di_entropic.yaml", [f"initial_state.common={str(common).lower()}"])
+        b = sample_batch(ls.spec, exp.plant, n_plants=3, n_rollouts=5, T=2, gen=torch.Generator().manual_seed(0))
+        x0 = b.x0.reshape(9, 5, 2)
+        assert bool((x0 == x0[:1]).all()) is common
+        assert len(set(b.p["input_gain"].reshape(9, 5)[:, 0].tolist())) == 3  # the 3×3 grid
+
+
 def test_second_moment_and_errors():
     ls = load_spec(SPECS / "di_entropic.yaml")
     np.testing.assert_allclose(R.second_moment(ls.spec.initial_state), np.eye(2) / 3, rtol=1e-12)
