@@ -294,6 +294,8 @@ def analyse_run(run_dir: Path, base: dict | None = None, history: bool = True) -
             if true is not None:
                 rep["sampled_norm"] = math.sqrt(L)
                 rep["sampled_vs_true_rel"] = math.sqrt(L) / true - 1.0
+            lo, hi = spec.disturbance.omega_range
+            rep["bank"] = {"omega": np.linspace(lo, hi, J.shape[1]), "sqrt_G": np.sqrt(J[0])}
     else:
         A_nom = nominal_norms(K, s, np.eye(2), np.eye(1))
         rep.update({"h2_norm": A_nom["h2_norm"], "hinf_norm": A_nom["hinf_norm"], "hinf_omega": A_nom["hinf_omega"],
@@ -365,9 +367,13 @@ def fig_1a(r2: dict, rinf: dict, base: dict, path: Path) -> Path:
     for K, lab, st in ((np.asarray(r2["gain_K"]), "learned (H2-type)", "C0-"), (base["K_H2"], "K_H2", "C0--"),
                        (np.asarray(rinf["gain_K"]), "learned (H∞-type)", "C1-"), (base["K_Hinf"], "K_H∞", "C1--")):
         ax.semilogx(om[1:], freq_gain(*closed_loop(A, B, Bw, K, Qe, Re), om[1:]), st, label=lab)
+    for r, c, lab in ((r2, "C0", "H2"), (rinf, "C1", "H∞")):
+        if "bank" in r:
+            w, g = np.asarray(r["bank"]["omega"]), np.asarray(r["bank"]["sqrt_G"])
+            ax.semilogx(w[1:], g[1:], ".", color=c, ms=4, label=f"sampled √G_j ({lab}-type, final θ)")
     ax.axhline(base["gamma_min"], color="k", lw=0.8, ls=":", label=f"γ_min = {base['gamma_min']:.4f}")
     ax.set_xlabel("ω (rad/sample)")
-    ax.set_ylabel("σ_max T(e^{iω})")
+    ax.set_ylabel(r"$\sigma_{\max}\,T(e^{i\omega})$")
     ax.set_title("closed-loop gain w → e (nominal plant)", fontsize=9)
     ax.legend(fontsize=7)
     fig.suptitle("Fig. 1a: recovery of K_θ under H2- and H∞-type objectives", fontsize=10)
@@ -392,6 +398,7 @@ def fig_1b(reps: list[dict], path: Path, ref: dict | None = None) -> Path:
         for r, ai, bi in zip(reps, a, b):
             ax.annotate(f"β={r['beta']:g}", (ai, bi), textcoords="offset points", xytext=(5, 4), fontsize=8)
         ax.set_xlabel("average-case cost over the family")
+        ax.tick_params(axis="x", labelrotation=30)
         ax.set_ylabel("worst-case cost over the family")
         ax.set_title(lab, fontsize=9)
     if ref is not None:
@@ -402,13 +409,13 @@ def fig_1b(reps: list[dict], path: Path, ref: dict | None = None) -> Path:
     return _save(fig, path, [r["run"] for r in reps])
 
 
-def fig_1c(rrob: dict, wc: dict, base: dict, path: Path) -> Path:
+def fig_1c(rrob: dict, wc: dict, base: dict, path: Path, setting: dict, Qe, Re) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1.1, 1]})
     labels = ["learned\nmax-max", "LMI\n(true)", "LMI\n(certified)", "nominal\nK_H∞", "K_H2"]
     vals = [rrob["worst_case_hinf"]["value"], wc["LMI"]["value"], base["gamma_cert"], wc["Hinf"]["value"], wc["H2"]["value"]]
     colors = ["C2", "C0", "C9", "C1", "C3"]
@@ -416,11 +423,29 @@ def fig_1c(rrob: dict, wc: dict, base: dict, path: Path) -> Path:
     for bar, v in zip(bars, vals):
         ax.text(bar.get_x() + bar.get_width() / 2, v, f"{v:.4f}", ha="center", va="bottom", fontsize=8)
     ax.axhline(base["gamma_min"], color="k", ls=":", lw=0.8, label=f"nominal γ_min = {base['gamma_min']:.4f}")
-    ax.set_ylim(min(vals + [base["gamma_min"]]) * 0.9, max(vals) * 1.05)
+    ax.set_ylim(min(vals + [base["gamma_min"]]) * 0.95, max(vals) * 1.04)
     ax.set_ylabel(f"worst-case H∞ norm over the family ({FAMILY_GRID}×{FAMILY_GRID} grid)")
-    ax.set_title(f"Fig. 1c: sampled max-max objective √L = {rrob['sampled_norm']:.4f} "
+    ax.set_title(f"sampled max-max objective √L = {rrob['sampled_norm']:.4f} "
                  f"({rrob['sampled_vs_true_rel'] * 100:+.2f}% vs its true worst case)", fontsize=9)
     ax.legend(fontsize=8)
+    # where the worst case sits: max over c of the peak gain, as a function of b
+    params = family_params(setting["b_range"], setting["c_range"])
+    om = np.linspace(0.0, math.pi, N_OMEGA)
+    bs = np.unique(params[:, 0])
+    lo = math.inf
+    for K, lab, c in ((np.asarray(rrob["gain_K"]), "learned max-max", "C2"), (base["K_LMI"], "LMI", "C0"),
+                      (base["K_Hinf"], "nominal K_H∞", "C1")):
+        peak = family_freq_gains(K, params, setting["dt"], Qe, Re, om).max(axis=1)
+        curve = [peak[params[:, 0] == b].max() for b in bs]
+        lo = min(lo, min(curve))
+        ax2.plot(bs, curve, color=c, label=lab)
+    ax2.axhline(base["gamma_cert"], color="C9", ls="--", lw=0.8, label=f"LMI certificate {base['gamma_cert']:.4f}")
+    ax2.set_xlabel("input gain b (max over damping c)")
+    ax2.set_ylabel("H∞ norm")
+    ax2.set_ylim(lo - 0.02 * (max(vals[:4]) - lo) - 1e-3, max(vals[:4]) + 0.05 * (max(vals[:4]) - lo) + 1e-3)
+    ax2.legend(fontsize=8)
+    ax2.set_title("worst case over c ∈ [%g, %g] per b" % tuple(setting["c_range"]), fontsize=9)
+    fig.suptitle("Fig. 1c: worst-case disturbance amplification across the uncertain plant family", fontsize=10)
     fig.tight_layout()
     return _save(fig, path, [rrob["run"]])
 
@@ -527,7 +552,7 @@ def _reproduce(ctx) -> dict:
         from e2eqp_cli.runs import RunDir
 
         RunDir(rep["run"]).write_json(Path(rep["run"]) / "report.json", _jsonable(rep))
-    figs.append(fig_1c(rrob, wc, base, figdir / "fig1c_worst_case_hinf.png"))
+    figs.append(fig_1c(rrob, wc, base, figdir / "fig1c_worst_case_hinf.png", s, Qe, Re))
     learned, lmi = rrob["worst_case_hinf"]["value"], wc["LMI"]["value"]
     claims.append({"claim": "max-max learned policy: true worst-case H∞ over the family ≤ the LMI gain's true worst case",
                    "paper": "Fig. 1c: the learned policy minimizes the sampled value, the LMI a certified bound",
