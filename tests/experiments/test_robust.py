@@ -13,8 +13,8 @@ import torch
 
 from e2eqp_cli.baselines import (
     closed_loop,
-    double_integrator,
     dlqr,
+    double_integrator,
     family_grid,
     finite_horizon_gain,
     freq_gain,
@@ -46,16 +46,28 @@ def _exp(spec: str, overrides: list[str]):
 
 def _bank(M: int, discard: int, rho_w: str = "trapezoid_mean") -> list[str]:
     """A bank of M frequencies with a window of 2(M−1) whole periods after `discard` steps."""
-    return [f"disturbance.n_frequencies={M}", f"objective.horizon={discard + 2 * (M - 1)}",
-            f"objective.loss.discard={discard}", f"objective.over_disturbances={rho_w}"]
+    return [
+        f"disturbance.n_frequencies={M}",
+        f"objective.horizon={discard + 2 * (M - 1)}",
+        f"objective.loss.discard={discard}",
+        f"objective.over_disturbances={rho_w}",
+    ]
 
 
 @pytest.mark.parametrize("N", [1, 4, 10])
 def test_policy_gain_equals_riccati_gain(N):
     """K_θ read off the QP policy at the unit vectors equals the N-step Riccati gain for its Q, R, P."""
     Q, R_, P = [[2.0, 0.0], [0.0, 0.5]], 0.3, [[3.0, 1.0], [1.0, 2.0]]
-    ls, exp = _exp("di_h2.yaml", [f"policy.horizon={N}", f"policy.cost.Q={Q}", f"policy.cost.R={R_}",
-                                  f"policy.cost.P={P}", "policy.cost.parametrization=cholesky"])
+    ls, exp = _exp(
+        "di_h2.yaml",
+        [
+            f"policy.horizon={N}",
+            f"policy.cost.Q={Q}",
+            f"policy.cost.R={R_}",
+            f"policy.cost.P={P}",
+            "policy.cost.parametrization=cholesky",
+        ],
+    )
     K = R.policy_gain(exp.policy, 2)
     A, B, _ = double_integrator()
     K_ref = finite_horizon_gain(A, B, np.array(Q), np.array([[R_]]), np.array(P), N)
@@ -94,7 +106,8 @@ def test_sampled_objectives_converge_to_true_squared_norms():
         err2.append(abs(L2 / h2_norm(*cl) ** 2 - 1))
         errinf.append(abs(J.max() / hinf_norm(*cl) ** 2 - 1))
     assert err2[0] > err2[1] > err2[2] and err2[2] < 1e-4 and err2[0] > 1e-2
-    assert errinf[0] > errinf[1] > errinf[2] and errinf[2] < 1.5e-2  # grid step π/64 around the peak
+    # the H∞ error is the grid step π/(M−1) around the peak
+    assert errinf[0] > errinf[1] > errinf[2] and errinf[2] < 1.5e-2
 
 
 def test_family_worst_case_matches_baseline():
@@ -107,7 +120,12 @@ def test_family_worst_case_matches_baseline():
     assert got["value"] == pytest.approx(ref, rel=1e-9)
     assert (got["b"], got["c"]) == pytest.approx(tuple(params[i]))
     # an unstable member makes the worst case infinite
-    assert R.family_worst_hinf(np.array([[-1.0, 1.0]]), (0.7, 1.3), (0.0, 0.5), 0.1, EYE2, EYE1, n=3)["value"] == math.inf
+    assert (
+        R.family_worst_hinf(np.array([[-1.0, 1.0]]), (0.7, 1.3), (0.0, 0.5), 0.1, EYE2, EYE1, n=3)[
+            "value"
+        ]
+        == math.inf
+    )
 
 
 def test_quadratic_costs_against_simulation_and_pipeline():
@@ -124,17 +142,26 @@ def test_quadratic_costs_against_simulation_and_pipeline():
     got = R.quadratic_costs(K, np.array([[0.8, 0.3]]), 0.1, EYE2, EYE1, np.outer(x0, x0))
     assert got[0] == pytest.approx(J, rel=1e-10)
 
-    ls, exp = _exp("di_entropic.yaml", ["objective.horizon=300", "train.rollouts=8", "train.plants=2"])
+    ls, exp = _exp(
+        "di_entropic.yaml", ["objective.horizon=300", "train.rollouts=8", "train.plants=2"]
+    )
     Kp = R.policy_gain(exp.policy, 2)
     _, Jp = R.sampled_objective(exp, ls.spec)
     from e2eqp_cli.sampling import sample_batch
 
-    b = sample_batch(ls.spec, exp.plant, n_plants=2, n_rollouts=8, T=1, gen=torch.Generator().manual_seed(ls.spec.seed))
+    b = sample_batch(
+        ls.spec,
+        exp.plant,
+        n_plants=2,
+        n_rollouts=8,
+        T=1,
+        gen=torch.Generator().manual_seed(ls.spec.seed),
+    )
     x0s = b.x0.numpy().reshape(4, 8, 2)
     params = np.stack([b.p["input_gain"].numpy(), b.p["damping"].numpy()], 1).reshape(4, 8, 2)[:, 0]
     for i in range(4):
         S = x0s[i].T @ x0s[i] / 8
-        ref = R.quadratic_costs(Kp, params[i:i + 1], 0.1, EYE2, EYE1, S)[0]
+        ref = R.quadratic_costs(Kp, params[i : i + 1], 0.1, EYE2, EYE1, S)[0]
         assert Jp[i].mean() == pytest.approx(ref, rel=1e-6)
 
 
@@ -143,7 +170,9 @@ def test_common_initial_states_are_shared_by_the_plants():
 
     for common in (True, False):
         ls, exp = _exp("di_entropic.yaml", [f"initial_state.common={str(common).lower()}"])
-        b = sample_batch(ls.spec, exp.plant, n_plants=3, n_rollouts=5, T=2, gen=torch.Generator().manual_seed(0))
+        b = sample_batch(
+            ls.spec, exp.plant, n_plants=3, n_rollouts=5, T=2, gen=torch.Generator().manual_seed(0)
+        )
         x0 = b.x0.reshape(9, 5, 2)
         assert bool((x0 == x0[:1]).all()) is common
         assert len(set(b.p["input_gain"].reshape(9, 5)[:, 0].tolist())) == 3  # the 3×3 grid
@@ -152,7 +181,9 @@ def test_common_initial_states_are_shared_by_the_plants():
 def test_second_moment_and_errors():
     ls = load_spec(SPECS / "di_entropic.yaml")
     np.testing.assert_allclose(R.second_moment(ls.spec.initial_state), np.eye(2) / 3, rtol=1e-12)
-    ls2 = load_spec(SPECS / "di_entropic.yaml", ["initial_state.states.position={loguniform: [0.1, 1]}"])
+    ls2 = load_spec(
+        SPECS / "di_entropic.yaml", ["initial_state.states.position={loguniform: [0.1, 1]}"]
+    )
     with pytest.raises(ValueError, match="no closed-form second moment for `loguniform`"):
         R.second_moment(ls2.spec.initial_state)
     ls3 = load_spec(SPECS / "di_h2.yaml", ["plant.kind=mass_spring_damper", "plant.params={}"])
@@ -176,7 +207,11 @@ def test_specs_see_the_family_and_the_worst_frequencies():
         assert (sp.objective.horizon - sp.objective.loss.discard) % (2 * (Mh - 1)) == 0
     assert ls.spec.plant.sampling == "grid"
     ent = load_spec(SPECS / "di_entropic.yaml").spec
-    assert ent.sweep.path == "objective.over_plants.beta" and min(ent.sweep.values) <= 0.01 and max(ent.sweep.values) >= 10
+    assert (
+        ent.sweep.path == "objective.over_plants.beta"
+        and min(ent.sweep.values) <= 0.01
+        and max(ent.sweep.values) >= 10
+    )
 
 
 def test_a_few_iterations_move_the_h2_objective_down(tmp_path):
@@ -184,7 +219,10 @@ def test_a_few_iterations_move_the_h2_objective_down(tmp_path):
     report.json has the gain, the true norms and a gain history replayed from metrics.jsonl."""
     from e2eqp_cli.train import run_training
 
-    ls = load_spec(SPECS / "di_h2.yaml", _bank(9, 60) + ["train.iterations=4", "train.lr=0.1", "log.rollouts=0"])
+    ls = load_spec(
+        SPECS / "di_h2.yaml",
+        _bank(9, 60) + ["train.iterations=4", "train.lr=0.1", "log.rollouts=0"],
+    )
     res = run_training(ls, tmp_path)
     rows = [json.loads(line) for line in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in rows if "loss" in r]
@@ -197,5 +235,7 @@ def test_a_few_iterations_move_the_h2_objective_down(tmp_path):
     assert np.linalg.norm(Ks[-1] - K2) < np.linalg.norm(Ks[0] - K2)
     on_disk = json.loads((res.run_dir / "report.json").read_text())
     np.testing.assert_allclose(on_disk["gain_K"], rep["gain_K"])
-    assert on_disk["h2_norm"] == pytest.approx(h2_norm(*closed_loop(A, B, Bw, np.asarray(rep["gain_K"]), EYE2, EYE1)))
+    assert on_disk["h2_norm"] == pytest.approx(
+        h2_norm(*closed_loop(A, B, Bw, np.asarray(rep["gain_K"]), EYE2, EYE1))
+    )
     assert on_disk["hinf_norm"] > on_disk["h2_norm"]
