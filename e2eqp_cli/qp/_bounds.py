@@ -23,6 +23,8 @@ v_j = w_i / c_j for the row j = c_j e_iᵀ that holds variable i.
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 
 from e2eqp_cli.qp._checks import QPData
@@ -32,18 +34,19 @@ from e2eqp_cli.qp.solver import residuals
 class BoundStructure:
     """Rows of a shared G that are c_j e_{col_j}ᵀ; per-member bounds lo, hi (M, n) from h."""
 
-    def __init__(self, d: QPData, col, coef, LH):
+    def __init__(self, d: QPData, col, coef, hf):
         self.col, self.coef = col, coef
         M, n = d.M, d.n
         dt, dev = d.q.dtype, d.q.device
-        self.up = coef > 0
+        self.up = up = coef > 0
         bnd = d.h / coef
         self.lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
         self.hi = torch.full((M, n), float("inf"), dtype=dt, device=dev)
-        self.hi[:, col[self.up]] = bnd[:, self.up]
-        self.lo[:, col[~self.up]] = bnd[:, ~self.up]
-        self.LH = LH  # Cholesky factor of a shared H, or None
+        self.hi[:, col[up]] = bnd[:, up]
+        self.lo[:, col[~up]] = bnd[:, ~up]
         self.shared = d.H.dim() == 2
+        # shared H: its Cholesky factor, H⁻¹ and the stacked pair [H, H⁻¹] (None when batched)
+        self.LH, self.Hinv, self.X2, self.Lmax = hf if self.shared else (None, None, None, None)
         # members whose box is not strictly nonempty (lo ≥ hi) take the general path
         self.eligible = (self.lo < self.hi).all(-1)
 
@@ -59,48 +62,91 @@ class BoundStructure:
         return a_lo, a_hi
 
 
-def bound_structure(d: QPData):
-    """A BoundStructure for bound-only QPs with positive-definite H, else None."""
-    if d.E is not None or d.G is None or d.G.dim() != 2:
-        return None
-    G = d.G
+class _Memo:
+    """What was derived from one tensor, reused while it is the same object, unmodified.
+
+    Keyed on the object itself (a weak reference, so a freed tensor whose memory is reused is
+    never mistaken for it) and its version counter (bumped by every in-place change). Holds
+    only detached results: the autograd graph through H or G is never cached.
+    """
+
+    def __init__(self):
+        self.ref, self.version, self.value = None, None, None
+
+    def get(self, x, make):
+        if self.ref is not None and self.ref() is x and self.version == x._version:
+            return self.value
+        value = make(x.detach())
+        try:
+            self.ref, self.version, self.value = weakref.ref(x), x._version, value
+        except TypeError:
+            self.ref = None
+        return value
+
+
+_G_MEMO, _H_MEMO = _Memo(), _Memo()
+
+
+def _g_structure(G):
+    """(col, coef) when every row of G is c_j e_{col_j}ᵀ with ≤ one upper and one lower row per
+    variable, else None."""
     nz = G != 0
     if not bool((nz.sum(1) == 1).all()):
         return None
     col = nz.to(torch.int64).argmax(1)
     coef = G.gather(1, col[:, None]).squeeze(1)
-    n = d.n
+    n = G.shape[1]
     if bool((torch.bincount(col[coef > 0], minlength=n) > 1).any()) or bool((torch.bincount(col[coef < 0], minlength=n) > 1).any()):
         return None
-    L, info = torch.linalg.cholesky_ex(d.H)
-    if not bool((info == 0).all()):
+    return col, coef
+
+
+def _h_factor(H):
+    """(L, H⁻¹, [H, H⁻¹], λ_max(H)) of a positive-definite shared H, else None."""
+    L, info = torch.linalg.cholesky_ex(H)
+    if int(info) != 0:
         return None
-    return BoundStructure(d, col, coef, L if d.H.dim() == 2 else None)
+    Hinv = torch.cholesky_inverse(L)
+    Hinv = 0.5 * (Hinv + Hinv.T)
+    return L, Hinv, torch.stack([H, Hinv]), float(torch.linalg.eigvalsh(H)[-1])
+
+
+def bound_structure(d: QPData):
+    """A BoundStructure for bound-only QPs with positive-definite H, else None."""
+    if d.E is not None or d.G is None or d.G.dim() != 2:
+        return None
+    gs = _G_MEMO.get(d.G, _g_structure)
+    if gs is None:
+        return None
+    if d.H.dim() == 2:
+        hf = _H_MEMO.get(d.H, _h_factor)
+        if hf is None:
+            return None
+    else:
+        hf = None
+        if not bool((torch.linalg.cholesky_ex(d.H)[1] == 0).all()):
+            return None
+    return BoundStructure(d, gs[0], gs[1], hf)
 
 
 def _hmv(H, x):
     return x @ H if H.dim() == 2 else torch.matmul(H, x.unsqueeze(-1)).squeeze(-1)
 
 
-def _compress(sel):
-    """Indices (k, kk) of the selected variables first (distinct, padded with unselected ones)
-    and the validity mask (k, kk), kk = the largest count."""
-    cnt = sel.sum(-1)
-    kk = int(cnt.max())
-    idx = torch.argsort((~sel).to(torch.int8), dim=1, stable=True)[:, :kk]
-    valid = torch.arange(kk, device=sel.device) < cnt[:, None]
-    return idx, valid
-
-
 def _gather_sq(H, idx, valid):
-    """H[idx, idx] per member, identity on padded slots."""
+    """H[idx, idx] per member (H shared or batched), identity on padded slots."""
     if H.dim() == 2:
         P = H[idx.unsqueeze(-1), idx.unsqueeze(-2)]
     else:
         P = torch.gather(torch.gather(H, 1, idx.unsqueeze(-1).expand(-1, -1, H.shape[-1])), 2,
                          idx.unsqueeze(-2).expand(-1, idx.shape[1], -1))
-    vf = valid.to(H.dtype)
-    return P * (vf.unsqueeze(-1) * vf.unsqueeze(-2)) + torch.diag_embed(1.0 - vf)
+    return _pad_identity(P, valid)
+
+
+def _pad_identity(P, valid):
+    P = P.masked_fill(~(valid.unsqueeze(-1) & valid.unsqueeze(-2)), 0.0)
+    P.diagonal(dim1=-2, dim2=-1).add_(~valid)
+    return P
 
 
 class SetFactor:
@@ -108,65 +154,90 @@ class SetFactor:
 
     A member with |F| ≤ |A| (or a batched H) factors the reduced |F|×|F| matrix H_FF; one with
     |A| < |F| and a shared H factors the |A|×|A| Schur complement (H⁻¹)_AA instead:
-    z = H⁻¹r + (H⁻¹)_{:,A} ν with (H⁻¹)_AA ν = zb_A − (H⁻¹r)_A. Sizes are padded to the
-    largest count in each group (identity on padded slots).
+    z = H⁻¹r + (H⁻¹)_{:,A} ν with (H⁻¹)_AA ν = zb_A − (H⁻¹r)_A. Both kinds share one padded
+    batched factorization (size: the largest min(|A|, |F|); identity on padded slots), gathered
+    from the stacked pair X2 = [H, H⁻¹] with one index per member.
     """
 
-    def __init__(self, H, Hinv, held, rows):
-        self.H, self.Hinv, self.held, self.rows = H, Hinv, held, rows
-        nf = (~held).sum(-1)
-        useF = (nf <= held.shape[1] - nf) if Hinv is not None else torch.ones_like(nf, dtype=torch.bool)
-        self.parts = []
-        self.ok = torch.ones(held.shape[0], dtype=torch.bool, device=held.device)
-        for kind, sel_m in (("F", useF), ("A", ~useF)):
-            if not bool(sel_m.any()):
-                continue
-            mi = torch.nonzero(sel_m).squeeze(1)
-            sub = ~held[mi] if kind == "F" else held[mi]
-            if not bool(sub.any()):  # nothing to solve for: z = zb (F empty) or z = H⁻¹r (A empty)
-                self.parts.append((kind, mi, None, None, None))
-                continue
-            idx, valid = _compress(sub)
-            Hs = H if H.dim() == 2 else H[rows[mi]]
-            P = _gather_sq(Hs if kind == "F" else Hinv, idx, valid)
-            L, info = torch.linalg.cholesky_ex(P)
-            self.ok[mi] = info == 0
-            self.parts.append((kind, mi, idx, valid, L))
+    def __init__(self, H, Hinv, X2, held, rows):
+        self.H, self.Hinv, self.X2, self.held, self.rows = H, Hinv, X2, held, rows
+        k, n = held.shape
+        nh = held.sum(-1)
+        if Hinv is not None:
+            useA = 2 * nh < n
+            sel = held == useA.unsqueeze(-1)  # A for useA members, F for the others
+            cnt = torch.where(useA, nh, n - nh)
+            na = int(useA.sum())
+            self.anyA, self.anyF = na > 0, na < k
+        else:
+            useA, sel, cnt = None, ~held, n - nh
+            self.anyA, self.anyF = False, True
+        self.useA = useA
+        kk = int(cnt.max()) if k else 0
+        self.L = None
+        self.ok = torch.ones(k, dtype=torch.bool, device=held.device)
+        if kk == 0:
+            return
+        self.idx = idx = torch.argsort((~sel).to(torch.int8), dim=1, stable=True)[:, :kk]
+        valid = torch.arange(kk, device=held.device) < cnt.unsqueeze(-1)
+        if Hinv is not None:
+            P = _pad_identity(X2[useA.to(torch.long)[:, None, None], idx.unsqueeze(-1), idx.unsqueeze(-2)], valid)
+        else:
+            P = _gather_sq(H if H.dim() == 2 else H[rows], idx, valid)
+        self.L, info = torch.linalg.cholesky_ex(P)
+        self.ok = info == 0
+        self.vf = valid.to(P.dtype)
+
+    def take(self, keep):
+        """The factor restricted to the members `keep` (a bool mask over `rows`)."""
+        f = SetFactor.__new__(SetFactor)
+        f.H, f.Hinv, f.X2 = self.H, self.Hinv, self.X2
+        f.held, f.rows, f.ok = self.held[keep], self.rows[keep], self.ok[keep]
+        f.useA = None if self.useA is None else self.useA[keep]
+        f.anyA, f.anyF, f.L = self.anyA, self.anyF, self.L
+        if self.L is not None:
+            f.idx, f.vf, f.L = self.idx[keep], self.vf[keep], self.L[keep]
+        return f
 
     def solve(self, r, zb):
         """r, zb: (k, n) for the members `rows` (in that order)."""
-        z = torch.empty_like(r)
-        H = self.H if self.H.dim() == 2 else self.H[self.rows]
-        for kind, mi, idx, valid, L in self.parts:
-            rr, zz = r[mi], zb[mi]
-            if kind == "F":
-                Hm = H if H.dim() == 2 else H[mi]
-                if idx is None:
-                    z[mi] = zz
-                    continue
-                rhs = (rr - _hmv(Hm, zz)).gather(1, idx) * valid
-                y = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-                z[mi] = zz.scatter(1, idx, torch.where(valid, y, zz.gather(1, idx)))
+        held, Hinv = self.held, self.Hinv
+        if Hinv is None:
+            H = self.H if self.H.dim() == 2 else self.H[self.rows]
+            if self.L is None:
+                return zb.clone()
+            full = r - _hmv(H, zb)
+        else:
+            z0 = r @ Hinv if self.anyA or self.L is None else None
+            if self.L is None:
+                return torch.where(held, zb, z0)
+            if not self.anyA:
+                full = r - zb @ self.H
+            elif not self.anyF:
+                full = zb - z0
             else:
-                z0 = rr @ self.Hinv
-                if idx is None:
-                    z[mi] = z0
-                    continue
-                rhs = (zz - z0).gather(1, idx) * valid
-                nu = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1) * valid
-                zm = z0 + torch.bmm(nu.unsqueeze(1), self.Hinv[idx]).squeeze(1)
-                z[mi] = torch.where(self.held[mi], zz, zm)
-        return z
+                full = torch.where(self.useA.unsqueeze(-1), zb - z0, r - zb @ self.H)
+        rhs = full.gather(1, self.idx) * self.vf
+        y = torch.cholesky_solve(rhs.unsqueeze(-1), self.L).squeeze(-1) * self.vf
+        s = torch.zeros_like(r).scatter_(1, self.idx, y)
+        if not self.anyA:
+            return torch.where(held, zb, s)
+        zA = torch.addmm(z0, s, Hinv)
+        if not self.anyF:
+            return torch.where(held, zb, zA)
+        return torch.where(held, zb, torch.where(self.useA.unsqueeze(-1), zA, s))
 
 
 class BoundFactor:
     """The factors of the final sets, as a list of (members, SetFactor) from the iterations."""
 
-    def __init__(self, bs: BoundStructure, H, Hinv, held, M):
-        self.bs, self.H, self.Hinv, self.held, self.M = bs, H, Hinv, held, M
+    def __init__(self, bs: BoundStructure, H, Hinv, X2, held, M):
+        self.bs, self.H, self.Hinv, self.X2, self.held, self.M = bs, H, Hinv, X2, held, M
         self.pieces = []
 
     def solve(self, r, zb):
+        if len(self.pieces) == 1 and self.pieces[0][0].numel() == self.M:
+            return self.pieces[0][1].solve(r, zb)
         z = torch.full_like(r, float("nan"))
         for rows, f in self.pieces:
             z[rows] = f.solve(r[rows], zb[rows])
@@ -183,8 +254,8 @@ class BoundFactor:
                 if bool(k.all()):
                     keep.append((rows, f))
                 elif bool(k.any()):
-                    keep.append((rows[k], SetFactor(self.H, self.Hinv, held[rows[k]], rows[k])))
-            keep.append((idx, SetFactor(self.H, self.Hinv, held[idx], idx)))
+                    keep.append((rows[k], f.take(k)))
+            keep.append((idx, SetFactor(self.H, self.Hinv, self.X2, held[idx], idx)))
             self.pieces, self.held = keep, held
 
     def adjoint(self, gz, active):
@@ -204,69 +275,101 @@ class BoundFactor:
         return u, v
 
 
+FISTA_STEPS = 20  # accelerated projected-gradient steps of the cold start (0: none)
+
+
+def _cold_start(H, q, Hinv, Lmax, lo, hi):
+    """A guess of the active set: FISTA (projected gradient with Nesterov momentum, step 1/λ_max(H))
+    from the clamped unconstrained minimizer; a variable is held where the iterate sits on a
+    bound and the gradient pushes outward. Only a guess: the active-set iteration verifies it."""
+    x = torch.clamp(-(q @ Hinv), lo, hi)
+    y, t, step = x, 1.0, -1.0 / Lmax
+    for _ in range(FISTA_STEPS):
+        xn = torch.clamp(torch.addmm(q, y, H).mul_(step).add_(y), lo, hi)
+        tn = 0.5 * (1.0 + (1.0 + 4.0 * t * t) ** 0.5)
+        y = torch.add(xn, xn - x, alpha=(t - 1.0) / tn)
+        x, t = xn, tn
+    g = torch.addmm(q, x, H)
+    return (x <= lo) & (g > 0), (x >= hi) & (g < 0)
+
+
 def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor."""
-    M, n, m = d.M, d.n, d.m
+    M, n = d.M, d.n
     H, q = d.H, d.q
     dt, dev = q.dtype, q.device
     lo, hi = bs.lo, bs.hi
     noise = 100 * torch.finfo(dt).eps
+    lo_s, hi_s = noise * (1 + lo.abs()), noise * (1 + hi.abs())
+    Hinv, X2 = bs.Hinv, bs.X2
     if warm is not None:
         a_lo, a_hi = bs.vars_from_rows(warm, n)
         clash = a_lo & a_hi
         a_lo, a_hi = a_lo & ~clash, a_hi & ~clash
+    elif Hinv is not None:
+        a_lo, a_hi = _cold_start(H, q, Hinv, bs.Lmax, lo, hi)
     else:
         a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
         a_hi = torch.zeros_like(a_lo)
-    lo_s, hi_s = noise * (1 + lo.abs()), noise * (1 + hi.abs())
     qmax = q.abs().amax(-1, keepdim=True)
+    fac = BoundFactor(bs, H, Hinv, X2, a_lo | a_hi, M)
+    # per-member data of the members still iterating, compacted together
+    full_m = bool(bs.eligible.all())
+    work = torch.arange(M, device=dev) if full_m else torch.nonzero(bs.eligible).squeeze(1)
+    pack = torch.stack([q, lo, hi, lo_s, hi_s, qmax.expand(-1, n)], 1)
+    if not full_m:
+        pack = pack[work]
+    al, ah = a_lo[work], a_hi[work]
     z = torch.zeros_like(q)
     iters = torch.zeros(M, dtype=torch.long, device=dev)
     conv = torch.zeros(M, dtype=torch.bool, device=dev)
-    Hinv = torch.cholesky_inverse(bs.LH) if bs.shared else None
-    if Hinv is not None:
-        Hinv = 0.5 * (Hinv + Hinv.T)
-    fac = BoundFactor(bs, H, Hinv, a_lo | a_hi, M)
-    work = torch.nonzero(bs.eligible).squeeze(1)
-    last = None
-    for it in range(max_iter if work.numel() else 0):
-        full = work.numel() == M
-        pick = (lambda x: x) if full else (lambda x: x[work])
-        al, ah = pick(a_lo), pick(a_hi)
+    done = torch.zeros(work.numel(), dtype=torch.bool, device=dev)  # of the current work list
+    sf = None
+    its = 0
+    for its in range(1, (max_iter if work.numel() else 0) + 1):
+        qw, low, hiw, los, his, qmw = pack.unbind(1)
         held = al | ah
-        qw, low, hiw = pick(q), pick(lo), pick(hi)
-        zb = torch.where(al, low, torch.where(ah, hiw, torch.zeros_like(qw)))
-        sf = SetFactor(H, Hinv, held, work)
+        zb = torch.where(al, low, torch.where(ah, hiw, 0.0))
+        sf = SetFactor(H, Hinv, X2, held, work)
         zw = sf.solve(-qw, zb)
-        mu = -(_hmv(H if H.dim() == 2 else pick(H), zw) + qw)  # Σ_j c_j λ_j per variable
-        ls = noise * (1 + (mu * held).abs().amax(-1, keepdim=True) + pick(qmax))
-        n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > pick(hi_s)))
-        n_lo = torch.where(al, mu < ls, ~ah & (low - zw > pick(lo_s)))
+        mu = -(_hmv(H if H.dim() == 2 else H[work], zw) + qw)  # Σ_j c_j λ_j per variable
+        ls = noise * (1 + (mu.abs() * held).amax(-1, keepdim=True) + qmw[:, :1])
+        n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > his))
+        n_lo = torch.where(al, mu < ls, ~ah & (low - zw > los))
         stop = sf.ok & (n_hi == ah).all(-1) & (n_lo == al).all(-1)
-        iters[work] += 1
-        z[work] = zw
-        conv[work] = stop
-        if bool(stop.all()):
-            last = sf if it == 0 else None
+        done = done | stop
+        nd = int(done.sum())
+        if nd == work.numel():
+            z[work] = zw
             break
-        keep = ~stop
-        a_hi[work[keep]] = n_hi[keep]
-        a_lo[work[keep]] = n_lo[keep]
-        work = work[keep]
-    if last is not None and work.numel() == M:
-        fac.pieces.append((work, last))
-    elif bool(conv.any()):
-        # one factorization of every converged member's final set (for refinement and backward)
-        cidx = torch.nonzero(conv).squeeze(1)
-        fac.pieces.append((cidx, SetFactor(H, Hinv, (a_lo | a_hi)[cidx], cidx)))
+        # members that stopped keep their set (their solve is repeated, not re-decided)
+        ah = torch.where(done.unsqueeze(-1), ah, n_hi)
+        al = torch.where(done.unsqueeze(-1), al, n_lo)
+        if 2 * nd >= work.numel():
+            # compact: the finished members leave with their factor
+            fin = torch.nonzero(done).squeeze(1)
+            z[work[fin]] = zw[fin]
+            conv[work[fin]] = True
+            iters[work] = its
+            fac.pieces.append((work[fin], sf.take(done)))
+            a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
+            keep = ~done
+            work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
+    if sf is not None:
+        z[work] = zw
+        conv[work] = done
+        iters[work] = its
+        a_lo[work], a_hi[work] = al, ah
+        # every finished member of this list kept its set since it finished: sf is its factor
+        # (members that did not finish are unverified and go to the general path)
+        fac.pieces.append((work, sf))
     held = a_lo | a_hi
     fac.held = held
     if fac.pieces:
         # one step of iterative refinement on the final sets
-        cidx = torch.nonzero(conv).squeeze(1)
-        res = (-q[cidx] - _hmv(H if H.dim() == 2 else H[cidx], z[cidx])) * ~held[cidx]
-        dz = torch.nan_to_num(fac.solve(torch.zeros_like(q).index_copy(0, cidx, res), torch.zeros_like(q)), nan=0.0)
-        z = z + dz * conv[:, None]
+        res = (-q - _hmv(H, z)) * ~held
+        dz = torch.nan_to_num(fac.solve(res, torch.zeros_like(q)), nan=0.0)
+        z = z + dz * conv.unsqueeze(-1)
     mu = -(_hmv(H, z) + q)
     active = bs.rows_from_vars(a_lo, a_hi)
     lam = (mu[:, bs.col] / bs.coef) * active

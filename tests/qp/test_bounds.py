@@ -4,6 +4,7 @@ import pytest
 import torch
 from reference import batch_reference
 
+import e2eqp_cli.qp._bounds as _bounds
 import e2eqp_cli.qp.layer as layer
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, solve_qp
 from e2eqp_cli.qp._bounds import bound_structure
@@ -100,7 +101,12 @@ def test_gradcheck_batched_h_and_per_member_bounds():
 
 def test_warm_start_converges_in_one_iteration_and_bad_warm_start_is_verified():
     H, q, G, h = _mpc(32, seed=5)
-    z0, info0 = solve_qp(H, q, G, h, return_info=True)
+    steps = _bounds.FISTA_STEPS
+    _bounds.FISTA_STEPS = 0  # the plain cold start (unconstrained violations), which iterates
+    try:
+        z0, info0 = solve_qp(H, q, G, h, return_info=True)
+    finally:
+        _bounds.FISTA_STEPS = steps
     z1, info1 = solve_qp(H, q + 1e-10, G, h, warm_start=info0.active, return_info=True)
     assert (info1.iterations == 1).all() and (info0.iterations > 1).any()
     assert (z1 - z0).abs().max() <= 1e-9
