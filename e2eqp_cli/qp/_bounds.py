@@ -23,11 +23,9 @@ v_j = w_i / c_j for the row j = c_j e_iᵀ that holds variable i.
 
 from __future__ import annotations
 
-import weakref
-
 import torch
 
-from e2eqp_cli.qp._checks import QPData
+from e2eqp_cli.qp._checks import QPData, _Memo
 from e2eqp_cli.qp.solver import residuals
 
 
@@ -46,7 +44,7 @@ class BoundStructure:
         self.lo[:, col[~up]] = bnd[:, ~up]
         self.shared = d.H.dim() == 2
         # shared H: its Cholesky factor, H⁻¹ and the stacked pair [H, H⁻¹] (None when batched)
-        self.LH, self.Hinv, self.X2, self.Lmax = hf if self.shared else (None, None, None, None)
+        self.LH, self.Hinv, self.X2, self.Lmax, self.W = hf if self.shared else (None,) * 5
         # members whose box is not strictly nonempty (lo ≥ hi) take the general path
         self.eligible = (self.lo < self.hi).all(-1)
 
@@ -60,28 +58,6 @@ class BoundStructure:
         a_hi[:, self.col[self.up]] = rows[:, self.up]
         a_lo[:, self.col[~self.up]] = rows[:, ~self.up]
         return a_lo, a_hi
-
-
-class _Memo:
-    """What was derived from one tensor, reused while it is the same object, unmodified.
-
-    Keyed on the object itself (a weak reference, so a freed tensor whose memory is reused is
-    never mistaken for it) and its version counter (bumped by every in-place change). Holds
-    only detached results: the autograd graph through H or G is never cached.
-    """
-
-    def __init__(self):
-        self.ref, self.version, self.value = None, None, None
-
-    def get(self, x, make):
-        if self.ref is not None and self.ref() is x and self.version == x._version:
-            return self.value
-        value = make(x.detach())
-        try:
-            self.ref, self.version, self.value = weakref.ref(x), x._version, value
-        except TypeError:
-            self.ref = None
-        return value
 
 
 _G_MEMO, _H_MEMO = _Memo(), _Memo()
@@ -102,13 +78,15 @@ def _g_structure(G):
 
 
 def _h_factor(H):
-    """(L, H⁻¹, [H, H⁻¹], λ_max(H)) of a positive-definite shared H, else None."""
+    """(L, H⁻¹, [H, H⁻¹], λ_max(H), I − H/λ_max) of a positive-definite shared H, else None."""
     L, info = torch.linalg.cholesky_ex(H)
     if int(info) != 0:
         return None
     Hinv = torch.cholesky_inverse(L)
     Hinv = 0.5 * (Hinv + Hinv.T)
-    return L, Hinv, torch.stack([H, Hinv]), float(torch.linalg.eigvalsh(H)[-1])
+    Lmax = float(torch.linalg.eigvalsh(H)[-1])
+    W = torch.eye(H.shape[0], dtype=H.dtype, device=H.device) - H / Lmax
+    return L, Hinv, torch.stack([H, Hinv]), Lmax, W
 
 
 def bound_structure(d: QPData):
@@ -276,25 +254,31 @@ class BoundFactor:
 
 
 FISTA_STEPS = 20  # accelerated projected-gradient steps of the cold start (0: none)
+WARM_FISTA = True  # a warm start seeds those steps (its held variables on their bounds)
 
 
-def _cold_start(H, q, Hinv, Lmax, lo, hi):
+def _cold_start(H, q, Hinv, W, Lmax, lo, hi, a_lo=None, a_hi=None):
     """A guess of the active set: FISTA (projected gradient with Nesterov momentum, step 1/λ_max(H))
     from the clamped unconstrained minimizer; a variable is held where the iterate sits on a
-    bound and the gradient pushes outward. Only a guess: the active-set iteration verifies it."""
+    bound and the gradient pushes outward. Only a guess: the active-set iteration verifies it.
+    A gradient step is y − (Hy + q)/λ_max = y W − q/λ_max with W = I − H/λ_max (shared)."""
     x = torch.clamp(-(q @ Hinv), lo, hi)
-    y, t, step = x, 1.0, -1.0 / Lmax
+    if a_lo is not None:  # a warm start: its held variables start on their bounds
+        x = torch.where(a_lo, lo, torch.where(a_hi, hi, x))
+    qs = q * (-1.0 / Lmax)
+    y, t = x, 1.0
     for _ in range(FISTA_STEPS):
-        xn = torch.clamp(torch.addmm(q, y, H).mul_(step).add_(y), lo, hi)
+        xn = torch.clamp(torch.addmm(qs, y, W), lo, hi)
         tn = 0.5 * (1.0 + (1.0 + 4.0 * t * t) ** 0.5)
-        y = torch.add(xn, xn - x, alpha=(t - 1.0) / tn)
+        y = torch.lerp(x, xn, 1.0 + (t - 1.0) / tn)  # xn + β (xn − x)
         x, t = xn, tn
     g = torch.addmm(q, x, H)
     return (x <= lo) & (g > 0), (x >= hi) & (g < 0)
 
 
 def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
-    """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor."""
+    """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
+    the residuals (pres, dres) of (z, lam)."""
     M, n = d.M, d.n
     H, q = d.H, d.q
     dt, dev = q.dtype, q.device
@@ -306,8 +290,10 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
         a_lo, a_hi = bs.vars_from_rows(warm, n)
         clash = a_lo & a_hi
         a_lo, a_hi = a_lo & ~clash, a_hi & ~clash
+        if Hinv is not None and WARM_FISTA:
+            a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, a_lo, a_hi)
     elif Hinv is not None:
-        a_lo, a_hi = _cold_start(H, q, Hinv, bs.Lmax, lo, hi)
+        a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi)
     else:
         a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
         a_hi = torch.zeros_like(a_lo)
@@ -373,7 +359,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     mu = -(_hmv(H, z) + q)
     active = bs.rows_from_vars(a_lo, a_hi)
     lam = (mu[:, bs.col] / bs.coef) * active
-    pres, dres = residuals(d, z, lam.clamp(min=0), z.new_zeros(M, 0))
-    ok = conv & bs.eligible & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
-    ok = ok & (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
-    return z, lam.clamp(min=0), active, iters, ok, fac
+    sign_ok = (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
+    lam = lam.clamp(min=0)
+    pres, dres = residuals(d, z, lam, z.new_zeros(M, 0))
+    ok = conv & bs.eligible & sign_ok & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
+    return z, lam, active, iters, ok, fac, (pres, dres)

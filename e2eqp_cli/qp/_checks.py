@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -48,6 +50,31 @@ class QPData:
                       pick(self.E, 3), pick(self.b, 2))
 
 
+class _Memo:
+    """What was derived from one tensor, reused while it is the same object, unmodified.
+
+    Keyed on the object itself (a weak reference, so a freed tensor whose memory is reused is
+    never mistaken for it) and its version counter (bumped by every in-place change). Holds
+    only detached results: the autograd graph through the tensor is never cached.
+    """
+
+    def __init__(self):
+        self.ref, self.version, self.value = None, None, None
+
+    def get(self, x, make):
+        if self.ref is not None and self.ref() is x and self.version == x._version:
+            return self.value
+        value = make(x.detach())
+        try:
+            self.ref, self.version, self.value = weakref.ref(x), x._version, value
+        except TypeError:
+            self.ref = None
+        return value
+
+
+_H_CHECKED, _G_CHECKED = _Memo(), _Memo()
+
+
 def _shape(x: torch.Tensor) -> str:
     return str(tuple(x.shape))
 
@@ -62,6 +89,10 @@ def _check_tensor(name: str, x, ref: torch.Tensor) -> None:
 
 
 def _check_finite(name: str, x: torch.Tensor) -> None:
+    # a finite sum means every entry is finite (a NaN or inf entry makes the sum NaN or inf);
+    # a non-finite sum (an entry, or an overflow) takes the entrywise check
+    if math.isfinite(float(x.detach().sum())):
+        return
     if not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name}: contains NaN or inf (shape {_shape(x)})")
 
@@ -82,6 +113,16 @@ def _vector(name: str, v, mat: str, r: int, M: int) -> torch.Tensor:
     if v.dim() == 2 and v.shape == (M, r):
         return v
     raise ShapeError(f"{name}: expected (M, {r}) or ({r},) with M={M} (from q) and {r} rows of {mat}, got {_shape(v)}")
+
+
+def _check_h(H: torch.Tensor) -> bool:
+    _check_finite("H", H)
+    scale = H.abs().amax()
+    asym = (H - H.transpose(-1, -2)).abs().amax()
+    rtol = 1e-8 if H.dtype == torch.float64 else 1e-5
+    if bool(asym > rtol * (1 + scale)):
+        raise ValueError(f"H: expected a symmetric matrix, got max |H - Hᵀ| = {float(asym):.3g} (shape {_shape(H)})")
+    return True
 
 
 def validate(H, q, G, h, E, b, warm_start) -> QPData:
@@ -115,14 +156,13 @@ def validate(H, q, G, h, E, b, warm_start) -> QPData:
         b = _vector("b", b, "E", E.shape[-2], M)
         if E.shape[-2] == 0:
             E = b = None
-    for name, x in (("H", H), ("q", q), ("G", G), ("h", h), ("E", E), ("b", b)):
+    # H and G are often the same tensors call after call (a rollout): their checks are memoized
+    _H_CHECKED.get(H, _check_h)
+    if G is not None:
+        _G_CHECKED.get(G, lambda x: _check_finite("G", x))
+    for name, x in (("q", q), ("h", h), ("E", E), ("b", b)):
         if x is not None:
             _check_finite(name, x)
-    scale = H.abs().amax()
-    asym = (H - H.transpose(-1, -2)).abs().amax()
-    rtol = 1e-8 if H.dtype == torch.float64 else 1e-5
-    if bool(asym > rtol * (1 + scale)):
-        raise ValueError(f"H: expected a symmetric matrix, got max |H - Hᵀ| = {float(asym):.3g} (shape {_shape(H)})")
     if warm_start is not None:
         m = 0 if G is None else G.shape[-2]
         if not isinstance(warm_start, torch.Tensor) or warm_start.dtype != torch.bool:

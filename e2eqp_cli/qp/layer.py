@@ -83,6 +83,7 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
         tol = max(tol, 1e-5)
     st = _State()
     st.d, st.sep, st.kkt, st.bfac, st.rest, st.rho = d, None, None, None, None, 0.0
+    pres_dres = None
 
     sep = separable_structure(d)
     bs = bound_structure(d) if sep is None and BOUNDS_FAST_PATH else None
@@ -93,12 +94,14 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
         st.sep = sep
     elif bs is not None:
         # bounds on variables only: primal active set on the n×n masked system
-        z, lam, active, iters, ok, bfac = bound_pdas(d, bs, warm, tol, _PDAS_COLD)
+        z, lam, active, iters, ok, bfac, res = bound_pdas(d, bs, warm, tol, _PDAS_COLD)
         nu = z.new_zeros(M, 0)
         active = active | _weakly_active(d, z, tol)
         status = torch.where(ok, SOLVED, MAX_ITER)
         st.bfac = bfac
-        if not bool(ok.all()):
+        if bool(ok.all()):
+            pres_dres = res  # residuals of the answer, computed by the verification
+        else:
             idx = torch.nonzero(~ok).squeeze(1)
             sub = d.subset(idx)
             z2, lam2, _, act2, it2, st2, kkt2, rho2 = _general(sub, tol, max_iter,
@@ -108,7 +111,7 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
             st.rest = (idx, sub, kkt2, rho2)
     else:
         z, lam, nu, active, iters, status, st.kkt, st.rho = _general(d, tol, max_iter, warm)
-    pres, dres = residuals(d, z, lam, nu)
+    pres, dres = residuals(d, z, lam, nu) if pres_dres is None else pres_dres
     info = QPInfo(status, iters, pres, dres, lam, nu, active)
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
     return z, info, st

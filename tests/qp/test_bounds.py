@@ -139,3 +139,38 @@ def test_weakly_active_bound_is_held_in_the_gradient():
     assert bool(info.active[0, 0]) and (z - zstar).abs().max() <= 1e-12
     z[0, 0].backward()
     assert q.grad.abs().max() == 0
+
+
+def test_memoized_factor_follows_in_place_changes_and_new_tensors():
+    # the shared factor of H (and the checks of H, G) are reused only for the same, unmodified tensor
+    H, q, G, h = _mpc(8, seed=7)
+    H = H.clone()
+    z1 = solve_qp(H, q, G, h)
+    H.mul_(2.0)  # in place: a new version
+    z2 = solve_qp(H, q, G, h)
+    zr, _ = batch_reference(H, q, G, h)
+    assert (z2 - zr).abs().max() <= 1e-10 and (z2 - z1).abs().max() > 1e-3
+    H2 = H.clone() * 0.5  # a different tensor, same shape
+    zr2, _ = batch_reference(H2, q, G, h)
+    assert (solve_qp(H2, q, G, h) - zr2).abs().max() <= 1e-10
+    H2[0, 1] = float("nan")
+    with pytest.raises(ValueError, match="H"):
+        solve_qp(H2, q, G, h)
+
+
+def test_cold_start_needs_one_round_and_gradients_through_a_reused_h():
+    H, q, G, h = _mpc(32, seed=5)
+    _, info = solve_qp(H, q, G, h, return_info=True)
+    assert (info.status == SOLVED).all() and info.iterations.float().mean() <= 1.5
+    # a learnable H used in several calls (a rollout): every call's gradient reaches it
+    Hp = H.clone().requires_grad_()
+    Hs = 1.0 * Hp
+    w = torch.randn(q.shape, dtype=f64, generator=torch.Generator().manual_seed(4))
+    loss = sum((solve_qp(Hs, q * s, G, h) * w).sum() for s in (1.0, 0.5, 0.25))
+    (g,) = torch.autograd.grad(loss, Hp)
+    with torch.no_grad():
+        eps, D = 1e-6, torch.randn(H.shape, dtype=f64, generator=torch.Generator().manual_seed(5))
+        D = 0.5 * (D + D.T)
+        f = lambda A: sum((solve_qp(A, q * s, G, h) * w).sum() for s in (1.0, 0.5, 0.25))
+        fd = (f(H + eps * D) - f(H - eps * D)) / (2 * eps)
+    assert abs(float((g * D).sum()) - float(fd)) <= 1e-6 * (1 + abs(float(fd)))
