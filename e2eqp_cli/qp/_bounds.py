@@ -78,7 +78,8 @@ def _g_structure(G):
 
 
 def _h_factor(H):
-    """(L, H⁻¹, [H, H⁻¹], λ_max(H), I − H/λ_max) of a positive-definite shared H, else None."""
+    """(L, H⁻¹, X2, λ_max(H), I − H/λ_max) of a positive-definite shared H, else None; X2 stacks
+    H and H⁻¹, each bordered by an identity block for the padded slots of SetFactor."""
     L, info = torch.linalg.cholesky_ex(H)
     if int(info) != 0:
         return None
@@ -86,7 +87,11 @@ def _h_factor(H):
     Hinv = 0.5 * (Hinv + Hinv.T)
     Lmax = float(torch.linalg.eigvalsh(H)[-1])
     W = torch.eye(H.shape[0], dtype=H.dtype, device=H.device) - H / Lmax
-    return L, Hinv, torch.stack([H, Hinv]), Lmax, W
+    n = H.shape[0]
+    X2 = torch.zeros(2, n + n // 2 + 1, n + n // 2 + 1, dtype=H.dtype, device=H.device)
+    X2[0, :n, :n], X2[1, :n, :n] = H, Hinv
+    X2[:, n:, n:] = torch.eye(n // 2 + 1, dtype=H.dtype, device=H.device)
+    return L, Hinv, X2, Lmax, W
 
 
 def bound_structure(d: QPData):
@@ -159,7 +164,13 @@ class SetFactor:
         self.idx = idx = torch.argsort((~sel).to(torch.int8), dim=1, stable=True)[:, :kk]
         valid = torch.arange(kk, device=held.device) < cnt.unsqueeze(-1)
         if Hinv is not None:
-            P = _pad_identity(X2[useA.to(torch.long)[:, None, None], idx.unsqueeze(-1), idx.unsqueeze(-2)], valid)
+            # X2 is [H, H⁻¹] bordered by an identity block: padded slot p reads the dummy
+            # variable n + p, so the gathered matrix needs no masking
+            N = X2.shape[-1]
+            im = torch.where(valid, idx, torch.arange(n, n + kk, device=idx.device))
+            flat = im.unsqueeze(-1) * N + im.unsqueeze(-2)
+            flat += (useA.to(torch.long) * (N * N))[:, None, None]
+            P = X2.view(-1).take(flat)
         else:
             P = _gather_sq(H if H.dim() == 2 else H[rows], idx, valid)
         self.L, info = torch.linalg.cholesky_ex(P)
