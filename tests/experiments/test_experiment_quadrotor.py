@@ -19,15 +19,6 @@ from e2eqp_cli.spec import load_spec
 SPECS = Path(__file__).resolve().parents[2] / "specs"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny batched factorizations: threads only contend (10× slower on a loaded 2-core machine)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _exp(name="quadrotor_bryson10", overrides=()):
     return build_experiment(load_spec(SPECS / f"{name}.yaml", list(overrides)))
 

@@ -31,14 +31,6 @@ SPECS = Path(__file__).resolve().parents[2] / "specs"
 EYE2, EYE1 = np.eye(2), np.eye(1)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _exp(spec: str, overrides: list[str]):
     ls = load_spec(SPECS / spec, overrides)
     return ls, build_experiment(ls)
