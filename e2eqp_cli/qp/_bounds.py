@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 
 from e2eqp_cli.qp._checks import QPData, _Memo
-from e2eqp_cli.qp.solver import residuals
+from e2eqp_cli.qp.solver import bound_rows, residuals
 
 
 class BoundStructure:
@@ -64,17 +64,8 @@ _G_MEMO, _H_MEMO = _Memo(), _Memo()
 
 
 def _g_structure(G):
-    """(col, coef) when every row of G is c_j e_{col_j}ᵀ with ≤ one upper and one lower row per
-    variable, else None."""
-    nz = G != 0
-    if not bool((nz.sum(1) == 1).all()):
-        return None
-    col = nz.to(torch.int64).argmax(1)
-    coef = G.gather(1, col[:, None]).squeeze(1)
-    n = G.shape[1]
-    if bool((torch.bincount(col[coef > 0], minlength=n) > 1).any()) or bool((torch.bincount(col[coef < 0], minlength=n) > 1).any()):
-        return None
-    return col, coef
+    """(col, coef) of a bound-only G (see `solver.bound_rows`), else None."""
+    return bound_rows(G)
 
 
 def _h_factor(H):

@@ -274,6 +274,22 @@ def pdas(d: QPData, a0: torch.Tensor, rho: float, tol: float, max_iter: int, bas
 
 
 # ----------------------------------------------------------------------------- separable closed form
+def bound_rows(G: torch.Tensor):
+    """(col, coef) when every row of G is c_j e_{col_j}ᵀ with ≤ one upper and one lower row per
+    variable, else None."""
+    nz = G != 0
+    if not bool((nz.sum(1) == 1).all()):
+        return None
+    col = nz.to(torch.int64).argmax(1)
+    coef = G.gather(1, col[:, None]).squeeze(1)
+    n = G.shape[1]
+    up = torch.bincount(col[coef > 0], minlength=n)
+    lo = torch.bincount(col[coef < 0], minlength=n)
+    if bool((up > 1).any()) or bool((lo > 1).any()):
+        return None
+    return col, coef
+
+
 def separable_structure(d: QPData):
     """Detect diag(H) with bound-only shared G (≤ one upper and one lower row per variable), no E.
 
@@ -285,17 +301,10 @@ def separable_structure(d: QPData):
     Hd = torch.diagonal(H, dim1=-2, dim2=-1)
     if bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()):
         return None
-    G = d.G
-    nz = G != 0
-    if not bool((nz.sum(1) == 1).all()):
+    struct = bound_rows(d.G)
+    if struct is None:
         return None
-    col = nz.to(torch.int64).argmax(1)
-    coef = G.gather(1, col[:, None]).squeeze(1)
-    n = d.n
-    up = torch.bincount(col[coef > 0], minlength=n)
-    lo = torch.bincount(col[coef < 0], minlength=n)
-    if bool((up > 1).any()) or bool((lo > 1).any()):
-        return None
+    col, coef = struct
     return Hd, col, coef
 
 
