@@ -163,7 +163,10 @@ class _QPFunction(torch.autograd.Function):
         ctx.st = st
         ctx.shapes = tuple(None if x is None else x.shape for x in (H, q, G, h, E, b))
         ctx.mark_non_differentiable()
-        return z
+        # a fresh alias: autograd gives the *returned* object our grad_fn; if ctx.st held that same
+        # object, node → ctx → st → z → node would be a cycle through C++ that Python's gc
+        # cannot break (measured: ~300 MB leaked per DeePC training run in one process)
+        return z.view_as(z)
 
     @staticmethod
     @once_differentiable
