@@ -36,6 +36,36 @@ def worst_ratio(err_dr: np.ndarray, err_nom: np.ndarray) -> float:
     return float(np.max(err_dr) / np.max(err_nom))
 
 
+def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.ndarray]:
+    """Landing errors of a trained run on its evaluation fleet, and on the SAME fleet (same initial
+    states, seed `eval.seed`) with every randomized plant parameter reset to its nominal value:
+    (F,), (F,). Their gap is the part of the landing error that the slosh dispersion causes; the
+    counterfactual alone is the initial-condition (transient) floor of that controller."""
+    import dataclasses
+
+    import torch
+
+    from e2eqp_cli.evaluate import evaluate_experiment, landing_metrics
+    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.rollout import rollout
+    from e2eqp_cli.runs import RunDir
+    from e2eqp_cli.spec import load_spec
+
+    rd = RunDir(Path(run))
+    ls = load_spec(rd.resolved)
+    exp = build_experiment(ls)
+    if rd.checkpoint.exists():
+        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=False)["model"])
+    spec = ls.spec
+    traj, _, batch = evaluate_experiment(exp, fleet=fleet, seed=spec.eval.seed)
+    nominal = {k: torch.full_like(v, float(getattr(exp.plant.params, k))) for k, v in batch.p.items()}
+    with torch.no_grad():
+        traj0 = rollout(exp.plant, exp.policy, exp.estimator, dataclasses.replace(batch, p=nominal), traj.u.shape[0])
+    err = landing_metrics(exp, traj, spec)[0]["landing_error"]
+    err0 = landing_metrics(exp, traj0, spec)[0]["landing_error"]
+    return np.asarray(err, dtype=np.float64), np.asarray(err0, dtype=np.float64)
+
+
 def plot_landing(errors: dict[str, np.ndarray], path: Path, title: str = "") -> Path:
     """Fraction of the fleet within radius r (log r), one curve per controller, with an inset on
     the upper tail (the last 5 % of the fleet up to the largest error)."""
@@ -98,13 +128,24 @@ def reproduce(ctx) -> dict:
     fig = plot_landing(err, Path(ctx.out_dir) / "figures" / "lander_landing_radius.png",
                        f"lunar lander with slosh, same fleet of {fleet} (seed {res['nominal'].summary['seed']})")
     ratio = worst_ratio(err["dr"], err["nominal"])
+    # Why the ratio is what it is: the same fleet flown with the slosh parameters at nominal.
+    t0 = time.perf_counter()
+    cf = {k: nominal_slosh_counterfactual(runs[k], fleet) for k in SPECS}
+    ctx.stages["lander slosh counterfactual"] = time.perf_counter() - t0
+    floor = {k: float(np.max(cf[k][1])) for k in cf}
+    worst = {k: int(np.argmax(cf[k][0])) for k in cf}
+    why = (f"same fleet with slosh at nominal: max nominal {floor['nominal']:.3g} m, DR {floor['dr']:.3g} m "
+           f"(slosh dispersion multiplies the worst error by {np.max(err['nominal']) / floor['nominal']:.3g} "
+           f"vs {np.max(err['dr']) / floor['dr']:.3g}); worst vehicle with slosh at nominal: nominal "
+           f"{cf['nominal'][0][worst['nominal']]:.3g} -> {cf['nominal'][1][worst['nominal']]:.3g} m, "
+           f"DR {cf['dr'][0][worst['dr']]:.3g} -> {cf['dr'][1][worst['dr']]:.3g} m")
     s = {k: r.summary for k, r in res.items()}
     held = {k: s[k]["experiment"].get("constraints_held_fraction") for k in s}
     claims = [
         {
             "claim": "DR controller's worst landing error is under a third of the nominal controller's",
             "paper": "max_DR / max_nominal < 1/3",
-            "measured": f"max_DR / max_nominal = {ratio:.3g} ({np.max(err['dr']):.3g} m vs {np.max(err['nominal']):.3g} m, fleet {fleet})",
+            "measured": f"max_DR / max_nominal = {ratio:.3g} ({np.max(err['dr']):.3g} m vs {np.max(err['nominal']):.3g} m, fleet {fleet}); {why}",
             "holds": bool(ratio < PAPER_RATIO),
         },
         {

@@ -250,3 +250,32 @@ def test_reproduce_quick(tmp_path):
     assert all(Path(f).exists() for f in out["figures"])
     assert out["claims"][1]["holds"] is True
     assert "max_DR / max_nominal" in out["claims"][0]["measured"]
+
+
+def test_nominal_slosh_counterfactual(tmp_path):
+    """Same fleet with the slosh parameters reset to nominal: with no fleet dispersion it is the fleet
+    itself (bitwise), with the dispersion it changes the errors, and the counterfactual fleet is the
+    nominal plant flown from the same initial states (an independent rollout of those x0)."""
+    over = ["objective.horizon=15", "policy.horizon=4"]
+
+    def run_dir(name, extra):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "resolved.yaml").write_text(resolved_yaml(_load("lander_nominal.yaml", over + extra).spec))
+        return d
+
+    e, e0 = lx.nominal_slosh_counterfactual(run_dir("plain", ["eval.randomize={}"]), 6)
+    np.testing.assert_array_equal(e, e0)
+    e, e0 = lx.nominal_slosh_counterfactual(run_dir("wide", []), 6)
+    assert e.shape == e0.shape == (6,) and not np.allclose(e, e0)
+    ls = _load("lander_nominal.yaml", over)
+    exp = build_experiment(ls)
+    from e2eqp_cli.evaluate import evaluate_experiment
+
+    _, _, b = evaluate_experiment(exp, fleet=6, seed=ls.spec.eval.seed, T=1)
+    b2 = sample_batch(ls.spec, exp.plant, n_plants=6, n_rollouts=1, T=15, gen=torch.Generator().manual_seed(0),
+                      randomize={}, init=ls.spec.eval.initial_state, plant_sampling="random")
+    b2.x0 = b.x0
+    with torch.no_grad():
+        tr = rollout(exp.plant, exp.policy, exp.estimator, b2, 15)
+    np.testing.assert_allclose(e0, tr.x[-1, :, 0].abs().numpy(), rtol=0, atol=1e-9)
