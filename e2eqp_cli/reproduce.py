@@ -57,9 +57,10 @@ class Context:
         self.seeds[label] = ls.spec.seed
         if not self.force:
             for r in reversed(runs_of(self.runs, ls.spec.name)):
-                if (r / "done.json").exists() and json.loads((r / "done.json").read_text()).get("hash") == h:
+                done = json.loads((r / "done.json").read_text()) if (r / "done.json").exists() else {}
+                if done.get("hash") == h:
                     self.log(f"[{label}] reusing {r}")
-                    self.stages.setdefault(f"train {label}", 0.0)
+                    self.stages[f"train {label} (cached; time of the original run)"] = float(done.get("wall_s", 0.0))
                     return r
         t0 = time.perf_counter()
         self.log(f"[{label}] training ({ls.spec.train.iterations} iterations)")
@@ -142,6 +143,7 @@ def _report(sections, ctx: Context, quick: bool, wall: float) -> str:
             lines.append("")
     lines += ["", "## Stages (wall time, s)", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in ctx.stages.items()]
+    lines += [f"| **sum of stages** (cached stages count their original time) | {sum(ctx.stages.values()):.0f} |"]
     lines += ["", "## Seeds", "", "| run | seed |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in ctx.seeds.items()]
     lines += ["", "## Package versions", ""]
