@@ -7,7 +7,7 @@ import functools
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -25,10 +25,10 @@ out = Console()
 err = Console(stderr=True)
 
 SetOpt = Annotated[
-    Optional[list[str]],
+    list[str] | None,
     typer.Option("--set", "-s", help="Override a spec field: dotted.path=value (repeatable), e.g. --set train.iterations=5"),
 ]
-SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Override the spec's seed.")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Override the spec's seed.")]
 OutOpt = Annotated[Path, typer.Option("--out", help="Directory that holds the runs.")]
 
 
@@ -110,7 +110,7 @@ def _summary(ls) -> str:
 @app.command()
 @_guard
 def validate(
-    specs: Annotated[Optional[list[Path]], typer.Argument(help="Spec files to check.")] = None,
+    specs: Annotated[list[Path] | None, typer.Argument(help="Spec files to check.")] = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
     explain: Annotated[bool, typer.Option("--explain", help="Print every spec field with its description.")] = False,
@@ -166,7 +166,7 @@ def train(
     set_: SetOpt = None,
     seed: SeedOpt = None,
     out_dir: OutOpt = Path("runs"),
-    resume: Annotated[Optional[Path], typer.Option("--resume", help="Run directory to continue from its checkpoint.")] = None,
+    resume: Annotated[Path | None, typer.Option("--resume", help="Run directory to continue from its checkpoint.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train the spec's policy; writes a run directory (spec, metrics, checkpoint, MCAP)."""
@@ -185,7 +185,7 @@ def train(
 @_guard
 def eval_(
     target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run, or the untrained policy).")],
-    fleet: Annotated[Optional[int], typer.Option("--fleet", help="Fleet size (overrides eval.fleet).")] = None,
+    fleet: Annotated[int | None, typer.Option("--fleet", help="Fleet size (overrides eval.fleet).")] = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
     out_dir: OutOpt = Path("runs"),
@@ -237,7 +237,7 @@ def sweep(
     seed: SeedOpt = None,
     out_dir: OutOpt = Path("runs"),
     workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 2,
-    address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (needs the `ray` extra); `local` for Ray local mode.")] = None,
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (needs the `ray` extra); `local` for Ray local mode.")] = None,
 ) -> None:
     """Train one run per value of the spec's sweep (parallel processes, or Ray tasks)."""
     from e2eqp_cli.sweep import run_sweep
@@ -252,7 +252,7 @@ def sweep(
 @_guard
 def reproduce(
     quick: Annotated[bool, typer.Option("--quick", help="Reduced budget: every experiment end to end in minutes.")] = False,
-    only: Annotated[Optional[list[str]], typer.Option("--only", help="Run only these experiments (repeatable).")] = None,
+    only: Annotated[list[str] | None, typer.Option("--only", help="Run only these experiments (repeatable).")] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Output directory (REPORT.md, runs, figures).")] = Path("reproduce"),
     force: Annotated[bool, typer.Option("--force", help="Redo every stage, even if cached.")] = False,
 ) -> None:
@@ -275,7 +275,13 @@ class _progress:
     def __enter__(self):
         if self.quiet:
             return lambda step, metrics: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         self._p = Progress(
             TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

@@ -133,7 +133,7 @@ def _report(sections, ctx: Context, quick: bool, wall: float) -> str:
     for n, _title, res in sections:
         for c in res.get("claims", []):
             lines.append(f"| {n} | {c['claim']} | {c['paper']} | {c['measured']} | {_fmt_holds(c.get('holds'))} |")
-    for n, title, res in sections:
+    for _n, title, res in sections:
         lines += ["", f"## {title}", "", f"Wall time: {res['wall_s']:.0f} s.", ""]
         if res.get("notes"):
             lines += [res["notes"], ""]

@@ -42,7 +42,7 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
     from e2eqp_cli.spec import load_spec
 
     pts = sweep_points(loaded)
-    for label, ov in pts:  # validate every point before starting any
+    for _label, ov in pts:  # validate every point before starting any
         load_spec(loaded.path, ov)
     jobs = [(str(loaded.path), ov, str(out_root), label) for label, ov in pts]
     if address is not None:

@@ -18,7 +18,6 @@ from e2eqp_cli.errors import RunError, SpecError
 from e2eqp_cli.runs import RunDir, atomic_torch_save
 from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
 
-
 #: θ with at most this many entries is written into every metrics row (`params`), so that the
 #: history of a small policy (e.g. an MPC's Q, R, P) can be replayed after training.
 SMALL_THETA = 64
@@ -91,7 +90,7 @@ def lr_factor(spec, it: int) -> float:
     return 1.0
 
 
-def log_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, n: int, log: "object | None" = None):
+def log_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, n: int, log: object | None = None):
     """Append the first n rollouts of a trajectory to the MCAP log (rewritten atomically)."""
     from e2eqp_cli.logs.mcap import RolloutLog
 
@@ -152,8 +151,9 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         notes.append(f"resumed at iteration {start}")
         rows = run.read_metrics()
         if rows and rows[-1].get("iteration", -1) >= start:  # drop rows after the checkpoint
-            from e2eqp_cli.runs import atomic_write_text
             import json
+
+            from e2eqp_cli.runs import atomic_write_text
 
             keep = [r for r in rows if r.get("iteration", -1) < start]
             atomic_write_text(run.metrics, "".join(json.dumps(r) + "\n" for r in keep))

@@ -104,7 +104,7 @@ def ipm(d: QPData, tol: float, max_iter: int):
     active_m = torch.ones(M, dtype=torch.bool, device=dev)
     qn, hn = _amax(q), _amax(h) if G is not None else q.new_zeros(M)
     bn = _amax(b) if E is not None else q.new_zeros(M)
-    for it in range(max_iter):
+    for _it in range(max_iter):
         Hz = mv(H, z)
         rd = Hz + q
         den_d = torch.maximum(_amax(Hz), qn)

@@ -244,7 +244,7 @@ def pdas(d: QPData, a0: torch.Tensor, rho: float, tol: float, max_iter: int, bas
     iters = torch.zeros(M, dtype=torch.long, device=d.q.device)
     done = torch.zeros(M, dtype=torch.bool, device=d.q.device)
     hscale = (1 + d.h.abs()) if m else None
-    for it in range(max_iter):
+    for _it in range(max_iter):
         mask = torch.cat([a, ones_p], 1) if p else a
         kkt = ActiveSetKKT(d, C, dvec, mask, rho, base)
         if rho == 0.0:
@@ -311,7 +311,7 @@ def separable_structure(d: QPData):
 def separable_solve(d: QPData, struct, tol: float):
     """z = clamp(-q/diag(H), lower, upper), with λ from stationarity."""
     Hd, col, coef = struct
-    M, n, m = d.M, d.n, d.m
+    M, n = d.M, d.n
     dt, dev = d.q.dtype, d.q.device
     bnd = d.h / coef  # (M, m): the bound value of each row
     up_rows = coef > 0

@@ -68,9 +68,9 @@ class PlantSpec(Strict):
 
     @model_validator(mode="after")
     def _check_params(self) -> PlantSpec:
-        from e2eqp_cli.plants import PLANTS
-
         from pydantic import ValidationError
+
+        from e2eqp_cli.plants import PLANTS
 
         cls = PLANTS[self.kind]
         try:
