@@ -185,7 +185,7 @@ def train(
 @_guard
 def eval_(
     target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run, or the untrained policy).")],
-    fleet: Annotated[int | None, typer.Option("--fleet", help="Fleet size (overrides eval.fleet).")] = None,
+    fleet: Annotated[int | None, typer.Option("--fleet", min=1, help="Fleet size (overrides eval.fleet).")] = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
     out_dir: OutOpt = Path("runs"),
@@ -236,7 +236,7 @@ def sweep(
     set_: SetOpt = None,
     seed: SeedOpt = None,
     out_dir: OutOpt = Path("runs"),
-    workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 2,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Parallel processes.")] = 2,
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (needs the `ray` extra); `local` for Ray local mode.")] = None,
 ) -> None:
     """Train one run per value of the spec's sweep (parallel processes, or Ray tasks)."""

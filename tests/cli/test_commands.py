@@ -99,3 +99,10 @@ def test_sweep_as_ray_tasks_in_local_mode(tmp_path):
     summary = json.loads((tmp_path / "di_projection" / "sweep.json").read_text())
     assert [s["point"] for s in summary] == ["seed=3", "seed=4"]
     assert all(Path(s["run"], "checkpoint.pt").exists() for s in summary)
+
+
+def test_bad_option_values_exit_2():
+    res = runner.invoke(app, ["eval", SPEC, "--fleet", "0"])
+    assert res.exit_code == 2 and "fleet" in res.output
+    res = runner.invoke(app, ["sweep", SPEC, "--workers", "0"])
+    assert res.exit_code == 2 and "workers" in res.output
