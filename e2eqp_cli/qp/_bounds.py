@@ -32,16 +32,17 @@ from e2eqp_cli.qp.solver import bound_rows, residuals
 class BoundStructure:
     """Rows of a shared G that are c_j e_{col_j}ᵀ; per-member bounds lo, hi (M, n) from h."""
 
-    def __init__(self, d: QPData, col, coef, hf):
-        self.col, self.coef = col, coef
+    def __init__(self, d: QPData, gs, hf):
+        # gs (memoized with G): col, coef, up, and the (row, variable) index pairs of the upper
+        # and of the lower rows
+        self.col, self.coef, self.up, self.ur, self.uc, self.lr, self.lc = gs
         M, n = d.M, d.n
         dt, dev = d.q.dtype, d.q.device
-        self.up = up = coef > 0
-        bnd = d.h / coef
+        bnd = d.h / self.coef
         self.lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
         self.hi = torch.full((M, n), float("inf"), dtype=dt, device=dev)
-        self.hi[:, col[up]] = bnd[:, up]
-        self.lo[:, col[~up]] = bnd[:, ~up]
+        self.hi[:, self.uc] = bnd[:, self.ur]
+        self.lo[:, self.lc] = bnd[:, self.lr]
         self.shared = d.H.dim() == 2
         # shared H: its Cholesky factor, H⁻¹ and the stacked pair [H, H⁻¹] (None when batched)
         self.LH, self.Hinv, self.X2, self.Lmax, self.W = hf if self.shared else (None,) * 5
@@ -55,8 +56,8 @@ class BoundStructure:
     def vars_from_rows(self, rows, n):
         a_hi = torch.zeros(rows.shape[0], n, dtype=torch.bool, device=rows.device)
         a_lo = torch.zeros_like(a_hi)
-        a_hi[:, self.col[self.up]] = rows[:, self.up]
-        a_lo[:, self.col[~self.up]] = rows[:, ~self.up]
+        a_hi[:, self.uc] = rows[:, self.ur]
+        a_lo[:, self.lc] = rows[:, self.lr]
         return a_lo, a_hi
 
 
@@ -64,8 +65,15 @@ _G_MEMO, _H_MEMO = _Memo(), _Memo()
 
 
 def _g_structure(G):
-    """(col, coef) of a bound-only G (see `solver.bound_rows`), else None."""
-    return bound_rows(G)
+    """(col, coef, up, upper rows, their variables, lower rows, their variables) of a bound-only
+    G (see `solver.bound_rows`), else None."""
+    cc = bound_rows(G)
+    if cc is None:
+        return None
+    col, coef = cc
+    up = coef > 0
+    ur, lr = torch.nonzero(up).squeeze(1), torch.nonzero(~up).squeeze(1)
+    return col, coef, up, ur, col[ur], lr, col[lr]
 
 
 def _h_factor(H):
@@ -100,7 +108,7 @@ def bound_structure(d: QPData):
         hf = None
         if not bool((torch.linalg.cholesky_ex(d.H)[1] == 0).all()):
             return None
-    return BoundStructure(d, gs[0], gs[1], hf)
+    return BoundStructure(d, gs, hf)
 
 
 def _hmv(H, x):
@@ -278,6 +286,23 @@ def _cold_start(H, q, Hinv, W, Lmax, lo, hi, a_lo=None, a_hi=None):
     return (x <= lo) & (g > 0), (x >= hi) & (g < 0)
 
 
+def _step(H, Hinv, X2, al, ah, work, pack, noise):
+    """One active-set step for the members `work` with sets (al, ah): the exact solve on the set,
+    the next sets from the multipliers' signs and the bound violations, and which members' sets
+    repeat (stop). Returns (SetFactor, z, next lower set, next upper set, stop)."""
+    qw, low, hiw, los, his, qmw = pack.unbind(1)
+    held = al | ah
+    zb = torch.where(al, low, torch.where(ah, hiw, 0.0))
+    sf = SetFactor(H, Hinv, X2, held, work)
+    zw = sf.solve(-qw, zb)
+    mu = -(_hmv(H if H.dim() == 2 else H[work], zw) + qw)  # Σ_j c_j λ_j per variable
+    ls = noise * (1 + (mu.abs() * held).amax(-1, keepdim=True) + qmw[:, :1])
+    n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > his))
+    n_lo = torch.where(al, mu < ls, ~ah & (low - zw > los))
+    stop = sf.ok & (n_hi == ah).all(-1) & (n_lo == al).all(-1)
+    return sf, zw, n_lo, n_hi, stop
+
+
 def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
     the residuals (pres, dres) of (z, lam)."""
@@ -288,69 +313,79 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     noise = 100 * torch.finfo(dt).eps
     lo_s, hi_s = noise * (1 + lo.abs()), noise * (1 + hi.abs())
     Hinv, X2 = bs.Hinv, bs.X2
-    if warm is not None:
-        a_lo, a_hi = bs.vars_from_rows(warm, n)
-        clash = a_lo & a_hi
-        a_lo, a_hi = a_lo & ~clash, a_hi & ~clash
-        if Hinv is not None and WARM_FISTA:
-            a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, a_lo, a_hi)
-    elif Hinv is not None:
-        a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi)
-    else:
-        a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
-        a_hi = torch.zeros_like(a_lo)
     qmax = q.abs().amax(-1, keepdim=True)
-    fac = BoundFactor(bs, H, Hinv, X2, a_lo | a_hi, M)
     # per-member data of the members still iterating, compacted together
     full_m = bool(bs.eligible.all())
     work = torch.arange(M, device=dev) if full_m else torch.nonzero(bs.eligible).squeeze(1)
     pack = torch.stack([q, lo, hi, lo_s, hi_s, qmax.expand(-1, n)], 1)
     if not full_m:
         pack = pack[work]
-    al, ah = a_lo[work], a_hi[work]
-    z = torch.zeros_like(q)
-    iters = torch.zeros(M, dtype=torch.long, device=dev)
-    conv = torch.zeros(M, dtype=torch.bool, device=dev)
-    done = torch.zeros(work.numel(), dtype=torch.bool, device=dev)  # of the current work list
-    sf = None
-    its = 0
-    for its in range(1, (max_iter if work.numel() else 0) + 1):
-        qw, low, hiw, los, his, qmw = pack.unbind(1)
-        held = al | ah
-        zb = torch.where(al, low, torch.where(ah, hiw, 0.0))
-        sf = SetFactor(H, Hinv, X2, held, work)
-        zw = sf.solve(-qw, zb)
-        mu = -(_hmv(H if H.dim() == 2 else H[work], zw) + qw)  # Σ_j c_j λ_j per variable
-        ls = noise * (1 + (mu.abs() * held).amax(-1, keepdim=True) + qmw[:, :1])
-        n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > his))
-        n_lo = torch.where(al, mu < ls, ~ah & (low - zw > los))
-        stop = sf.ok & (n_hi == ah).all(-1) & (n_lo == al).all(-1)
-        done = done | stop
-        nd = int(done.sum())
-        if nd == work.numel():
+    first = None  # the first step's result when it was taken on the warm guess
+    if warm is not None:
+        a_lo, a_hi = bs.vars_from_rows(warm, n)
+        clash = a_lo & a_hi
+        a_lo, a_hi = a_lo & ~clash, a_hi & ~clash
+        if Hinv is not None and WARM_FISTA:
+            # the warm guess first: where every (eligible) member's set repeats after one exact
+            # solve on it, that step is the whole iteration and FISTA is skipped; otherwise the
+            # guess seeds FISTA as before
+            if work.numel():
+                first = _step(H, Hinv, X2, a_lo[work], a_hi[work], work, pack, noise)
+                if not bool(first[4].all()):
+                    first = None
+            if first is None:
+                a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, a_lo, a_hi)
+    elif Hinv is not None:
+        a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi)
+    else:
+        a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
+        a_hi = torch.zeros_like(a_lo)
+    fac = BoundFactor(bs, H, Hinv, X2, a_lo | a_hi, M)
+    if first is not None and full_m:
+        # the warm guess held for every member: one step, its factor is the final one
+        z, fac.pieces = first[1], [(work, first[0])]
+        iters = torch.ones(M, dtype=torch.long, device=dev)
+        conv = torch.ones(M, dtype=torch.bool, device=dev)
+    else:
+        al, ah = a_lo[work], a_hi[work]
+        z = torch.zeros_like(q)
+        iters = torch.zeros(M, dtype=torch.long, device=dev)
+        conv = torch.zeros(M, dtype=torch.bool, device=dev)
+        done = torch.zeros(work.numel(), dtype=torch.bool, device=dev)  # of the current work list
+        sf = None
+        its = 0
+        for its in range(1, (max_iter if work.numel() else 0) + 1):
+            if first is not None:  # the warm guess's step, already taken
+                sf, zw, n_lo, n_hi, stop = first
+                first = None
+            else:
+                sf, zw, n_lo, n_hi, stop = _step(H, Hinv, X2, al, ah, work, pack, noise)
+            done = done | stop
+            nd = int(done.sum())
+            if nd == work.numel():
+                z[work] = zw
+                break
+            # members that stopped keep their set (their solve is repeated, not re-decided)
+            ah = torch.where(done.unsqueeze(-1), ah, n_hi)
+            al = torch.where(done.unsqueeze(-1), al, n_lo)
+            if 2 * nd >= work.numel():
+                # compact: the finished members leave with their factor
+                fin = torch.nonzero(done).squeeze(1)
+                z[work[fin]] = zw[fin]
+                conv[work[fin]] = True
+                iters[work] = its
+                fac.pieces.append((work[fin], sf.take(done)))
+                a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
+                keep = ~done
+                work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
+        if sf is not None:
             z[work] = zw
-            break
-        # members that stopped keep their set (their solve is repeated, not re-decided)
-        ah = torch.where(done.unsqueeze(-1), ah, n_hi)
-        al = torch.where(done.unsqueeze(-1), al, n_lo)
-        if 2 * nd >= work.numel():
-            # compact: the finished members leave with their factor
-            fin = torch.nonzero(done).squeeze(1)
-            z[work[fin]] = zw[fin]
-            conv[work[fin]] = True
+            conv[work] = done
             iters[work] = its
-            fac.pieces.append((work[fin], sf.take(done)))
-            a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
-            keep = ~done
-            work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
-    if sf is not None:
-        z[work] = zw
-        conv[work] = done
-        iters[work] = its
-        a_lo[work], a_hi[work] = al, ah
-        # every finished member of this list kept its set since it finished: sf is its factor
-        # (members that did not finish are unverified and go to the general path)
-        fac.pieces.append((work, sf))
+            a_lo[work], a_hi[work] = al, ah
+            # every finished member of this list kept its set since it finished: sf is its factor
+            # (members that did not finish are unverified and go to the general path)
+            fac.pieces.append((work, sf))
     held = a_lo | a_hi
     fac.held = held
     if fac.pieces:

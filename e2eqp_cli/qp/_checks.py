@@ -51,24 +51,36 @@ class QPData:
 
 
 class _Memo:
-    """What was derived from one tensor, reused while it is the same object, unmodified.
+    """What was derived from one tensor's values, reused while a call passes the same values.
 
-    Keyed on the object itself (a weak reference, so a freed tensor whose memory is reused is
-    never mistaken for it) and its version counter (bumped by every in-place change). Holds
-    only detached results: the autograd graph through the tensor is never cached.
+    A hit is the same object, unmodified (a weak reference, so a freed tensor whose memory is
+    reused is never mistaken for it, and its version counter, bumped by every in-place change),
+    or, failing that, a tensor equal entrywise to a private copy of the values it was derived
+    from (a policy that rebuilds the same H every step of a rollout). Holds only detached
+    results: the autograd graph through the tensor is never cached.
     """
 
     def __init__(self):
-        self.ref, self.version, self.value = None, None, None
+        self.ref, self.version, self.value, self.copy = None, None, None, None
+
+    def _remember(self, x):
+        try:
+            self.ref, self.version = weakref.ref(x), x._version
+        except TypeError:
+            self.ref = None
 
     def get(self, x, make):
         if self.ref is not None and self.ref() is x and self.version == x._version:
             return self.value
-        value = make(x.detach())
-        try:
-            self.ref, self.version, self.value = weakref.ref(x), x._version, value
-        except TypeError:
-            self.ref = None
+        xd = x.detach()
+        c = self.copy
+        if (c is not None and c.shape == xd.shape and c.dtype == xd.dtype and c.device == xd.device
+                and torch.equal(c, xd)):
+            self._remember(x)
+            return self.value
+        value = make(xd)
+        self.value, self.copy = value, xd.clone()
+        self._remember(x)
         return value
 
 

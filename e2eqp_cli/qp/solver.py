@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from e2eqp_cli.qp._checks import QPData
+from e2eqp_cli.qp._checks import QPData, _Memo
 
 SOLVED = 0
 MAX_ITER = 1
@@ -290,6 +290,14 @@ def bound_rows(G: torch.Tensor):
     return col, coef
 
 
+def _positive_diagonal(H) -> bool:
+    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
+    return not (bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()))
+
+
+_DIAG_MEMO = _Memo()
+
+
 def separable_structure(d: QPData):
     """Detect diag(H) with bound-only shared G (≤ one upper and one lower row per variable), no E.
 
@@ -298,9 +306,10 @@ def separable_structure(d: QPData):
     if d.E is not None or d.G is None or d.G.dim() != 2:
         return None
     H = d.H
-    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
-    if bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()):
+    # a shared H is often the same values call after call (a rollout): its test is memoized
+    if not (_DIAG_MEMO.get(H, _positive_diagonal) if H.dim() == 2 else _positive_diagonal(H)):
         return None
+    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
     struct = bound_rows(d.G)
     if struct is None:
         return None

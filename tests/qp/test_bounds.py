@@ -174,3 +174,20 @@ def test_cold_start_needs_one_round_and_gradients_through_a_reused_h():
         f = lambda A: sum((solve_qp(A, q * s, G, h) * w).sum() for s in (1.0, 0.5, 0.25))
         fd = (f(H + eps * D) - f(H - eps * D)) / (2 * eps)
     assert abs(float((g * D).sum()) - float(fd)) <= 1e-6 * (1 + abs(float(fd)))
+
+
+def test_exact_warm_start_skips_fista_and_a_rebuilt_equal_h_reuses_the_factor(monkeypatch):
+    # a warm start equal to the answer's active set: one exact step, no FISTA, same answer
+    H, q, G, h = _mpc(16, seed=11)
+    z0, info0 = solve_qp(H, q, G, h, return_info=True)
+    calls = []
+    real = _bounds._cold_start
+    monkeypatch.setattr(_bounds, "_cold_start", lambda *a: calls.append(1) or real(*a))
+    H2 = H.clone()  # the same values in a new tensor (a policy rebuilding H every step)
+    z1, info1 = solve_qp(H2, q, G, h, warm_start=info0.active, return_info=True)
+    assert not calls and (info1.status == SOLVED).all() and (info1.iterations == 1).all()
+    assert (z1 - z0).abs().max() <= 1e-12
+    # a wrong warm guess still goes through FISTA and is verified
+    z2, info2 = solve_qp(H2, q * 3.0, G, h, warm_start=info0.active, return_info=True)
+    zr, _ = batch_reference(H2, q * 3.0, G, h)
+    assert (info2.status == SOLVED).all() and (z2 - zr).abs().max() <= 1e-10
