@@ -36,18 +36,15 @@ class BoundStructure:
         # gs (memoized with G): col, coef, up, and the (row, variable) index pairs of the upper
         # and of the lower rows
         self.col, self.coef, self.up, self.ur, self.uc, self.lr, self.lc = gs
-        M, n = d.M, d.n
-        dt, dev = d.q.dtype, d.q.device
-        bnd = d.h / self.coef
-        self.lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
-        self.hi = torch.full((M, n), float("inf"), dtype=dt, device=dev)
-        self.hi[:, self.uc] = bnd[:, self.ur]
-        self.lo[:, self.lc] = bnd[:, self.lr]
+        # the per-member boxes depend on h alone (given G): often the same values call after
+        # call (fixed input bounds in a rollout), so they are memoized on h (read-only tensors)
+        g, bx = _BOX_MEMO.get(d.h, lambda h: (gs, _boxes(h, gs, d.n)))
+        if g is not gs or bx[0].shape[1] != d.n:
+            bx = _boxes(d.h.detach(), gs, d.n)
+        self.lo, self.hi, self.lo_s, self.hi_s, self.eligible, self.full_m, self.work = bx
         self.shared = d.H.dim() == 2
         # shared H: its Cholesky factor, H⁻¹ and the stacked pair [H, H⁻¹] (None when batched)
         self.LH, self.Hinv, self.X2, self.Lmax, self.W = hf if self.shared else (None,) * 5
-        # members whose box is not strictly nonempty (lo ≥ hi) take the general path
-        self.eligible = (self.lo < self.hi).all(-1)
 
     def rows_from_vars(self, a_lo, a_hi):
         """(M, m) row activity from variable-level sets."""
@@ -61,7 +58,26 @@ class BoundStructure:
         return a_lo, a_hi
 
 
-_G_MEMO, _H_MEMO = _Memo(), _Memo()
+_G_MEMO, _H_MEMO, _BOX_MEMO = (_Memo(values_only=True) for _ in range(3))
+
+
+def _boxes(h, gs, n):
+    """lo, hi (M, n) from h; their noise margins lo_s, hi_s; eligible (M,): members whose box is
+    strictly nonempty (lo < hi; the others take the general path); whether all are; the
+    eligible members' indices."""
+    _, coef, _, ur, uc, lr, lc = gs
+    M, dt, dev = h.shape[0], h.dtype, h.device
+    bnd = h / coef
+    lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
+    hi = torch.full((M, n), float("inf"), dtype=dt, device=dev)
+    hi[:, uc] = bnd[:, ur]
+    lo[:, lc] = bnd[:, lr]
+    noise = 100 * torch.finfo(dt).eps
+    lo_s, hi_s = noise * (1 + lo.abs()), noise * (1 + hi.abs())
+    eligible = (lo < hi).all(-1)
+    full_m = bool(eligible.all())
+    work = torch.arange(M, device=dev) if full_m else torch.nonzero(eligible).squeeze(1)
+    return lo, hi, lo_s, hi_s, eligible, full_m, work
 
 
 def _g_structure(G):
@@ -311,12 +327,11 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     dt, dev = q.dtype, q.device
     lo, hi = bs.lo, bs.hi
     noise = 100 * torch.finfo(dt).eps
-    lo_s, hi_s = noise * (1 + lo.abs()), noise * (1 + hi.abs())
+    lo_s, hi_s = bs.lo_s, bs.hi_s
     Hinv, X2 = bs.Hinv, bs.X2
     qmax = q.abs().amax(-1, keepdim=True)
     # per-member data of the members still iterating, compacted together
-    full_m = bool(bs.eligible.all())
-    work = torch.arange(M, device=dev) if full_m else torch.nonzero(bs.eligible).squeeze(1)
+    full_m, work = bs.full_m, bs.work
     pack = torch.stack([q, lo, hi, lo_s, hi_s, qmax.expand(-1, n)], 1)
     if not full_m:
         pack = pack[work]
@@ -330,7 +345,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
             # solve on it, that step is the whole iteration and FISTA is skipped; otherwise the
             # guess seeds FISTA as before
             if work.numel():
-                first = _step(H, Hinv, X2, a_lo[work], a_hi[work], work, pack, noise)
+                first = _step(H, Hinv, X2, a_lo if full_m else a_lo[work],
+                              a_hi if full_m else a_hi[work], work, pack, noise)
                 if not bool(first[4].all()):
                     first = None
             if first is None:

@@ -57,10 +57,15 @@ class _Memo:
     reused is never mistaken for it, and its version counter, bumped by every in-place change),
     or, failing that, a tensor equal entrywise to a private copy of the values it was derived
     from (a policy that rebuilds the same H every step of a rollout). Holds only detached
-    results: the autograd graph through the tensor is never cached.
+    results: the autograd graph through the tensor is never cached. The solver's memos are all
+    values_only (one torch.equal per call, far cheaper than what they save), so that a change
+    that bypasses the version counter (through .data, as gradcheck perturbs) is never missed.
     """
 
-    def __init__(self):
+    def __init__(self, values_only=False):
+        # values_only: no identity shortcut, every call compares the values (for inputs that are
+        # changed in place behind the version counter, e.g. through .data, as gradcheck does)
+        self.values_only = values_only
         self.ref, self.version, self.value, self.copy = None, None, None, None
 
     def _remember(self, x):
@@ -70,7 +75,8 @@ class _Memo:
             self.ref = None
 
     def get(self, x, make):
-        if self.ref is not None and self.ref() is x and self.version == x._version:
+        if (not self.values_only and self.ref is not None and self.ref() is x
+                and self.version == x._version):
             return self.value
         xd = x.detach()
         c = self.copy
@@ -84,7 +90,7 @@ class _Memo:
         return value
 
 
-_H_CHECKED, _G_CHECKED = _Memo(), _Memo()
+_H_CHECKED, _G_CHECKED = _Memo(values_only=True), _Memo(values_only=True)
 
 
 def _shape(x: torch.Tensor) -> str:

@@ -295,7 +295,7 @@ def _positive_diagonal(H) -> bool:
     return not (bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()))
 
 
-_DIAG_MEMO = _Memo()
+_DIAG_MEMO = _Memo(values_only=True)
 
 
 def separable_structure(d: QPData):

@@ -191,3 +191,16 @@ def test_exact_warm_start_skips_fista_and_a_rebuilt_equal_h_reuses_the_factor(mo
     z2, info2 = solve_qp(H2, q * 3.0, G, h, warm_start=info0.active, return_info=True)
     zr, _ = batch_reference(H2, q * 3.0, G, h)
     assert (info2.status == SOLVED).all() and (z2 - zr).abs().max() <= 1e-10
+
+
+def test_memoized_boxes_follow_new_bounds():
+    # the boxes derived from h are reused only for equal values of h
+    H, q, G, h = _mpc(8, seed=13)
+    h = h.clone()
+    z1 = solve_qp(H, q, G, h)
+    h.mul_(0.5)  # in place
+    zr, _ = batch_reference(H, q, G, h)
+    z2 = solve_qp(H, q, G, h)
+    assert (z2 - zr).abs().max() <= 1e-10 and (z2 - z1).abs().max() > 1e-6
+    h3 = h * 2.0  # a new tensor with the first values
+    assert (solve_qp(H, q, G, h3) - z1).abs().max() <= 1e-12
