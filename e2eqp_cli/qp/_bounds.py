@@ -48,13 +48,13 @@ class BoundStructure:
 
     def rows_from_vars(self, a_lo, a_hi):
         """(M, m) row activity from variable-level sets."""
-        return torch.where(self.up, a_hi[:, self.col], a_lo[:, self.col])
+        return torch.where(self.up, a_hi.index_select(1, self.col), a_lo.index_select(1, self.col))
 
     def vars_from_rows(self, rows, n):
         a_hi = torch.zeros(rows.shape[0], n, dtype=torch.bool, device=rows.device)
         a_lo = torch.zeros_like(a_hi)
-        a_hi[:, self.uc] = rows[:, self.ur]
-        a_lo[:, self.lc] = rows[:, self.lr]
+        a_hi.index_copy_(1, self.uc, rows.index_select(1, self.ur))
+        a_lo.index_copy_(1, self.lc, rows.index_select(1, self.lr))
         return a_lo, a_hi
 
 
@@ -274,8 +274,8 @@ class BoundFactor:
         w = gz - _hmv(self.H, u)
         # a variable held by two rows (both weakly active): the upper row takes the adjoint
         both = a_lo & a_hi
-        own = active & (~both[:, bs.col] | bs.up)
-        v = own * w[:, bs.col] / bs.coef
+        own = active & (~both.index_select(1, bs.col) | bs.up)
+        v = own * w.index_select(1, bs.col) / bs.coef
         return u, v
 
 
@@ -411,7 +411,7 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
         z = z + dz * conv.unsqueeze(-1)
     mu = -(_hmv(H, z) + q)
     active = bs.rows_from_vars(a_lo, a_hi)
-    lam = (mu[:, bs.col] / bs.coef) * active
+    lam = (mu.index_select(1, bs.col) / bs.coef) * active
     sign_ok = (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
     lam = lam.clamp(min=0)
     pres, dres = residuals(d, z, lam, z.new_zeros(M, 0))
