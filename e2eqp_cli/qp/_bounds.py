@@ -302,16 +302,19 @@ def _cold_start(H, q, Hinv, W, Lmax, lo, hi, a_lo=None, a_hi=None):
     return (x <= lo) & (g > 0), (x >= hi) & (g < 0)
 
 
-def _step(H, Hinv, X2, al, ah, work, pack, noise):
+def _step(H, Hinv, X2, al, ah, work, parts, noise):
     """One active-set step for the members `work` with sets (al, ah): the exact solve on the set,
     the next sets from the multipliers' signs and the bound violations, and which members' sets
     repeat (stop). Returns (SetFactor, z, next lower set, next upper set, stop)."""
-    qw, low, hiw, los, his, qmw = pack.unbind(1)
+    qw, low, hiw, los, his, qmw = parts
     held = al | ah
     zb = torch.where(al, low, torch.where(ah, hiw, 0.0))
     sf = SetFactor(H, Hinv, X2, held, work)
     zw = sf.solve(-qw, zb)
-    mu = -(_hmv(H if H.dim() == 2 else H[work], zw) + qw)  # Σ_j c_j λ_j per variable
+    if H.dim() == 2:
+        mu = torch.addmm(qw, zw, H).neg_()  # Σ_j c_j λ_j per variable
+    else:
+        mu = -(_hmv(H[work], zw) + qw)
     ls = noise * (1 + (mu.abs() * held).amax(-1, keepdim=True) + qmw[:, :1])
     n_hi = torch.where(ah, mu > -ls, ~al & (zw - hiw > his))
     n_lo = torch.where(al, mu < ls, ~ah & (low - zw > los))
@@ -332,9 +335,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     qmax = q.abs().amax(-1, keepdim=True)
     # per-member data of the members still iterating, compacted together
     full_m, work = bs.full_m, bs.work
-    pack = torch.stack([q, lo, hi, lo_s, hi_s, qmax.expand(-1, n)], 1)
-    if not full_m:
-        pack = pack[work]
+    parts = (q, lo, hi, lo_s, hi_s, qmax.expand(-1, n))
+    pack = None if full_m else torch.stack(parts, 1)[work]  # stacked when the loop compacts
     first = None  # the first step's result when it was taken on the warm guess
     if warm is not None:
         a_lo, a_hi = bs.vars_from_rows(warm, n)
@@ -346,7 +348,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
             # guess seeds FISTA as before
             if work.numel():
                 first = _step(H, Hinv, X2, a_lo if full_m else a_lo[work],
-                              a_hi if full_m else a_hi[work], work, pack, noise)
+                              a_hi if full_m else a_hi[work], work,
+                              parts if full_m else pack.unbind(1), noise)
                 if not bool(first[4].all()):
                     first = None
             if first is None:
@@ -363,6 +366,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
         iters = torch.ones(M, dtype=torch.long, device=dev)
         conv = torch.ones(M, dtype=torch.bool, device=dev)
     else:
+        if pack is None:
+            pack = torch.stack(parts, 1)
         al, ah = a_lo[work], a_hi[work]
         z = torch.zeros_like(q)
         iters = torch.zeros(M, dtype=torch.long, device=dev)
@@ -375,7 +380,7 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
                 sf, zw, n_lo, n_hi, stop = first
                 first = None
             else:
-                sf, zw, n_lo, n_hi, stop = _step(H, Hinv, X2, al, ah, work, pack, noise)
+                sf, zw, n_lo, n_hi, stop = _step(H, Hinv, X2, al, ah, work, pack.unbind(1), noise)
             done = done | stop
             nd = int(done.sum())
             if nd == work.numel():
