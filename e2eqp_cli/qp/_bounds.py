@@ -35,7 +35,7 @@ class BoundStructure:
     def __init__(self, d: QPData, gs, hf):
         # gs (memoized with G): col, coef, up, and the (row, variable) index pairs of the upper
         # and of the lower rows
-        self.col, self.coef, self.up, self.ur, self.uc, self.lr, self.lc = gs
+        self.col, self.coef, self.up, self.ur, self.uc, self.lr, self.lc, self.slot = gs
         # the per-member boxes depend on h alone (given G): often the same values call after
         # call (fixed input bounds in a rollout), so they are memoized on h (read-only tensors)
         g, bx = _BOX_MEMO.get(d.h, lambda h: (gs, _boxes(h, gs, d.n)))
@@ -48,13 +48,13 @@ class BoundStructure:
 
     def rows_from_vars(self, a_lo, a_hi):
         """(M, m) row activity from variable-level sets."""
-        return torch.where(self.up, a_hi.index_select(1, self.col), a_lo.index_select(1, self.col))
+        return torch.cat([a_lo, a_hi], 1).index_select(1, self.slot)
 
     def vars_from_rows(self, rows, n):
-        a_hi = torch.zeros(rows.shape[0], n, dtype=torch.bool, device=rows.device)
-        a_lo = torch.zeros_like(a_hi)
-        a_hi.index_copy_(1, self.uc, rows.index_select(1, self.ur))
-        a_lo.index_copy_(1, self.lc, rows.index_select(1, self.lr))
+        # row j owns slot col_j (lower) or n + col_j (upper) of [a_lo, a_hi]: at most one row each
+        a = torch.zeros(rows.shape[0], 2 * n, dtype=torch.bool, device=rows.device)
+        a.index_copy_(1, self.slot, rows)
+        a_lo, a_hi = a[:, :n], a[:, n:]
         return a_lo, a_hi
 
 
@@ -65,7 +65,7 @@ def _boxes(h, gs, n):
     """lo, hi (M, n) from h; their noise margins lo_s, hi_s; eligible (M,): members whose box is
     strictly nonempty (lo < hi; the others take the general path); whether all are; the
     eligible members' indices."""
-    _, coef, _, ur, uc, lr, lc = gs
+    _, coef, _, ur, uc, lr, lc, _ = gs
     M, dt, dev = h.shape[0], h.dtype, h.device
     bnd = h / coef
     lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
@@ -89,7 +89,7 @@ def _g_structure(G):
     col, coef = cc
     up = coef > 0
     ur, lr = torch.nonzero(up).squeeze(1), torch.nonzero(~up).squeeze(1)
-    return col, coef, up, ur, col[ur], lr, col[lr]
+    return col, coef, up, ur, col[ur], lr, col[lr], col + G.shape[1] * up
 
 
 def _h_factor(H):
