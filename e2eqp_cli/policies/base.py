@@ -153,6 +153,16 @@ class QPPolicy(Policy):
 
 
 # ------------------------------------------------------------------------- shared helpers
+def reference_vector(ref, n: int, what: str, dtype=torch.float64) -> Tensor:
+    """The spec's set-point (n,) (zeros when not given); a wrong length is a SpecError that says
+    what the n values are (`what`)."""
+    if ref is None:
+        return torch.zeros(n, dtype=dtype)
+    if len(ref) != n:
+        raise SpecError(f"policy.reference: expected {n} values ({what}), got {len(ref)}")
+    return torch.tensor(ref, dtype=dtype)
+
+
 def as_matrix(v, n: int, what: str, dtype=torch.float64) -> Tensor:
     """A spec matrix (scalar ×I, list = diagonal, list of rows) as an (n, n) tensor."""
     if isinstance(v, (int, float)):

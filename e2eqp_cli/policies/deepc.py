@@ -35,6 +35,7 @@ from e2eqp_cli.policies.base import (
     QPPolicy,
     as_matrix,
     pick_learned,
+    reference_vector,
     resolve_input_bounds,
 )
 
@@ -141,12 +142,7 @@ class DeePCPolicy(QPPolicy):
         self.Rw = PDWeight(as_matrix(spec.R, nu, "policy.R", dtype), "R" in learn, "log_diag", "policy.R")
         self.log_lambda_g = torch.nn.Parameter(torch.tensor(math.log(spec.lambda_g), dtype=dtype), requires_grad="lambda_g" in learn)
         self.log_lambda_y = torch.nn.Parameter(torch.tensor(math.log(spec.lambda_y), dtype=dtype), requires_grad="lambda_y" in learn)
-        r = torch.zeros(ny, dtype=dtype)
-        if spec.reference is not None:
-            if len(spec.reference) != ny:
-                raise SpecError(f"policy.reference: expected {ny} values (one per output), got {len(spec.reference)}")
-            r = torch.tensor(spec.reference, dtype=dtype)
-        self.register_buffer("r", r)
+        self.register_buffer("r", reference_vector(spec.reference, ny, "one per output", dtype))
         self.register_buffer("u_op", torch.zeros(nu, dtype=dtype))
 
         lo = torch.full((nu,), -math.inf, dtype=dtype)

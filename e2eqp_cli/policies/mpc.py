@@ -43,6 +43,7 @@ from e2eqp_cli.policies.base import (
     as_matrix,
     as_rect,
     pick_learned,
+    reference_vector,
     resolve_input_bounds,
     state_indices,
 )
@@ -194,14 +195,9 @@ class MPCPolicy(QPPolicy):
             self.Pw = PDWeight(P0, "P" in learn, ppar, "policy.cost.P")
         self.P_source = spec.cost.P if isinstance(spec.cost.P, str) else "given"
 
-        r = torch.zeros(n, dtype=dtype)
-        if spec.reference is not None:
-            if len(spec.reference) != n:
-                raise SpecError(f"policy.reference: expected {n} values (model states {', '.join(names)}), got {len(spec.reference)}")
-            r = torch.tensor(spec.reference, dtype=dtype)
-        self.register_buffer("r", r)
+        self.register_buffer("r", reference_vector(spec.reference, n, f"model states {', '.join(names)}", dtype))
         if self.disturbance_input and not self.model_learned:
-            for k, t in zip(("x_r", "K_x", "u_r", "K_u"), steady_state_target(A, B, E, r)):
+            for k, t in zip(("x_r", "K_x", "u_r", "K_u"), steady_state_target(A, B, E, self.r)):
                 self.register_buffer(k, t, persistent=False)
 
         # input bounds (deviation coordinates); infinite sides are dropped
