@@ -181,7 +181,7 @@ class ActiveSetKKT:
     def primal_rhs(self):
         """The right-hand side (r1, r2) whose solution is the QP optimum on the active set."""
         r1 = -self.d.q
-        if self.rho != 0.0:
+        if self.rho != 0.0 and self.C is not None:
             r1 = r1 + self.rho * rmv(self.C, self.dvec * self.fm)
         return r1, self.dvec
 

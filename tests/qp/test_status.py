@@ -59,3 +59,11 @@ def test_max_iter_is_reported():
     z, info = solve_qp(H, torch.randn(1, 6, generator=g, dtype=f64), G, h, max_iter=1, return_info=True)
     assert int(info.status) == MAX_ITER
     assert int(info.iterations) >= 1
+
+
+def test_unconstrained_singular_h_bounded_and_unbounded():
+    # no G, no E, H = diag(1, 0): q = (1, 0) has the minimizers (−1, t); q = (1, 1) is unbounded
+    H = torch.diag(torch.tensor([1.0, 0.0], dtype=f64))
+    z, info = solve_qp(H, torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=f64), return_info=True)
+    assert info.status.tolist() == [SOLVED, DUAL_INFEASIBLE]
+    assert abs(float(z[0, 0]) + 1.0) <= 1e-9 and float(info.dual_residual[0]) <= 1e-9
