@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
+from e2eqp_cli.qp import _eliminate
 from e2eqp_cli.qp._bounds import bound_pdas, bound_structure
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._ipm import ipm
@@ -270,6 +271,10 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
     d = validate(H, q, G, h, E, b, warm_start)
     if d.G is None:
         warm_start = None
+    plan = _eliminate.plan_for(d.E, d.G) if d.E is not None else None
+    reduced = None if plan is None else _eliminate.reduce(plan, d.H, d.q, d.G, d.h, d.b)
+    if reduced is not None:
+        return _solve_eliminated(plan, reduced, d, tol, max_iter, warm_start, return_info)
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
         box = {"args": (d, float(tol), max_iter, warm_start)}
@@ -279,6 +284,24 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
         with torch.no_grad():
             z, info, _ = _forward(d, float(tol), max_iter, warm_start)
     return (z, info) if return_info else z
+
+
+def _solve_eliminated(plan, reduced, d: QPData, tol, max_iter, warm_start, return_info):
+    """The shared equalities eliminated (see `_eliminate`): solve the QP in y, map back."""
+    Hy, qy, Gy, hy, v = reduced
+    y, iy = solve_qp(Hy, qy, Gy, hy, tol=tol, max_iter=max_iter, warm_start=warm_start,
+                     return_info=True)
+    z = y @ plan.Z.T + v
+    solved = iy.status == SOLVED
+    if z.requires_grad and not bool(solved.all()):
+        z = torch.where(solved.unsqueeze(-1), z, z.detach())  # failed members: zero gradient
+    if not return_info:
+        return z
+    with torch.no_grad():
+        nu = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
+        dd = QPData(*(None if x is None else x.detach() for x in (d.H, d.q, d.G, d.h, d.E, d.b)))
+        pres, dres = residuals(dd, z.detach(), iy.lam, nu)
+    return z, QPInfo(iy.status, iy.iterations, pres, dres, iy.lam, nu, iy.active)
 
 
 __all__ = ["solve_qp", "QPInfo", "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE"]

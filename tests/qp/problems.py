@@ -7,15 +7,17 @@ import torch
 f64 = torch.float64
 
 
-def random_qp(M, n, m, p, n_active, seed, shared=False, weakly=0):
+def random_qp(M, n, m, p, n_active, seed, shared=False, weakly=0, untouched=0):
     """A batch with strictly complementary solutions: n_active active rows of m (plus `weakly`
-    rows with G_j z = h_j and λ_j = 0). Returns (H, q, G, h, E, b, z_star)."""
+    rows with G_j z = h_j and λ_j = 0); the first `untouched` variables appear in no
+    inequality row. Returns (H, q, G, h, E, b, z_star)."""
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g, dtype=f64)
     Mb = 1 if shared else M
     A = r(Mb, n, n)
     H = A @ A.transpose(1, 2) / n + 0.1 * torch.eye(n, dtype=f64)
     G = r(Mb, m, n)
+    G[..., :untouched] = 0.0
     E = r(Mb, p, n) if p else None
     if shared:
         H, G = H[0], G[0]
