@@ -157,8 +157,28 @@ class ActiveSetKKT:
         diag = torch.diagonal(Q, dim1=-2, dim2=-1)
         eps = torch.finfo(d.q.dtype).eps
         # a tiny diagonal shift keeps degenerate (dependent) active rows factorable
-        shift = (1.0 - fm) + fm * (1e3 * eps) * (1 + diag.abs().amax(-1, keepdim=True))
-        S = Q * (fm.unsqueeze(-1) * fm.unsqueeze(-2)) + torch.diag_embed(shift)
+        dshift = (1e3 * eps) * (1 + diag.abs().amax(-1, keepdim=True))
+        self.idx = None
+        cnt = mask.sum(-1)
+        kk = int(cnt.max()) if M else 0
+        if rho == 0.0 and kk < k:
+            # only the active rows enter S: gather them (padded to the largest count, identity on
+            # padded slots), so the factorization is kk×kk, not (m+p)×(m+p)
+            self.idx = idx = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :kk]
+            vf = (torch.arange(kk, device=mask.device) < cnt.unsqueeze(-1)).to(d.q.dtype)
+            self.vf = vf
+            if kk == 0:
+                self.L_S, self.ok = None, torch.ones(M, dtype=torch.bool, device=mask.device)
+                self.ok = self.ok & self.base.ok
+                return
+            if Q.dim() == 2:
+                P = Q[idx.unsqueeze(-1), idx.unsqueeze(-2)]
+            else:
+                P = torch.gather(torch.gather(Q, 1, idx.unsqueeze(-1).expand(-1, -1, k)), 2,
+                                 idx.unsqueeze(-2).expand(-1, kk, -1))
+            S = P * (vf.unsqueeze(-1) * vf.unsqueeze(-2)) + torch.diag_embed((1.0 - vf) + vf * dshift)
+        else:
+            S = Q * (fm.unsqueeze(-1) * fm.unsqueeze(-2)) + torch.diag_embed((1.0 - fm) + fm * dshift)
         self.L_S, info_S = torch.linalg.cholesky_ex(S)
         self.ok = info_S == 0
         if rho != 0.0:
@@ -173,8 +193,14 @@ class ActiveSetKKT:
         t = self.hinv(r1)
         if self.C is None:
             return t, t.new_zeros(t.shape[0], 0)
-        rhs = (mv(self.C, t) - r2) * self.fm
-        v = torch.cholesky_solve(rhs.unsqueeze(-1), self.L_S).squeeze(-1)
+        rhs = mv(self.C, t) - r2
+        if self.idx is None:
+            v = torch.cholesky_solve((rhs * self.fm).unsqueeze(-1), self.L_S).squeeze(-1)
+        elif self.L_S is None:  # no active row
+            v = torch.zeros_like(rhs)
+        else:
+            vc = torch.cholesky_solve((rhs.gather(1, self.idx) * self.vf).unsqueeze(-1), self.L_S)
+            v = torch.zeros_like(rhs).scatter_(1, self.idx, vc.squeeze(-1) * self.vf)
         u = t - mv(self.W, v)
         return u, v
 

@@ -8,7 +8,7 @@ from reference import batch_reference, kkt_residual
 from e2eqp_cli.qp import SOLVED, solve_qp
 
 # (n, m, p, active, shared): mixed sizes, many active constraints, some with equalities;
-# 6 groups × 50 = 300 problems.
+# 8 groups × 50 = 400 problems.
 CASES = [
     (5, 10, 0, 3, False),
     (10, 30, 0, 8, False),
@@ -16,6 +16,8 @@ CASES = [
     (30, 60, 5, 20, True),
     (12, 24, 3, 8, True),
     (40, 80, 0, 30, False),
+    (15, 200, 0, 3, True),  # many rows, few active: the Schur complement is gathered (3×3)
+    (8, 120, 0, 0, True),  # no active row at all
 ]
 
 
