@@ -212,17 +212,6 @@ def training_curves(runs: dict, path: Path) -> Path:
 
 # ---------------------------------------------------------------------------- reproduce
 def reproduce(ctx) -> dict:
-    # Tiny tensors: a second intra-op thread only adds synchronisation (backward ~5x slower on
-    # this shared 2-core machine), so the experiment runs single-threaded and restores the setting.
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _reproduce(ctx)
-    finally:
-        torch.set_num_threads(n_threads)
-
-
-def _reproduce(ctx) -> dict:
     from e2eqp_cli.evaluate import run_evaluation
 
     ov = QUICK if ctx.quick else []

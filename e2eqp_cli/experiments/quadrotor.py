@@ -80,15 +80,6 @@ def _fmt(d: dict, key: str, unit: str, scale: float = 1.0, prec: int = 2) -> str
 
 
 def reproduce(ctx) -> dict:
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # batched 45×45 factorizations: extra threads only contend (measured 10×)
-    try:
-        return _reproduce(ctx)
-    finally:
-        torch.set_num_threads(n_threads)
-
-
-def _reproduce(ctx) -> dict:
     curves, summary = {}, {}
     for label, spec, colour in CONTROLLERS:
         ov = _overrides(ctx, spec)

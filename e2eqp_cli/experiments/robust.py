@@ -640,15 +640,6 @@ def _rel(a, b) -> float:
 
 
 def reproduce(ctx) -> dict:
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny QPs: one thread is several times faster on a shared machine
-    try:
-        return _reproduce(ctx)
-    finally:
-        torch.set_num_threads(n_threads)
-
-
-def _reproduce(ctx) -> dict:
     q = ctx.quick
     ov = (lambda n: _quick_overrides(n)) if q else (lambda n: [])
     figdir = ctx.out_dir / "figures"
