@@ -254,6 +254,50 @@ def training_step(kind, M=128, T=100):
     return time.perf_counter() - t
 
 
+def warm_hit_floor(M=128, reps=200):
+    """Per-call cost of one (b) call at batch M when the warm start is already the exact final
+    active set (the best any warm-start strategy can do with this solver): forward, and forward +
+    backward through H's and q's parameters. Times 100 steps give the floor of the
+    training step for this design (eager torch, one autograd node per call)."""
+    A, B = double_integrator()
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(M, 2, generator=g, dtype=f64) * torch.tensor([4.0, 2.0], dtype=f64)
+    Phi, Gam, _, _ = _mpc_matrices(A, B, 20, torch.eye(2, dtype=f64), torch.eye(1, dtype=f64))
+    qw = torch.ones(2, dtype=f64, requires_grad=True)
+    logr = torch.tensor(np.log(0.1), dtype=f64, requires_grad=True)
+    I = torch.eye(20, dtype=f64)
+    G, h = torch.cat([I, -I]), torch.ones(40, dtype=f64)
+
+    def build():
+        Qd = torch.diag(qw.repeat(20))
+        H = 2 * (Gam.T @ Qd @ Gam + torch.exp(logr) * I)
+        return 0.5 * (H + H.T), x @ (2 * (Gam.T @ Qd @ Phi).T)
+
+    H, q = build()
+    _, info = solve_qp(H.detach(), q.detach(), G, h, return_info=True)
+    warm = info.active
+
+    def fwd():
+        with torch.no_grad():
+            solve_qp(H.detach(), q.detach(), G, h, warm_start=warm)
+
+    def fwd_bwd():  # H and q built once (as in the training step); their graph is kept
+        torch.autograd.grad(solve_qp(H, q, G, h, warm_start=warm)[:, 0].sum(), [qw, logr],
+                            retain_graph=True)
+
+    out = []
+    for fn in (fwd, fwd_bwd):
+        for _ in range(20):
+            fn()
+        ts = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        out.append(statistics.median(ts))
+    return out
+
+
 # ----------------------------------------------------------------------------- main
 def main():
     ap = argparse.ArgumentParser()
@@ -263,8 +307,16 @@ def main():
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--only", nargs="+", default=None, help="problem letters to run, e.g. a b c-condensed")
     ap.add_argument("--no-training", action="store_true")
+    ap.add_argument("--floor-only", action="store_true", help="only the warm-hit floor of the training step")
     args = ap.parse_args()
     print(f"torch {torch.__version__}, float64, medians of {args.reps} (peers: fewer), load not controlled")
+    for th in [] if args.no_training else args.threads:
+        torch.set_num_threads(th)
+        hf, hfb = warm_hit_floor()
+        print(f"warm-hit floor ((b), M=128, exact active set as warm start), {th} thread(s): fwd {hf * 1e3:.3f} ms, "
+              f"fwd+bwd {hfb * 1e3:.3f} ms per call; x 100 steps = {hfb * 100:.3f} s", flush=True)
+    if args.floor_only:
+        return
     for M in args.batches:
         data_all = problems(M)
         for name, data in data_all.items():

@@ -22,7 +22,7 @@ variables: E_Bᵀ ν = −(Hz + q + Gᵀλ)_B.
 Not used (the general path solves the full KKT system instead) when E is batched, when the
 untouched columns do not span E's rows (E rank-deficient, or inequalities on too many
 variables: e.g. state bounds in the sparse MPC form), when their best basis is ill-conditioned
-(cond(E_B) > 1e10), or when p ≥ n. Measured on DUALC1 (Maros–Mészáros, every variable
+(cond(E_B) > 1e10 in float64, 1e4 in float32), or when p ≥ n. Measured on DUALC1 (Maros–Mészáros, every variable
 bounded): eliminating through touched columns moved the objective by 3e-6 relative (multipliers
 ~3e6 amplify the rounding in h − G Y b), which is why touched columns are never basic.
 """
@@ -35,7 +35,7 @@ import torch
 from e2eqp_cli.qp._checks import _Memo
 
 ELIMINATE = True  # a switch for A/B benchmarks and tests of the general path
-_COND_MAX = 1e10
+_COND_MAX = {torch.float64: 1e10, torch.float32: 1e4}  # cond(E_B) above which E is kept
 
 
 class Plan:
@@ -49,7 +49,7 @@ class Plan:
         self.gy = _Memo(values_only=True)  # G_y likewise
 
 
-def choose_basis(E: np.ndarray, touched: np.ndarray):
+def choose_basis(E: np.ndarray, touched: np.ndarray, cond_max: float = 1e10):
     """p basic columns of E (p, n) among the columns no inequality touches (column-pivoted QR,
     Gram–Schmidt with re-orthogonalization). Returns the sorted basic indices, or None when
     those columns do not span E's rows or their best basis is ill-conditioned."""
@@ -71,7 +71,7 @@ def choose_basis(E: np.ndarray, touched: np.ndarray):
         R -= np.outer(qv, qv @ R)  # twice is enough
         chosen.append(j)
     basic = np.sort(np.asarray(chosen))
-    if np.linalg.cond(E[:, basic]) > _COND_MAX:
+    if np.linalg.cond(E[:, basic]) > cond_max:
         return None
     return basic
 
@@ -89,7 +89,7 @@ def _make_plan(E: torch.Tensor, G) -> Plan | None:
     """Z, Y from E (as given: the torch ops carry E's gradient when it has one)."""
     p, n = E.shape
     touched = np.zeros(n, dtype=bool) if G is None else _TOUCHED.get(G, _touched)
-    basic = choose_basis(E.detach().cpu().numpy(), touched)
+    basic = choose_basis(E.detach().cpu().double().numpy(), touched, _COND_MAX.get(E.dtype, 1e4))
     if basic is None:
         return None
     dev = E.device

@@ -225,11 +225,15 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
 
     with KKT conditions  H z + q + Gᵀλ + Eᵀν = 0,  Gz ≤ h,  Ez = b,  λ ≥ 0,  λ ∘ (h − Gz) = 0.
 
-    Forward: separable problems (diagonal H, bound-only G, no E) are a clamp; otherwise a
-    primal–dual active-set iteration (exact KKT solves on a guessed active set, first guess
-    ``warm_start`` or the empty set) whose answer is verified, with a batched Mehrotra
-    interior-point method as fallback for unverified members, polished by an exact solve on
-    its active set. A positive-definite H shared by the batch is factored once per call.
+    Forward: a shared, full-rank E is first eliminated through variables that no inequality
+    touches (z = Z y + Y b; the sparse MPC form becomes the condensed one, see `_eliminate`).
+    Separable problems (diagonal H, bound-only G, no E) are a clamp; bound-only G with a
+    positive-definite H takes a primal active-set fast path; otherwise a primal–dual
+    active-set iteration (exact KKT solves on a guessed active set, first guess ``warm_start``
+    or the empty set, Schur complement over the active rows only) whose answer is verified,
+    with a batched Mehrotra interior-point method as fallback for unverified members, polished
+    by an exact solve on its active set. A positive-definite H shared by the batch is factored
+    once per call.
 
     Backward (one autograd node per call): implicit differentiation of the KKT conditions at
     the solution (OptNet), i.e. of the equality-constrained KKT system on the final active set

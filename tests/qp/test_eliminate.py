@@ -177,3 +177,12 @@ def test_h_singular_on_the_null_space_keeps_the_full_kkt_system():
     assert torch.allclose(z[:, 0], torch.tensor([-0.5, -1.0], dtype=f64), atol=1e-9)
     assert torch.allclose(z[:, 1] + z[:, 2], b[:, 0], atol=1e-9)
     assert float(kkt_residual(H, q, G, h, E, b, z, info.lam, info.nu).max()) <= 1e-8
+
+
+def test_float32_sparse_mpc_is_close_to_float64():
+    sparse, _, nX = _sparse_and_condensed(8, N=10)
+    z64 = solve_qp(*sparse)
+    s32 = [x.float() for x in sparse]
+    z32, info = solve_qp(*s32, return_info=True)
+    assert z32.dtype == torch.float32 and (info.status == SOLVED).all()
+    assert float((z32.double() - z64).abs().max()) <= 1e-4 * (1 + float(z64.abs().max()))
