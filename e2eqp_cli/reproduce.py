@@ -4,7 +4,7 @@ Each experiment is a module in `e2eqp_cli/experiments/` with
     NAME: str, TITLE: str,
     reproduce(ctx: Context) -> dict(figures=[Path], claims=[Claim-like dicts], notes=str)
 and uses `ctx.train(spec, overrides)` / `ctx.evaluate(run, ...)`, which reuse a stage already
-done with the same resolved spec (by hash) unless `--force`.
+done with the same resolved spec and the same code (by hash) unless `--force`.
 """
 
 from __future__ import annotations
@@ -20,6 +20,26 @@ from e2eqp_cli.errors import SpecError, did_you_mean
 
 EXPERIMENTS = ["robust", "lander", "cartpole", "quadrotor", "deepc"]
 SPECS_DIR = Path(__file__).resolve().parent.parent / "specs"
+_PACKAGE = Path(__file__).resolve().parent
+_FINGERPRINT: str | None = None
+
+
+def code_fingerprint() -> str:
+    """A hash of the package's source files and the torch version: a cached stage is reused only
+    when both the resolved spec and the code that would produce it are the same (a solver change
+    must not silently reuse runs trained by the old one)."""
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        import hashlib
+
+        import torch
+
+        hsh = hashlib.sha256(torch.__version__.encode())
+        for f in sorted(_PACKAGE.rglob("*.py")):
+            hsh.update(str(f.relative_to(_PACKAGE)).encode())
+            hsh.update(f.read_bytes())
+        _FINGERPRINT = hsh.hexdigest()[:16]
+    return _FINGERPRINT
 
 
 @dataclass
@@ -52,7 +72,7 @@ class Context:
         from e2eqp_cli.train import run_training
 
         ls = self.load(spec, overrides)
-        h = spec_hash(resolved_yaml(ls.spec))
+        h = spec_hash(resolved_yaml(ls.spec) + f"\n# e2eqp code {code_fingerprint()}\n")
         label = label or ls.spec.name
         self.seeds[label] = ls.spec.seed
         if not self.force:
