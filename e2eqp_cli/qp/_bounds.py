@@ -23,8 +23,10 @@ v_j = w_i / c_j for the row j = c_j e_iᵀ that holds variable i.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData, _Memo
 from e2eqp_cli.qp.solver import bound_rows, residuals
 
@@ -325,6 +327,9 @@ def _step(H, Hinv, X2, al, ah, work, parts, noise):
 def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
     the residuals (pres, dres) of (z, lam)."""
+    if (_kernel.ENABLED and bs.Hinv is not None and d.q.device.type == "cpu"
+            and d.q.dtype in (torch.float64, torch.float32)):
+        return _bound_kernel(d, bs, warm, tol, max_iter)
     M, n = d.M, d.n
     H, q = d.H, d.q
     dt, dev = q.dtype, q.device
@@ -414,7 +419,14 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
         res = (-q - _hmv(H, z)) * ~held
         dz = torch.nan_to_num(fac.solve(res, torch.zeros_like(q)), nan=0.0)
         z = z + dz * conv.unsqueeze(-1)
-    mu = -(_hmv(H, z) + q)
+    return _verify(d, bs, z, a_lo, a_hi, iters, conv, fac, tol)
+
+
+def _verify(d: QPData, bs: BoundStructure, z, a_lo, a_hi, iters, conv, fac, tol):
+    """Multipliers from stationarity, their signs and the relative KKT residuals: the answer of
+    a member counts only where all hold (the others take the general path)."""
+    M = d.M
+    mu = -(_hmv(d.H, z) + d.q)
     active = bs.rows_from_vars(a_lo, a_hi)
     lam = (mu.index_select(1, bs.col) / bs.coef) * active
     sign_ok = (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
@@ -422,3 +434,57 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     pres, dres = residuals(d, z, lam, z.new_zeros(M, 0))
     ok = conv & bs.eligible & sign_ok & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
     return z, lam, active, iters, ok, fac, (pres, dres)
+
+
+class KernelFactor(BoundFactor):
+    """The per-member factors written by the compiled kernel (`_kernel`), same interface."""
+
+    def __init__(self, bs: BoundStructure, H, held, useA, kk, idx, L, M):
+        super().__init__(bs, H, bs.Hinv, bs.X2, held, M)
+        self.useA, self.kk, self.idx, self.L = useA, kk, idx, L
+        self.Hn, self.Hinvn = H.detach().contiguous().numpy(), bs.Hinv.contiguous().numpy()
+
+    def solve(self, r, zb):
+        out = torch.empty_like(r)
+        _kernel.solve_sets(self.Hn, self.Hinvn, self.held.contiguous().numpy(), self.useA.numpy(),
+                           self.kk.numpy(), self.idx.numpy(), self.L.numpy(),
+                           r.detach().contiguous().numpy(), zb.detach().contiguous().numpy(),
+                           out.numpy())
+        return out
+
+    def refactor(self, held):
+        diff = (held != self.held).any(-1)
+        if bool(diff.any()):
+            held = held.contiguous()
+            rows = torch.nonzero(diff).squeeze(1)
+            _kernel.refactor(self.Hn, self.Hinvn, held.numpy(), rows.numpy(), self.useA.numpy(),
+                             self.kk.numpy(), self.idx.numpy(), self.L.numpy())
+            self.held = held
+
+
+def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
+    """bound_pdas through the compiled kernel (CPU, shared positive-definite H)."""
+    M, n = d.M, d.n
+    dt = d.q.dtype
+    k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
+    z = torch.empty(M, n, dtype=dt)
+    a_lo = torch.empty(M, n, dtype=torch.bool)
+    a_hi = torch.empty(M, n, dtype=torch.bool)
+    iters = torch.zeros(M, dtype=torch.long)
+    conv = torch.zeros(M, dtype=torch.bool)
+    useA = torch.zeros(M, dtype=torch.bool)
+    kk = torch.zeros(M, dtype=torch.long)
+    idx = torch.zeros(M, k, dtype=torch.long)
+    L = torch.zeros(M, k, k, dtype=dt)
+    if warm is not None:
+        wlo, whi = (x.contiguous().numpy() for x in bs.vars_from_rows(warm, n))
+    else:
+        wlo = whi = np.zeros((1, 1), dtype=np.bool_)
+    H = d.H.detach().contiguous()
+    np_ = lambda x: x.detach().contiguous().numpy()
+    _kernel.bound_forward(H.numpy(), bs.Hinv.contiguous().numpy(), np_(d.q), np_(bs.lo), np_(bs.hi),
+                          np_(bs.lo_s), np_(bs.hi_s), np_(bs.eligible), wlo, whi, warm is not None,
+                          100 * torch.finfo(dt).eps, max_iter, z.numpy(), a_lo.numpy(), a_hi.numpy(),
+                          iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
+    fac = KernelFactor(bs, d.H, a_lo | a_hi, useA, kk, idx, L, M)
+    return _verify(d, bs, z, a_lo, a_hi, iters, conv, fac, tol)

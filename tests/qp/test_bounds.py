@@ -5,12 +5,26 @@ import torch
 from reference import batch_reference
 
 import e2eqp_cli.qp._bounds as _bounds
+import e2eqp_cli.qp._kernel as _kernel
 import e2eqp_cli.qp.layer as layer
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, solve_qp
 from e2eqp_cli.qp._bounds import bound_structure
 from e2eqp_cli.qp._checks import validate
 
 f64 = torch.float64
+
+
+@pytest.fixture(params=["torch", "kernel"], autouse=True)
+def impl(request, monkeypatch):
+    """Every test of this module runs on both implementations of the path: the batched torch
+    one (the reference, CUDA's) and the compiled CPU kernel (shared H only)."""
+    monkeypatch.setattr(_kernel, "ENABLED", request.param == "kernel")
+    calls = []
+    real = _bounds._bound_kernel
+    monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
+    yield request.param
+    if request.param == "torch":
+        assert not calls  # the torch path really ran (tests/qp/test_kernel.py: the kernel does)
 
 
 def _mpc(M, N=12, seed=0, umax=1.0, scale=2.0, batched_h=False):
@@ -99,7 +113,7 @@ def test_gradcheck_batched_h_and_per_member_bounds():
     assert torch.autograd.gradcheck(f, (Hx, qx, hx), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
-def test_warm_start_converges_in_one_iteration_and_bad_warm_start_is_verified():
+def test_warm_start_converges_in_one_iteration_and_bad_warm_start_is_verified(impl):
     H, q, G, h = _mpc(32, seed=5)
     steps = _bounds.FISTA_STEPS
     _bounds.FISTA_STEPS = 0  # the plain cold start (unconstrained violations), which iterates
@@ -158,10 +172,12 @@ def test_memoized_factor_follows_in_place_changes_and_new_tensors():
         solve_qp(H2, q, G, h)
 
 
-def test_cold_start_needs_one_round_and_gradients_through_a_reused_h():
+def test_cold_start_needs_one_round_and_gradients_through_a_reused_h(impl):
     H, q, G, h = _mpc(32, seed=5)
     _, info = solve_qp(H, q, G, h, return_info=True)
-    assert (info.status == SOLVED).all() and info.iterations.float().mean() <= 1.5
+    # torch: FISTA's guess needs one round; the kernel starts from the clamp and iterates
+    assert (info.status == SOLVED).all()
+    assert info.iterations.float().mean() <= (1.5 if impl == "torch" else 4.0)
     # a learnable H used in several calls (a rollout): every call's gradient reaches it
     Hp = H.clone().requires_grad_()
     Hs = 1.0 * Hp
@@ -176,7 +192,7 @@ def test_cold_start_needs_one_round_and_gradients_through_a_reused_h():
     assert abs(float((g * D).sum()) - float(fd)) <= 1e-6 * (1 + abs(float(fd)))
 
 
-def test_exact_warm_start_skips_fista_and_a_rebuilt_equal_h_reuses_the_factor(monkeypatch):
+def test_exact_warm_start_skips_fista_and_a_rebuilt_equal_h_reuses_the_factor(monkeypatch, impl):
     # a warm start equal to the answer's active set: one exact step, no FISTA, same answer
     H, q, G, h = _mpc(16, seed=11)
     z0, info0 = solve_qp(H, q, G, h, return_info=True)

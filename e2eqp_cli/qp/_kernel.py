@@ -1,0 +1,241 @@
+"""A compiled CPU kernel for the bound-only fast path with a shared H (numba).
+
+The same primal active-set iteration as `_bounds.bound_pdas` (set solve, multipliers from
+stationarity, the same noise margins and stop rule, one refinement step), but one member at a
+time in compiled code instead of ~200 small batched torch ops per call: in a closed-loop
+rollout of a small MPC the torch version is bound by per-op dispatch, not arithmetic (measured:
+~1.2 ms per call even with the exact active set as warm start, bench/qp.py --floor-only).
+
+Per member and set (A held at a bound, F free): with |A| < |F| the |A|×|A| Schur complement
+(H⁻¹)_AA is factored (z = H⁻¹r + (H⁻¹)_{:,A} ν), otherwise H_FF; so every factor is at most
+⌊n/2⌋×⌊n/2⌋ and is kept for the backward pass. The cold start is the clamped unconstrained
+minimizer (the torch path's FISTA steps are cheap in torch ops, here iterations are cheaper).
+
+Only used on CPU for a shared positive-definite H (the rollout case); float64 and float32. The
+torch path stays the reference implementation (CUDA, batched H) and is what the tests compare
+this kernel against, member by member. `E2EQP_KERNEL=torch` switches the kernel off.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:  # pragma: no cover - exercised by the import itself
+    import numba
+
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover - numba missing or incompatible with this numpy: torch path
+    numba = None
+    HAVE_NUMBA = False
+
+ENABLED = HAVE_NUMBA and os.environ.get("E2EQP_KERNEL", "numba").lower() != "torch"
+
+
+def _njit(f):
+    return numba.njit(cache=True, nogil=True, fastmath=False)(f) if HAVE_NUMBA else f
+
+
+@_njit
+def _chol(P, k):
+    """In-place lower Cholesky of P[:k, :k]; False when not positive definite."""
+    for j in range(k):
+        s = P[j, j]
+        for t in range(j):
+            s -= P[j, t] * P[j, t]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        P[j, j] = d
+        for i in range(j + 1, k):
+            s = P[i, j]
+            for t in range(j):
+                s -= P[i, t] * P[j, t]
+            P[i, j] = s / d
+    for i in range(k):
+        for j in range(i + 1, k):
+            P[i, j] = 0.0
+    return True
+
+
+@_njit
+def _cho_solve(L, k, b):
+    """b[:k] ← (L Lᵀ)⁻¹ b[:k] in place."""
+    for i in range(k):
+        s = b[i]
+        for t in range(i):
+            s -= L[i, t] * b[t]
+        b[i] = s / L[i, i]
+    for i in range(k - 1, -1, -1):
+        s = b[i]
+        for t in range(i + 1, k):
+            s -= L[t, i] * b[t]
+        b[i] = s / L[i, i]
+
+
+@_njit
+def _factor(H, Hinv, held, L, idx):
+    """Factor the set `held` (one member) into L, idx; returns (useA, kk, ok)."""
+    n = held.shape[0]
+    nh = 0
+    for j in range(n):
+        if held[j]:
+            nh += 1
+    useA = 2 * nh < n
+    kk = 0
+    for j in range(n):
+        if held[j] == useA:
+            idx[kk] = j
+            kk += 1
+    src = Hinv if useA else H
+    for a in range(kk):
+        for b in range(kk):
+            L[a, b] = src[idx[a], idx[b]]
+    ok = _chol(L, kk)
+    return useA, kk, ok
+
+
+@_njit
+def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
+    """out ← z with z_A = zb_A and H_FF z_F = r_F − H_FA zb_A (one member)."""
+    n = r.shape[0]
+    if useA:
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Hinv[i, j] * r[j]
+            out[i] = s
+        for a in range(kk):
+            tmp[a] = zb[idx[a]] - out[idx[a]]
+        _cho_solve(L, kk, tmp)
+        for i in range(n):
+            s = out[i]
+            for a in range(kk):
+                s += Hinv[i, idx[a]] * tmp[a]
+            out[i] = s
+        for i in range(n):
+            if held[i]:
+                out[i] = zb[i]
+    else:
+        for a in range(kk):
+            i = idx[a]
+            s = r[i]
+            for j in range(n):
+                if held[j]:
+                    s -= H[i, j] * zb[j]
+            tmp[a] = s
+        _cho_solve(L, kk, tmp)
+        for i in range(n):
+            out[i] = zb[i] if held[i] else 0.0
+        for a in range(kk):
+            out[idx[a]] = tmp[a]
+
+
+@_njit
+def bound_forward(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                  z, alo, ahi, iters, conv, useA, kk, idx, L):
+    """The active-set iteration for every eligible member (outputs written in place)."""
+    M, n = q.shape
+    zb = np.empty(n, dtype=q.dtype)
+    r = np.empty(n, dtype=q.dtype)
+    mu = np.empty(n, dtype=q.dtype)
+    tmp = np.empty(n, dtype=q.dtype)
+    held = np.empty(n, dtype=np.bool_)
+    nlo = np.empty(n, dtype=np.bool_)
+    nhi = np.empty(n, dtype=np.bool_)
+    for m in range(M):
+        conv[m] = False
+        iters[m] = 0
+        if not elig[m]:
+            for j in range(n):
+                z[m, j] = 0.0
+                alo[m, j] = False
+                ahi[m, j] = False
+            continue
+        qmax = 0.0
+        for j in range(n):
+            qmax = max(qmax, abs(q[m, j]))
+            r[j] = -q[m, j]
+        if use_warm:
+            for j in range(n):
+                c = wlo[m, j] and whi[m, j]
+                alo[m, j] = wlo[m, j] and not c
+                ahi[m, j] = whi[m, j] and not c
+        else:
+            for i in range(n):  # the clamped unconstrained minimizer −H⁻¹q
+                s = 0.0
+                for j in range(n):
+                    s -= Hinv[i, j] * q[m, j]
+                alo[m, i] = s < lo[m, i]
+                ahi[m, i] = s > hi[m, i]
+        for it in range(1, max_iter + 1):
+            for j in range(n):
+                held[j] = alo[m, j] or ahi[m, j]
+                zb[j] = lo[m, j] if alo[m, j] else (hi[m, j] if ahi[m, j] else 0.0)
+            uA, k, ok = _factor(H, Hinv, held, L[m], idx[m])
+            useA[m], kk[m] = uA, k
+            iters[m] = it
+            if not ok:
+                break
+            _solve(H, Hinv, held, uA, k, L[m], idx[m], r, zb, z[m], tmp)
+            mmax = 0.0
+            for i in range(n):
+                s = q[m, i]
+                for j in range(n):
+                    s += H[i, j] * z[m, j]
+                mu[i] = -s
+                if held[i]:
+                    mmax = max(mmax, abs(mu[i]))
+            ls = noise * (1.0 + mmax + qmax)
+            same = True
+            for i in range(n):
+                if ahi[m, i]:
+                    nhi[i] = mu[i] > -ls
+                else:
+                    nhi[i] = (not alo[m, i]) and (z[m, i] - hi[m, i] > his[m, i])
+                if alo[m, i]:
+                    nlo[i] = mu[i] < ls
+                else:
+                    nlo[i] = (not ahi[m, i]) and (lo[m, i] - z[m, i] > los[m, i])
+                if nhi[i] != ahi[m, i] or nlo[i] != alo[m, i]:
+                    same = False
+            if same:
+                conv[m] = True
+                break
+            for i in range(n):
+                alo[m, i] = nlo[i]
+                ahi[m, i] = nhi[i]
+        if conv[m]:
+            # one step of iterative refinement on the final set
+            for i in range(n):
+                if held[i]:
+                    mu[i] = 0.0
+                else:
+                    s = -q[m, i]
+                    for j in range(n):
+                        s -= H[i, j] * z[m, j]
+                    mu[i] = s
+                zb[i] = 0.0
+            _solve(H, Hinv, held, useA[m], kk[m], L[m], idx[m], mu, zb, tmp, r)
+            for i in range(n):
+                if np.isfinite(tmp[i]):
+                    z[m, i] += tmp[i]
+
+
+@_njit
+def refactor(H, Hinv, held, rows, useA, kk, idx, L):
+    """Factor the sets held[rows] again (members whose set changed)."""
+    for t in range(rows.shape[0]):
+        m = rows[t]
+        uA, k, ok = _factor(H, Hinv, held[m], L[m], idx[m])
+        useA[m], kk[m] = uA, k
+
+
+@_njit
+def solve_sets(H, Hinv, held, useA, kk, idx, L, r, zb, out):
+    """out[m] ← the set solve of member m for every member."""
+    M, n = r.shape
+    tmp = np.empty(n, dtype=r.dtype)
+    for m in range(M):
+        _solve(H, Hinv, held[m], useA[m], kk[m], L[m], idx[m], r[m], zb[m], out[m], tmp)

@@ -1,0 +1,128 @@
+"""The compiled bound-path kernel against the torch path (member by member) and the exact reference."""
+
+import pytest
+import torch
+from reference import batch_reference
+
+import e2eqp_cli.qp._bounds as _bounds
+import e2eqp_cli.qp._kernel as _kernel
+from e2eqp_cli.qp import SOLVED, solve_qp
+
+f64 = torch.float64
+
+
+def _box_qp(M, n, seed, inf_frac=0.2, dtype=f64):
+    """Dense PD H (shared), q and per-member bounds with some variables unbounded on one side."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(n, n, generator=g, dtype=f64)
+    H = A @ A.T / n + 0.05 * torch.eye(n, dtype=f64)
+    q = 3 * torch.randn(M, n, generator=g, dtype=f64)
+    I = torch.eye(n, dtype=f64)
+    G = torch.cat([I, -I])
+    hi = torch.rand(M, n, generator=g, dtype=f64) + 0.1
+    lo = torch.rand(M, n, generator=g, dtype=f64) + 0.1
+    h = torch.cat([hi, lo], 1)
+    drop = torch.rand(2 * n, generator=g) < inf_frac  # rows removed: one-sided or free variables
+    G, h = G[~drop], h[:, ~drop]
+    return H.to(dtype), q.to(dtype), G.to(dtype), h.to(dtype)
+
+
+def _both(monkeypatch, *args, **kw):
+    calls = []
+    real = _bounds._bound_kernel
+    monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    zk, ik = solve_qp(*args, return_info=True, **kw)
+    assert calls, "the kernel must have run"
+    monkeypatch.setattr(_kernel, "ENABLED", False)
+    zt, it = solve_qp(*args, return_info=True, **kw)
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    return (zk, ik), (zt, it)
+
+
+@pytest.mark.parametrize("n", [2, 3, 7, 20, 41])  # n = 1 is diagonal: the clamp path
+def test_kernel_equals_torch_path_and_exact_reference(monkeypatch, n):
+    for seed in range(3):
+        H, q, G, h = _box_qp(24, n, seed=100 * n + seed)
+        (zk, ik), (zt, it) = _both(monkeypatch, H, q, G, h)
+        assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
+        assert ik.active.any() and (~ik.active).any()  # active and inactive bounds
+        assert torch.equal(ik.active, it.active)
+        assert float((zk - zt).abs().max()) <= 1e-12 * (1 + float(zt.abs().max()))
+        assert float((ik.lam - it.lam).abs().max()) <= 1e-10 * (1 + float(it.lam.abs().max()))
+        zr, _ = batch_reference(H, q, G, h)
+        assert float(((zk - zr).norm(dim=1) / (1 + zr.norm(dim=1))).max()) <= 1e-10
+
+
+def test_kernel_gradients_equal_torch_path_and_finite_differences(monkeypatch):
+    H, q, G, h = _box_qp(16, 12, seed=3)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(9), dtype=f64)
+    grads = {}
+    for enabled in (True, False):
+        monkeypatch.setattr(_kernel, "ENABLED", enabled)
+        Hp, qp, hp = (x.clone().requires_grad_() for x in (H, q, h))
+        ((solve_qp(0.5 * (Hp + Hp.T), qp, G, hp) * w).sum()).backward()
+        grads[enabled] = (Hp.grad, qp.grad, hp.grad)
+    for a, b in zip(grads[True], grads[False]):
+        assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    D = torch.randn(q.shape, generator=torch.Generator().manual_seed(10), dtype=f64)
+    eps = 1e-6
+    f = lambda x: float((solve_qp(H, x, G, h) * w).sum())
+    fd = (f(q + eps * D) - f(q - eps * D)) / (2 * eps)
+    assert abs(float((grads[True][1] * D).sum()) - fd) <= 1e-6 * (1 + abs(fd))
+
+
+def test_kernel_gradcheck(monkeypatch):
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    H, q, G, h = _box_qp(3, 6, seed=5)
+    _, info = solve_qp(H, q, G, h, return_info=True)
+    assert info.active.any(1).all() and (~info.active).any(1).all()
+    for i, x in enumerate((q, h)):
+        x0 = x.clone().requires_grad_()
+
+        def f(v, i=i):
+            a = [H, q, G, h]
+            a[1 if i == 0 else 3] = v
+            return solve_qp(*a)
+
+        assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_kernel_warm_start_and_weakly_active_refactor(monkeypatch):
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    H, q, G, h = _box_qp(32, 10, seed=8)
+    z0, i0 = solve_qp(H, q, G, h, return_info=True)
+    z1, i1 = solve_qp(H, q, G, h, warm_start=i0.active, return_info=True)
+    assert (i1.iterations == 1).all() and float((z1 - z0).abs().max()) <= 1e-12
+    # a bad warm start is iterated away and verified
+    bad = torch.rand(i0.active.shape, generator=torch.Generator().manual_seed(1)) < 0.5
+    z2, i2 = solve_qp(H, q, G, h, warm_start=bad, return_info=True)
+    assert (i2.status == SOLVED).all() and float((z2 - z0).abs().max()) <= 1e-10
+    # the unconstrained optimum exactly on a bound: weakly active, held in the gradient
+    H2 = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=f64)
+    zs = torch.tensor([[1.0, -0.3]], dtype=f64)
+    q2 = (-(zs @ H2)).requires_grad_()
+    G2, h2 = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64), torch.tensor([1.0, 1.0], dtype=f64)
+    z, info = solve_qp(H2, q2, G2, h2, return_info=True)
+    assert bool(info.active[0, 0]) and float((z - zs).abs().max()) <= 1e-12
+    z[0, 0].backward()
+    assert float(q2.grad.abs().max()) == 0.0
+
+
+def test_kernel_float32(monkeypatch):
+    H, q, G, h = _box_qp(16, 9, seed=12)
+    (zk, ik), (zt, it) = _both(monkeypatch, *(x.float() for x in (H, q, G, h)))
+    assert zk.dtype == torch.float32 and (ik.status == SOLVED).all()
+    assert torch.equal(ik.active, it.active) and float((zk - zt).abs().max()) <= 1e-5
+
+
+def test_kernel_member_with_empty_box_goes_to_the_general_path(monkeypatch):
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    H, q, G, h = _box_qp(4, 5, seed=2, inf_frac=0.0)
+    h = h.clone()
+    h[2, 0], h[2, 5] = -1.0, -1.0  # z_0 ≤ −1 and −z_0 ≤ −1... i.e. z_0 ≥ 1: empty
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert info.status.tolist()[2] != SOLVED and (info.status[[0, 1, 3]] == SOLVED).all()
+    zr, _ = batch_reference(H, q[[0, 1, 3]], G, h[[0, 1, 3]])
+    assert float((z[[0, 1, 3]] - zr).abs().max()) <= 1e-10
