@@ -237,6 +237,8 @@ class SetFactor:
 class BoundFactor:
     """The factors of the final sets, as a list of (members, SetFactor) from the iterations."""
 
+    weak_included = False  # whether the active rows returned with it hold the weakly active ones
+
     def __init__(self, bs: BoundStructure, H, Hinv, X2, held, M):
         self.bs, self.H, self.Hinv, self.X2, self.held, self.M = bs, H, Hinv, X2, held, M
         self.pieces = []
@@ -487,4 +489,13 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
                           100 * torch.finfo(dt).eps, max_iter, z.numpy(), a_lo.numpy(), a_hi.numpy(),
                           iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
     fac = KernelFactor(bs, d.H, a_lo | a_hi, useA, kk, idx, L, M)
-    return _verify(d, bs, z, a_lo, a_hi, iters, conv, fac, tol)
+    mr = bs.col.shape[0]
+    lam = torch.empty(M, mr, dtype=dt)
+    active = torch.empty(M, mr, dtype=torch.bool)
+    pres, dres = torch.empty(M, dtype=dt), torch.empty(M, dtype=dt)
+    ok = torch.empty(M, dtype=torch.bool)
+    _kernel.bound_verify(H.numpy(), np_(d.q), z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
+                         np_(bs.coef), np_(d.h), np_(bs.eligible), conv.numpy(), tol, lam.numpy(),
+                         active.numpy(), pres.numpy(), dres.numpy(), ok.numpy())
+    fac.weak_included = True  # `active` already holds the weakly active rows
+    return z, lam, active, iters, ok, fac, (pres, dres)

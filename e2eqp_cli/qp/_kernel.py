@@ -239,3 +239,58 @@ def solve_sets(H, Hinv, held, useA, kk, idx, L, r, zb, out):
     tmp = np.empty(n, dtype=r.dtype)
     for m in range(M):
         _solve(H, Hinv, held[m], useA[m], kk[m], L[m], idx[m], r[m], zb[m], out[m], tmp)
+
+
+@_njit
+def bound_verify(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
+                 lam, active, pres, dres, ok):
+    """The torch path's verification (`_bounds._verify` + `solver.residuals`) per member: row
+    multipliers from stationarity and their signs, relative primal and dual residuals; then the
+    weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active set, as in `layer`."""
+    M, n = q.shape
+    mr = col.shape[0]
+    hz = np.empty(n, dtype=q.dtype)
+    gl = np.empty(n, dtype=q.dtype)
+    for m in range(M):
+        fin = True
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += H[i, j] * z[m, j]
+            hz[i] = s
+            gl[i] = 0.0
+            if not np.isfinite(z[m, i]):
+                fin = False
+        lmax = 0.0
+        for j in range(mr):
+            c = col[j]
+            a = ahi[m, c] if coef[j] > 0 else alo[m, c]
+            active[m, j] = a
+            v = -(hz[c] + q[m, c]) / coef[j] if a else 0.0
+            lam[m, j] = v
+            lmax = max(lmax, abs(v))
+        sign_ok = True
+        gzmax = 0.0
+        hmax = 0.0
+        viol = 0.0
+        for j in range(mr):
+            if lam[m, j] < -tol * (1.0 + lmax):
+                sign_ok = False
+            if lam[m, j] < 0.0:
+                lam[m, j] = 0.0
+            c = col[j]
+            gz = coef[j] * z[m, c]
+            gzmax = max(gzmax, abs(gz))
+            hmax = max(hmax, abs(h[m, j]))
+            viol = max(viol, gz - h[m, j])
+            gl[c] += coef[j] * lam[m, j]
+            if gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j])):
+                active[m, j] = True
+        pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
+        den = 0.0
+        rmax = 0.0
+        for i in range(n):
+            den = max(den, abs(hz[i]), abs(q[m, i]), abs(gl[i]))
+            rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
+        dres[m] = rmax / (1.0 + den)
+        ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)

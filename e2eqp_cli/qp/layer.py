@@ -97,7 +97,8 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
         # bounds on variables only: primal active set on the n×n masked system
         z, lam, active, iters, ok, bfac, res = bound_pdas(d, bs, warm, tol, _PDAS_COLD)
         nu = z.new_zeros(M, 0)
-        active = active | _weakly_active(d, z, tol)
+        if not bfac.weak_included:
+            active = active | _weakly_active(d, z, tol)
         status = torch.where(ok, SOLVED, MAX_ITER)
         st.bfac = bfac
         if bool(ok.all()):

@@ -50,6 +50,10 @@ def test_kernel_equals_torch_path_and_exact_reference(monkeypatch, n):
         assert torch.equal(ik.active, it.active)
         assert float((zk - zt).abs().max()) <= 1e-12 * (1 + float(zt.abs().max()))
         assert float((ik.lam - it.lam).abs().max()) <= 1e-10 * (1 + float(it.lam.abs().max()))
+        # the in-kernel verification reports the torch path's residuals
+        assert float((ik.primal_residual - it.primal_residual).abs().max()) <= 1e-14
+        assert float((ik.dual_residual - it.dual_residual).abs().max()) <= 1e-14
+        assert float(ik.dual_residual.max()) <= 1e-12
         zr, _ = batch_reference(H, q, G, h)
         assert float(((zk - zr).norm(dim=1) / (1 + zr.norm(dim=1))).max()) <= 1e-10
 
