@@ -130,3 +130,14 @@ def test_kernel_member_with_empty_box_goes_to_the_general_path(monkeypatch):
     assert info.status.tolist()[2] != SOLVED and (info.status[[0, 1, 3]] == SOLVED).all()
     zr, _ = batch_reference(H, q[[0, 1, 3]], G, h[[0, 1, 3]])
     assert float((z[[0, 1, 3]] - zr).abs().max()) <= 1e-10
+
+
+def test_environment_switch_selects_the_torch_path():
+    import subprocess
+    import sys
+
+    code = "import e2eqp_cli.qp._kernel as k; print(k.HAVE_NUMBA, k.ENABLED)"
+    out = {v: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**__import__("os").environ, "E2EQP_KERNEL": v}).stdout.split()
+           for v in ("torch", "numba")}
+    assert out["torch"] == ["True", "False"] and out["numba"] == ["True", "True"]
