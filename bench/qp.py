@@ -257,8 +257,8 @@ def training_step(kind, M=128, T=100):
 def warm_hit_floor(M=128, reps=200):
     """Per-call cost of one (b) call at batch M when the warm start is already the exact final
     active set (the best any warm-start strategy can do with this solver): forward, and forward +
-    backward through H's and q's parameters. Times 100 steps give the floor of the
-    training step for this design (eager torch, one autograd node per call)."""
+    backward of the QP node alone (H and q as leaves). Times 100 steps: the QP's share of the
+    training step at a perfect warm start."""
     A, B = double_integrator()
     g = torch.Generator().manual_seed(5)
     x = torch.randn(M, 2, generator=g, dtype=f64) * torch.tensor([4.0, 2.0], dtype=f64)
@@ -281,9 +281,10 @@ def warm_hit_floor(M=128, reps=200):
         with torch.no_grad():
             solve_qp(H.detach(), q.detach(), G, h, warm_start=warm)
 
-    def fwd_bwd():  # H and q built once (as in the training step); their graph is kept
-        torch.autograd.grad(solve_qp(H, q, G, h, warm_start=warm)[:, 0].sum(), [qw, logr],
-                            retain_graph=True)
+    Hl, ql = H.detach().requires_grad_(), q.detach().requires_grad_()
+
+    def fwd_bwd():  # the QP node alone: leaves H and q (the training step backpropagates once)
+        torch.autograd.grad(solve_qp(Hl, ql, G, h, warm_start=warm)[:, 0].sum(), [Hl, ql])
 
     out = []
     for fn in (fwd, fwd_bwd):
