@@ -9,6 +9,7 @@ silently becomes a NaN in the loss.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -35,6 +36,12 @@ class Trajectory:
 
 
 def rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool = False, warm_start: bool = True) -> Trajectory:
+    scope = getattr(policy, "rollout_scope", None)
+    with scope() if scope is not None else contextlib.nullcontext():
+        return _rollout(plant, policy, estimator, batch, T, keep_obs=keep_obs, warm_start=warm_start)
+
+
+def _rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool, warm_start: bool) -> Trajectory:
     x = batch.x0
     B = x.shape[0]
     noise = getattr(estimator, "noise", 0.0)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -105,6 +106,28 @@ class Policy(torch.nn.Module):
                 f"obs: expected shape (M, {self.n_obs}) for the {self.structure} policy, got {tuple(obs.shape)}"
             )
         return obs.to(self.dtype)
+
+    @contextmanager
+    def rollout_scope(self):
+        """θ is fixed during one closed-loop rollout: inside this scope a structure may compute
+        its θ-only terms (H, the condensed maps, …) once, with their autograd graph, and reuse
+        them at every step (`scoped`). The backward pass then runs through them once instead of
+        once per step; the gradient is the same sum. Outside a scope nothing is cached."""
+        self._scope = {}
+        try:
+            yield
+        finally:
+            self._scope = None
+
+    def scoped(self, key: str, make):
+        """`make()` once per rollout scope (and grad mode); every call outside a scope."""
+        scope = getattr(self, "_scope", None)
+        if scope is None:
+            return make()
+        k = (key, torch.is_grad_enabled())
+        if k not in scope:
+            scope[k] = make()
+        return scope[k]
 
     @property
     def dtype(self) -> torch.dtype:

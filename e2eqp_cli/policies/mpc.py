@@ -287,10 +287,9 @@ class MPCPolicy(QPPolicy):
         x0 = obs[:, : self.n]
         return x0, (obs[:, self.n:] if self.disturbance_input else None)
 
-    def build(self, obs: Tensor) -> QPData:
+    def _theta_terms(self, with_c: bool) -> dict:
+        """Everything in the QP that depends on θ alone (not on the observation)."""
         N, nu, nb = self.N, self.nu, self.nb
-        x0, c = self._split_obs(obs)
-        M = obs.shape[0]
         if self.model_learned:
             Phi, Gam, Psi = condense(self.A, self.B, self.E, N)
         else:
@@ -300,40 +299,53 @@ class MPCPolicy(QPPolicy):
         n, Nn = self.n, N * self.n
         QG = torch.cat([torch.matmul(Q, Gam[:-1]), (P @ Gam[-1])[None]], dim=0).reshape(Nn, -1)  # Q̄Γ
         Huu = 2.0 * (Gam.reshape(Nn, -1).T @ QG) + 2.0 * torch.kron(torch.eye(N, dtype=R.dtype), R)
-        Fx = 2.0 * (QG.T @ Phi.reshape(Nn, n))  # q_u = Fx x0 + Fc c + f0
-        if c is None:
-            f0 = -2.0 * (self.r.repeat(N) @ QG)
-            q_u = x0 @ Fx.T + f0
+        t = {"Phi": Phi, "Psi": Psi, "Fx": 2.0 * (QG.T @ Phi.reshape(Nn, n))}  # q_u = Fx x0 + Fc c + f0
+        if not with_c:
+            t["f0"] = -2.0 * (self.r.repeat(N) @ QG)
         else:  # x_s = x_r + K_x c, u_s = u_r + K_u c (the offset-free target)
             x_r, K_x, u_r, K_u = self._target()
-            f0 = -2.0 * (x_r.repeat(N) @ QG) - 2.0 * (R @ u_r).repeat(N)
-            Fc = 2.0 * (QG.T @ (Psi - K_x).reshape(Nn, -1)) - 2.0 * (R @ K_u).repeat(N, 1)
-            q_u = x0 @ Fx.T + f0 + c @ Fc.T
+            t["f0"] = -2.0 * (x_r.repeat(N) @ QG) - 2.0 * (R @ u_r).repeat(N)
+            t["Fc"] = 2.0 * (QG.T @ (Psi - K_x).reshape(Nn, -1)) - 2.0 * (R @ K_u).repeat(N, 1)
         if nb == 0:
-            H, q = 0.5 * (Huu + Huu.T), q_u
-            G = self.G_u if self.m else None
-            h = self.h_u if self.m else None
-            return QPData(H, q, G, h)
-        rho = self.rho
-        H = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * rho * torch.eye(nb, dtype=Huu.dtype))
-        q = torch.cat([q_u, torch.full((M, nb), rho, dtype=q_u.dtype)], dim=1)
-        # predicted bounded states: Xb = Phi_b x0 + Gam_b U + Psi_b c, (N, nb) per member
-        bi = self.bound_idx
-        free = (Phi[:, bi] @ x0.T).permute(2, 0, 1)  # (M, N, nb)
-        if c is not None:
-            free = free + (Psi[:, bi] @ c.T).permute(2, 0, 1)
-        Gb = Gam[:, bi]  # (N, nb, N·nu)
-        eye_s = torch.eye(nb, dtype=H.dtype)
-        rows, hs = [self.G_u], [self.h_u.expand(M, -1)]
-        for sign, ii, bound in ((1.0, self.ix_hi, self.x_hi_dev), (-1.0, self.ix_lo, self.x_lo_dev)):
+            t["H"] = 0.5 * (Huu + Huu.T)
+            return t
+        t["H"] = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * self.rho * torch.eye(nb, dtype=Huu.dtype))
+        Gb = Gam[:, self.bound_idx]  # (N, nb, N·nu)
+        eye_s = torch.eye(nb, dtype=Huu.dtype)
+        rows = [self.G_u]
+        for sign, ii in ((1.0, self.ix_hi), (-1.0, self.ix_lo)):
             if ii:
                 Gx = sign * Gb[:, ii].reshape(N * len(ii), N * nu)
-                S = -eye_s[ii].repeat(N, 1)
-                rows.append(torch.cat([Gx, S], dim=1))
+                rows.append(torch.cat([Gx, -eye_s[ii].repeat(N, 1)], dim=1))
+        rows.append(torch.cat([torch.zeros(nb, N * nu, dtype=Huu.dtype), -eye_s], dim=1))
+        t["G"] = torch.cat(rows)
+        return t
+
+    def build(self, obs: Tensor) -> QPData:
+        nb = self.nb
+        x0, c = self._split_obs(obs)
+        M = obs.shape[0]
+        t = self.scoped("mpc" if c is None else "mpc_c", lambda: self._theta_terms(c is not None))
+        q_u = x0 @ t["Fx"].T + t["f0"]
+        if c is not None:
+            q_u = q_u + c @ t["Fc"].T
+        if nb == 0:
+            G = self.G_u if self.m else None
+            h = self.h_u if self.m else None
+            return QPData(t["H"], q_u, G, h)
+        H = t["H"]
+        q = torch.cat([q_u, torch.full((M, nb), self.rho, dtype=q_u.dtype)], dim=1)
+        # predicted bounded states: Xb = Phi_b x0 + Gam_b U + Psi_b c, (N, nb) per member
+        bi = self.bound_idx
+        free = (t["Phi"][:, bi] @ x0.T).permute(2, 0, 1)  # (M, N, nb)
+        if c is not None:
+            free = free + (t["Psi"][:, bi] @ c.T).permute(2, 0, 1)
+        hs = [self.h_u.expand(M, -1)]
+        for sign, ii, bound in ((1.0, self.ix_hi, self.x_hi_dev), (-1.0, self.ix_lo, self.x_lo_dev)):
+            if ii:
                 hs.append((sign * (bound[ii] - free[:, :, ii])).reshape(M, -1))
-        rows.append(torch.cat([torch.zeros(nb, N * nu, dtype=H.dtype), -eye_s], dim=1))
         hs.append(torch.zeros(M, nb, dtype=H.dtype))
-        return QPData(H, q, torch.cat(rows), torch.cat(hs, dim=1))
+        return QPData(H, q, t["G"], torch.cat(hs, dim=1))
 
     def _target(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         if self.model_learned:

@@ -163,3 +163,66 @@ def test_divergence_is_a_failed_run(tmp_path, monkeypatch):
     monkeypatch.setattr(ro.Loss, "__call__", lambda self, traj: traj.x[-1, :, 0] * float("nan"))
     with pytest.raises(RunError, match="training diverged: 10 consecutive iterations skipped"):
         run_training(load_spec(SPEC, ["train.iterations=20", "log.rollouts=0"]), tmp_path)
+
+
+MPC_SPEC = """
+name: scoped_mpc
+plant: {kind: double_integrator, params: {dt: 0.1}}
+initial_state: {states: {position: {uniform: [-3, 3]}, velocity: {uniform: [-1, 1]}}}
+policy:
+  structure: mpc
+  horizon: 8
+  cost: {Q: [1.0, 1.0], R: 1.0, P: [1.0, 1.0]}
+  input_bounds: {lo: [-1.0], hi: [1.0]}
+  state_bounds: {states: [velocity], lo: [-0.8], hi: [0.8]}
+  model: {learn: [A, B]}
+  learn: [Q, R, P]
+objective: {horizon: 10, loss: {kind: quadratic, Q: [1.0, 0.1], R: 0.01}}
+train: {rollouts: 6}
+"""
+
+
+def test_mpc_rollout_gradient_with_theta_terms_built_once_per_rollout(monkeypatch):
+    """Inside a rollout the MPC builds H, G and the condensed maps once (rollout_scope); the loss
+    and every parameter's gradient equal those of building them at every step, and match
+    central finite differences (learned Q, R, P and model A, B; input and soft state bounds)."""
+    import contextlib
+
+    from e2eqp_cli.policies.base import Policy
+
+    ls = load_spec(None, [], text=MPC_SPEC)
+    exp = build_experiment(ls)
+    batch = sample_batch(ls.spec, exp.plant, n_plants=1, n_rollouts=6, T=10, gen=torch.Generator().manual_seed(1))
+    params = exp.parameters()
+    assert sorted(params) == ["policy.A_param", "policy.B_param", "policy.Pw.log_diag",
+                              "policy.Qw.log_diag", "policy.Rw.log_diag"]
+    assert exp.policy.nb == 1  # the soft state bound: general rows and a slack
+    calls = []
+    real = type(exp.policy)._theta_terms
+    monkeypatch.setattr(type(exp.policy), "_theta_terms", lambda self, c: calls.append(1) or real(self, c))
+    L1, _, traj, _ = batch_loss(exp, batch, 10)
+    assert len(calls) == 1  # once for the rollout, not once per step
+    assert bool((traj.qp_status == 0).all())
+    g1 = torch.autograd.grad(L1, list(params.values()))
+    monkeypatch.setattr(Policy, "rollout_scope", lambda self: contextlib.nullcontext())
+    calls.clear()
+    L2, *_ = batch_loss(exp, batch, 10)
+    assert len(calls) == 10
+    g2 = torch.autograd.grad(L2, list(params.values()))
+    assert abs(float(L1) - float(L2)) <= 1e-12 * abs(float(L2))
+    for a, b in zip(g1, g2):
+        assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
+    monkeypatch.undo()
+    h = 1e-6
+    for (name, p), g in zip(params.items(), g1):
+        flat = p.detach().view(-1)
+        for k in range(0, flat.numel(), max(1, flat.numel() // 3)):
+            with torch.no_grad():
+                old = flat[k].item()
+                flat[k] = old + h
+                Lp = float(batch_loss(exp, batch, 10)[0])
+                flat[k] = old - h
+                Lm = float(batch_loss(exp, batch, 10)[0])
+                flat[k] = old
+            fd = (Lp - Lm) / (2 * h)
+            assert abs(fd - g.view(-1)[k].item()) <= 1e-6 * max(1.0, abs(fd)), (name, k, fd, g.view(-1)[k].item())
