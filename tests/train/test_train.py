@@ -51,16 +51,21 @@ def test_rollout_loss_gradient_matches_finite_differences():
     params = exp.parameters()
     L, *_ = batch_loss(exp, batch, 8)
     grads = torch.autograd.grad(L, list(params.values()))
+    _assert_matches_central_differences(exp, batch, 8, params, grads, per_param=4)
+
+
+def _assert_matches_central_differences(exp, batch, T, params, grads, per_param):
+    """Central differences of the batch loss at about `per_param` entries of each parameter."""
     h = 1e-6
     for (name, p), g in zip(params.items(), grads):
         flat = p.detach().view(-1)
-        for k in range(0, flat.numel(), max(1, flat.numel() // 4)):
+        for k in range(0, flat.numel(), max(1, flat.numel() // per_param)):
             with torch.no_grad():
                 old = flat[k].item()
                 flat[k] = old + h
-                Lp = float(batch_loss(exp, batch, 8)[0])
+                Lp = float(batch_loss(exp, batch, T)[0])
                 flat[k] = old - h
-                Lm = float(batch_loss(exp, batch, 8)[0])
+                Lm = float(batch_loss(exp, batch, T)[0])
                 flat[k] = old
             fd = (Lp - Lm) / (2 * h)
             assert abs(fd - g.view(-1)[k].item()) <= 1e-6 * max(1.0, abs(fd)), (name, k, fd, g.view(-1)[k].item())
@@ -213,16 +218,4 @@ def test_mpc_rollout_gradient_with_theta_terms_built_once_per_rollout(monkeypatc
     for a, b in zip(g1, g2):
         assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
     monkeypatch.undo()
-    h = 1e-6
-    for (name, p), g in zip(params.items(), g1):
-        flat = p.detach().view(-1)
-        for k in range(0, flat.numel(), max(1, flat.numel() // 3)):
-            with torch.no_grad():
-                old = flat[k].item()
-                flat[k] = old + h
-                Lp = float(batch_loss(exp, batch, 10)[0])
-                flat[k] = old - h
-                Lm = float(batch_loss(exp, batch, 10)[0])
-                flat[k] = old
-            fd = (Lp - Lm) / (2 * h)
-            assert abs(fd - g.view(-1)[k].item()) <= 1e-6 * max(1.0, abs(fd)), (name, k, fd, g.view(-1)[k].item())
+    _assert_matches_central_differences(exp, batch, 10, params, g1, per_param=3)
