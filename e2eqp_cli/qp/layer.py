@@ -229,7 +229,8 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
     Forward: a shared, full-rank E is first eliminated through variables that no inequality
     touches (z = Z y + Y b; the sparse MPC form becomes the condensed one, see `_eliminate`).
     Separable problems (diagonal H, bound-only G, no E) are a clamp; bound-only G with a
-    positive-definite H takes a primal active-set fast path; otherwise a primal–dual
+    positive-definite H takes a primal active-set fast path (on CPU with a shared H, a compiled
+    kernel: `_kernel`, ``E2EQP_KERNEL=torch`` to switch it off); otherwise a primal–dual
     active-set iteration (exact KKT solves on a guessed active set, first guess ``warm_start``
     or the empty set, Schur complement over the active rows only) whose answer is verified,
     with a batched Mehrotra interior-point method as fallback for unverified members, polished
