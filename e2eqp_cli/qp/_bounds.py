@@ -464,8 +464,13 @@ class KernelFactor(BoundFactor):
             self.held = held
 
 
+KERNEL_PDAS_ITER = 10  # the kernel's PDAS iterations before its primal active-set method
+
+
 def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
-    """bound_pdas through the compiled kernel (CPU, shared positive-definite H)."""
+    """bound_pdas through the compiled kernel (CPU, shared positive-definite H): PDAS for
+    KERNEL_PDAS_ITER iterations, then the monotone primal active-set method (3n + 20 steps at
+    most) for members PDAS did not settle; members neither settles take the general path."""
     M, n = d.M, d.n
     dt = d.q.dtype
     k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
@@ -486,7 +491,8 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
     np_ = lambda x: x.detach().contiguous().numpy()
     _kernel.bound_forward(H.numpy(), bs.Hinv.contiguous().numpy(), np_(d.q), np_(bs.lo), np_(bs.hi),
                           np_(bs.lo_s), np_(bs.hi_s), np_(bs.eligible), wlo, whi, warm is not None,
-                          100 * torch.finfo(dt).eps, max_iter, z.numpy(), a_lo.numpy(), a_hi.numpy(),
+                          100 * torch.finfo(dt).eps, KERNEL_PDAS_ITER, 3 * n + 20, z.numpy(),
+                          a_lo.numpy(), a_hi.numpy(),
                           iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
     fac = KernelFactor(bs, d.H, a_lo | a_hi, useA, kk, idx, L, M)
     mr = bs.col.shape[0]

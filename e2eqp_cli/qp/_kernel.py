@@ -10,6 +10,10 @@ Per member and set (A held at a bound, F free): with |A| < |F| the |A|×|A| Schu
 (H⁻¹)_AA is factored (z = H⁻¹r + (H⁻¹)_{:,A} ν), otherwise H_FF; so every factor is at most
 ⌊n/2⌋×⌊n/2⌋ and is kept for the backward pass. The cold start is the clamped unconstrained
 minimizer (the torch path's FISTA steps are cheap in torch ops, here iterations are cheaper).
+PDAS is fast but not monotone and can cycle on an ill-conditioned H; a member it has not
+settled after KERNEL_PDAS_ITER iterations continues with the classical (monotone) primal
+active-set method, so it rarely needs the general path (measured: cond(H) = 1e6, n = 20, 0 of
+256 members handed over, against 148 of 256 on the torch path; bench/RESULTS.md).
 
 Only used on CPU for a shared positive-definite H (the rollout case); float64 and float32. The
 torch path stays the reference implementation (CUDA, batched H) and is what the tests compare
@@ -134,8 +138,10 @@ def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
 
 @_njit
 def bound_forward(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                  z, alo, ahi, iters, conv, useA, kk, idx, L):
-    """The active-set iteration for every eligible member (outputs written in place)."""
+                  pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L):
+    """The active-set iteration for every eligible member (outputs written in place): the
+    primal–dual active-set iteration (fast, not monotone: it can cycle on an ill-conditioned H),
+    then, for a member it did not settle, the monotone primal active-set method."""
     M, n = q.shape
     zb = np.empty(n, dtype=q.dtype)
     r = np.empty(n, dtype=q.dtype)
@@ -206,6 +212,9 @@ def bound_forward(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise,
             for i in range(n):
                 alo[m, i] = nlo[i]
                 ahi[m, i] = nhi[i]
+        if not conv[m] and pas_iter > 0:
+            _primal_active_set(H, Hinv, q[m], lo[m], hi[m], noise, qmax, pas_iter, z[m], alo[m],
+                               ahi[m], held, zb, r, mu, tmp, L[m], idx[m], useA, kk, iters, conv, m)
         if conv[m]:
             # one step of iterative refinement on the final set
             for i in range(n):
@@ -221,6 +230,89 @@ def bound_forward(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise,
             for i in range(n):
                 if np.isfinite(tmp[i]):
                     z[m, i] += tmp[i]
+
+
+@_njit
+def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, held, zb, r, mu,
+                       x, L, idx, useA, kk, iters, conv, m):
+    """The classical primal active-set method for one member (Nocedal & Wright, Alg. 16.3, on
+    bounds): feasible iterates, a step to the working set's minimizer cut at the first blocking
+    bound (which joins the set), or, at that minimizer, the bound with the most wrong-signed
+    multiplier leaves. The objective never increases, so it cannot cycle like PDAS (barring
+    degenerate ties); each step is one set solve. Starts from the clamped last iterate."""
+    n = q.shape[0]
+    ok_start = True
+    for j in range(n):
+        if not np.isfinite(z[j]):
+            ok_start = False
+    for j in range(n):
+        v = z[j] if ok_start else 0.0
+        x[j] = min(max(v, lo[j]), hi[j])
+        alo[j] = x[j] <= lo[j]
+        ahi[j] = (x[j] >= hi[j]) and not alo[j]
+        r[j] = -q[j]
+    for _ in range(pas_iter):
+        for j in range(n):
+            held[j] = alo[j] or ahi[j]
+            zb[j] = lo[j] if alo[j] else (hi[j] if ahi[j] else 0.0)
+        uA, k, ok = _factor(H, Hinv, held, L, idx)
+        useA[m], kk[m] = uA, k
+        iters[m] += 1
+        if not ok:
+            return
+        _solve(H, Hinv, held, uA, k, L, idx, r, zb, z, mu)  # z: the working set's minimizer
+        alpha = 1.0
+        jb = -1
+        up = False
+        for i in range(n):
+            if held[i]:
+                continue
+            d = z[i] - x[i]
+            if d < 0.0 and lo[i] > -np.inf:
+                a = (lo[i] - x[i]) / d
+                if a < alpha:
+                    alpha, jb, up = a, i, False
+            elif d > 0.0 and hi[i] < np.inf:
+                a = (hi[i] - x[i]) / d
+                if a < alpha:
+                    alpha, jb, up = a, i, True
+        if jb >= 0:
+            for i in range(n):
+                if not held[i]:
+                    x[i] += alpha * (z[i] - x[i])
+            if up:
+                x[jb], ahi[jb] = hi[jb], True
+            else:
+                x[jb], alo[jb] = lo[jb], True
+            continue
+        mmax = 0.0
+        for i in range(n):
+            x[i] = z[i]
+        for i in range(n):
+            s = q[i]
+            for j in range(n):
+                s += H[i, j] * x[j]
+            mu[i] = -s
+            if held[i]:
+                mmax = max(mmax, abs(mu[i]))
+        ls = noise * (1.0 + mmax + qmax)
+        worst = 0.0
+        jw = -1
+        for i in range(n):
+            v = 0.0
+            if ahi[i] and mu[i] < -ls:
+                v = -mu[i]
+            elif alo[i] and mu[i] > ls:
+                v = mu[i]
+            if v > worst:
+                worst, jw = v, i
+        if jw < 0:
+            conv[m] = True
+            return
+        alo[jw] = False
+        ahi[jw] = False
+    for i in range(n):  # not settled: the last feasible iterate (the member is not verified)
+        z[i] = x[i]
 
 
 @_njit

@@ -141,3 +141,31 @@ def test_environment_switch_selects_the_torch_path():
                              env={**__import__("os").environ, "E2EQP_KERNEL": v}).stdout.split()
            for v in ("torch", "numba")}
     assert out["torch"] == ["True", "False"] and out["numba"] == ["True", "True"]
+
+
+def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
+    # cond(H) = 1e6 with many active bounds: PDAS cycles on most members; the kernel's primal
+    # active-set method settles them (none goes to the general path), and agrees with the torch
+    # path, which hands them to the general path (PDAS + IPM + polish)
+    g = torch.Generator().manual_seed(0)
+    n = 20
+    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    H = U @ torch.diag(torch.logspace(0, 6, n, dtype=f64)) @ U.T
+    H = 0.5 * (H + H.T)
+    q = 1e3 * torch.randn(64, n, generator=g, dtype=f64)
+    I = torch.eye(n, dtype=f64)
+    G, h = torch.cat([I, -I]), torch.ones(2 * n, dtype=f64)
+    import e2eqp_cli.qp.layer as layer
+
+    general = []
+    real = layer._general
+    monkeypatch.setattr(layer, "_general", lambda d, *a: general.append(d.M) or real(d, *a))
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    zk, ik = solve_qp(H, q, G, h, return_info=True)
+    assert not general  # every member settled in the kernel
+    monkeypatch.setattr(_kernel, "ENABLED", False)
+    zt, it = solve_qp(H, q, G, h, return_info=True)
+    assert general and general[0] >= 32  # the torch path handed most of them over
+    assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
+    assert float((zk - zt).abs().max()) <= 1e-10 * (1 + float(zt.abs().max()))
+    assert float(ik.dual_residual.max()) <= 1e-9 and float(ik.primal_residual.max()) <= 1e-9
