@@ -112,7 +112,11 @@ class Policy(torch.nn.Module):
         """θ is fixed during one closed-loop rollout: inside this scope a structure may compute
         its θ-only terms (H, the condensed maps, …) once, with their autograd graph, and reuse
         them at every step (`scoped`). The backward pass then runs through them once instead of
-        once per step; the gradient is the same sum. Outside a scope nothing is cached."""
+        once per step; the gradient is the same sum. Outside a scope nothing is cached; a scope
+        opened inside another one shares it."""
+        if getattr(self, "_scope", None) is not None:
+            yield
+            return
         self._scope = {}
         try:
             yield

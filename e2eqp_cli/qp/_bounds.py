@@ -28,7 +28,7 @@ import torch
 
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData, _Memo
-from e2eqp_cli.qp.solver import bound_rows, residuals
+from e2eqp_cli.qp.solver import bound_rows, owning_rows, residuals
 
 
 class BoundStructure:
@@ -266,8 +266,9 @@ class BoundFactor:
             keep.append((idx, SetFactor(self.H, self.Hinv, self.X2, held[idx], idx)))
             self.pieces, self.held = keep, held
 
-    def adjoint(self, gz, active):
-        """[u; v] for the KKT system on the row set `active` (M, m)."""
+    def adjoint(self, gz, active, lam):
+        """[u; v] for the KKT system on the row set `active` (M, m); λ (M, m) picks the row of
+        a variable held by two rows (`solver.owning_rows`)."""
         bs = self.bs
         n = gz.shape[1]
         a_lo, a_hi = bs.vars_from_rows(active, n)
@@ -276,9 +277,7 @@ class BoundFactor:
         u = self.solve(gz * ~held, torch.zeros_like(gz))
         u = torch.nan_to_num(u, nan=0.0)  # members not on this path are overwritten
         w = gz - _hmv(self.H, u)
-        # a variable held by two rows (both weakly active): the upper row takes the adjoint
-        both = a_lo & a_hi
-        own = active & (~both.index_select(1, bs.col) | bs.up)
+        own = owning_rows(active, lam, bs.col, bs.up, n)
         v = own * w.index_select(1, bs.col) / bs.coef
         return u, v
 
@@ -326,11 +325,14 @@ def _step(H, Hinv, X2, al, ah, work, parts, noise):
     return sf, zw, n_lo, n_hi, stop
 
 
+_NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
+
+
 def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
     """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
     the residuals (pres, dres) of (z, lam)."""
     if (_kernel.ENABLED and bs.Hinv is not None and d.q.device.type == "cpu"
-            and d.q.dtype in (torch.float64, torch.float32)):
+            and d.q.dtype in _NP_DTYPE and _kernel.ready(_NP_DTYPE[d.q.dtype])):
         return _bound_kernel(d, bs, warm, tol, max_iter)
     M, n = d.M, d.n
     H, q = d.H, d.q
@@ -447,7 +449,7 @@ class KernelFactor(BoundFactor):
         self.Hn, self.Hinvn = H.detach().contiguous().numpy(), bs.Hinv.contiguous().numpy()
 
     def solve(self, r, zb):
-        out = torch.empty_like(r)
+        out = torch.empty(r.shape, dtype=r.dtype, device="cpu")
         _kernel.solve_sets(self.Hn, self.Hinvn, self.held.contiguous().numpy(), self.useA.numpy(),
                            self.kk.numpy(), self.idx.numpy(), self.L.numpy(),
                            r.detach().contiguous().numpy(), zb.detach().contiguous().numpy(),
@@ -474,15 +476,16 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
     M, n = d.M, d.n
     dt = d.q.dtype
     k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
-    z = torch.empty(M, n, dtype=dt)
-    a_lo = torch.empty(M, n, dtype=torch.bool)
-    a_hi = torch.empty(M, n, dtype=torch.bool)
-    iters = torch.zeros(M, dtype=torch.long)
-    conv = torch.zeros(M, dtype=torch.bool)
-    useA = torch.zeros(M, dtype=torch.bool)
-    kk = torch.zeros(M, dtype=torch.long)
-    idx = torch.zeros(M, k, dtype=torch.long)
-    L = torch.zeros(M, k, k, dtype=dt)
+    cpu = torch.device("cpu")  # explicit: a default-device context must not move the buffers
+    z = torch.empty(M, n, dtype=dt, device=cpu)
+    a_lo = torch.empty(M, n, dtype=torch.bool, device=cpu)
+    a_hi = torch.empty(M, n, dtype=torch.bool, device=cpu)
+    iters = torch.zeros(M, dtype=torch.long, device=cpu)
+    conv = torch.zeros(M, dtype=torch.bool, device=cpu)
+    useA = torch.zeros(M, dtype=torch.bool, device=cpu)
+    kk = torch.zeros(M, dtype=torch.long, device=cpu)
+    idx = torch.zeros(M, k, dtype=torch.long, device=cpu)
+    L = torch.zeros(M, k, k, dtype=dt, device=cpu)
     if warm is not None:
         wlo, whi = (x.contiguous().numpy() for x in bs.vars_from_rows(warm, n))
     else:
@@ -496,10 +499,10 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
                           iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
     fac = KernelFactor(bs, d.H, a_lo | a_hi, useA, kk, idx, L, M)
     mr = bs.col.shape[0]
-    lam = torch.empty(M, mr, dtype=dt)
-    active = torch.empty(M, mr, dtype=torch.bool)
-    pres, dres = torch.empty(M, dtype=dt), torch.empty(M, dtype=dt)
-    ok = torch.empty(M, dtype=torch.bool)
+    lam = torch.empty(M, mr, dtype=dt, device=cpu)
+    active = torch.empty(M, mr, dtype=torch.bool, device=cpu)
+    pres, dres = torch.empty(M, dtype=dt, device=cpu), torch.empty(M, dtype=dt, device=cpu)
+    ok = torch.empty(M, dtype=torch.bool, device=cpu)
     _kernel.bound_verify(H.numpy(), np_(d.q), z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
                          np_(bs.coef), np_(d.h), np_(bs.eligible), conv.numpy(), tol, lam.numpy(),
                          active.numpy(), pres.numpy(), dres.numpy(), ok.numpy())

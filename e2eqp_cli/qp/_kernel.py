@@ -386,3 +386,49 @@ def bound_verify(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
             rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
         dres[m] = rmax / (1.0 + den)
         ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)
+
+
+_READY: dict = {}
+
+
+def ready(dtype) -> bool:
+    """Compile (or load from numba's cache) every kernel for this numpy dtype on a tiny problem;
+    False, once and for all, when that fails, and the torch path is used instead."""
+    key = np.dtype(dtype).name
+    if key not in _READY:
+        try:
+            _READY[key] = _smoke(np.dtype(dtype))
+        except Exception as e:  # pragma: no cover - a broken numba install
+            import warnings
+
+            warnings.warn(f"e2eqp: the compiled QP kernel is unavailable ({type(e).__name__}: {e}); "
+                          "using the torch path", RuntimeWarning, stacklevel=3)
+            _READY[key] = False
+    return _READY[key]
+
+
+def _smoke(dt) -> bool:
+    H = np.array([[2.0, 0.5], [0.5, 1.0]], dtype=dt)
+    Hinv = np.linalg.inv(H).astype(dt)
+    q = np.array([[5.0, 0.3]], dtype=dt)
+    lo, hi = np.full((1, 2), -1.0, dtype=dt), np.full((1, 2), 1.0, dtype=dt)
+    s = np.full((1, 2), 1e-12, dtype=dt)
+    b1, b2 = np.ones(1, dtype=np.bool_), np.zeros((1, 1), dtype=np.bool_)
+    z = np.zeros((1, 2), dtype=dt)
+    alo, ahi = np.zeros((1, 2), dtype=np.bool_), np.zeros((1, 2), dtype=np.bool_)
+    iters, conv = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
+    useA, kk = np.zeros(1, dtype=np.bool_), np.zeros(1, dtype=np.int64)
+    idx, L = np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1, 1), dtype=dt)
+    bound_forward(H, Hinv, q, lo, hi, s, s, b1, b2, b2, False, 1e-12, 10, 10, z, alo, ahi, iters,
+                  conv, useA, kk, idx, L)
+    col, coef = np.array([0, 0, 1, 1], dtype=np.int64), np.array([1.0, -1.0, 1.0, -1.0], dtype=dt)
+    h = np.ones((1, 4), dtype=dt)
+    lam, act = np.zeros((1, 4), dtype=dt), np.zeros((1, 4), dtype=np.bool_)
+    pres, dres, ok = np.zeros(1, dtype=dt), np.zeros(1, dtype=dt), np.zeros(1, dtype=np.bool_)
+    bound_verify(H, q, z, alo, ahi, col, coef, h, b1, conv, 1e-9, lam, act, pres, dres, ok)
+    held = alo | ahi
+    refactor(H, Hinv, held, np.zeros(1, dtype=np.int64), useA, kk, idx, L)
+    out = np.zeros((1, 2), dtype=dt)
+    solve_sets(H, Hinv, held, useA, kk, idx, L, -q, np.zeros((1, 2), dtype=dt), out)
+    # z = (−1, 0.2): z_0 on its lower bound, z_1 free (H_11 z_1 = −q_1 − H_10 z_0)
+    return bool(ok[0]) and abs(float(z[0, 0]) + 1.0) < 1e-5 and abs(float(z[0, 1]) - 0.2) < 1e-5

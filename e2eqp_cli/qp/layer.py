@@ -18,6 +18,7 @@ from e2eqp_cli.qp.solver import (
     QPInfo,
     h_is_pd,
     mv,
+    owning_rows,
     pdas,
     residuals,
     separable_solve,
@@ -139,13 +140,13 @@ def _adjoint(st: _State, gz):
         Hd, col, coef = st.sep
         act = st.active
         cnt = torch.zeros_like(gz).index_add_(1, col, act.to(gz.dtype))
-        # a variable held by two bounds (lower = upper): one row takes the whole adjoint
-        own = act & ((cnt[:, col] < 2) | (coef > 0))
+        # a variable held by two bounds: the row with the larger λ takes the whole adjoint
+        own = owning_rows(act, st.lam, col, coef > 0, gz.shape[1])
         u = torch.where(cnt > 0, torch.zeros_like(gz), gz / Hd)
         v = own * gz[:, col] / coef
         return u, v, torch.ones_like(st.solved)
     if st.bfac is not None:
-        u, v = st.bfac.adjoint(gz, st.active)
+        u, v = st.bfac.adjoint(gz, st.active, st.lam)
         ok = torch.ones_like(st.solved)
         if st.rest is not None:
             idx, sub, kkt2, rho2 = st.rest

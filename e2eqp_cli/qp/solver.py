@@ -316,6 +316,21 @@ def bound_rows(G: torch.Tensor):
     return col, coef
 
 
+def owning_rows(active, lam, col, up, n: int):
+    """The rows that carry their variable's adjoint in the backward pass: every active row,
+    except that a variable held by two active rows (both bounds weakly active, or a box
+    narrower than the tolerance) gives it to the row with the larger multiplier λ (the upper
+    row on a tie): that is the bound the solution actually rests on."""
+    a = active.to(lam.dtype)
+    M = a.shape[0]
+    cnt = a.new_zeros(M, n).index_add_(1, col, a)
+    both = cnt.index_select(1, col) >= 2
+    lam_a = lam * a
+    other = a.new_zeros(M, n).index_add_(1, col, lam_a).index_select(1, col) - lam_a
+    wins = torch.where(up, lam_a >= other, lam_a > other)
+    return active & (~both | wins)
+
+
 def _positive_diagonal(H) -> bool:
     Hd = torch.diagonal(H, dim1=-2, dim2=-1)
     return not (bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()))

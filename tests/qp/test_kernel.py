@@ -169,3 +169,32 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
     assert float((zk - zt).abs().max()) <= 1e-10 * (1 + float(zt.abs().max()))
     assert float(ik.dual_residual.max()) <= 1e-9 and float(ik.primal_residual.max()) <= 1e-9
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_box_narrower_than_the_tolerance_gives_the_gradient_to_the_bound_it_rests_on(monkeypatch, enabled):
+    # 0 ≤ z_0 ≤ 1e-10: both rows weakly active, the lower one carries λ > 0; dz/dh must be that
+    # of the lower bound (finite differences: ∂z_0/∂h_hi = 0, ∂z_0/∂h_lo = −1)
+    monkeypatch.setattr(_kernel, "ENABLED", enabled)
+    for Hm in ([[2.0, 0.5], [0.5, 1.0]], [[2.0, 0.0], [0.0, 1.0]]):  # bound path, clamp path
+        H = torch.tensor(Hm, dtype=f64)
+        q = torch.tensor([[5.0, 0.3]], dtype=f64)
+        G = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=f64)
+        h = torch.tensor([[1e-10, 0.0]], dtype=f64, requires_grad=True)
+        z, info = solve_qp(H, q, G, h, return_info=True)
+        assert bool(info.active[0].all()) and float(info.lam[0, 1]) > 1.0
+        (g,) = torch.autograd.grad(z[0, 0], h)
+        assert torch.allclose(g, torch.tensor([[0.0, -1.0]], dtype=f64), atol=1e-12)
+
+
+def test_kernel_buffers_stay_on_the_cpu_under_a_default_device(monkeypatch):
+    monkeypatch.setattr(_kernel, "ENABLED", True)
+    H, q, G, h = _box_qp(4, 6, seed=4)
+    z0 = solve_qp(H, q, G, h)
+    with torch.device("meta"):
+        z1 = solve_qp(H, q, G, h)
+    assert z1.device.type == "cpu" and torch.equal(z0, z1)
+
+
+def test_kernel_self_check_passes():
+    assert _kernel.ready(__import__("numpy").float64) and _kernel.ready(__import__("numpy").float32)

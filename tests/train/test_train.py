@@ -219,3 +219,17 @@ def test_mpc_rollout_gradient_with_theta_terms_built_once_per_rollout(monkeypatc
         assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
     monkeypatch.undo()
     _assert_matches_central_differences(exp, batch, 10, params, g1, per_param=3)
+
+
+def test_rollout_scope_is_reentrant_and_keyed_by_grad_mode():
+    exp = build_experiment(load_spec(None, [], text=MPC_SPEC))
+    pol, made = exp.policy, []
+    make = lambda: made.append(1) or torch.ones(1)  # noqa: E731
+    with pol.rollout_scope():
+        a = pol.scoped("k", make)
+        with pol.rollout_scope():  # an inner scope shares the outer one's cache
+            assert pol.scoped("k", make) is a
+        assert pol.scoped("k", make) is a and len(made) == 1
+        with torch.no_grad():
+            assert pol.scoped("k", make) is not a and len(made) == 2
+    assert pol.scoped("k", make) is not a and len(made) == 3  # outside: never cached
