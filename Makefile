@@ -23,6 +23,7 @@ bench:
 	$(PY) bench/qp.py
 	$(PY) bench/policies.py
 	$(PY) bench/train_step.py
+	$(PY) bench/ill_conditioned.py
 
 reproduce:
 	e2eqp reproduce --out results

@@ -129,7 +129,11 @@ def _general_adjoint(d: QPData, kkt, active, rho, gz):
         if C is None:
             mask = torch.zeros(d.M, 0, dtype=torch.bool, device=gz.device)
         kkt = ActiveSetKKT(d, C, dvec, mask, rho)
-    u, v = kkt.solve(gz, torch.zeros_like(kkt.fm))
+    zero = torch.zeros_like(kkt.fm)
+    u, v = kkt.solve(gz, zero)
+    # one refinement step: the factorization carries a tiny diagonal shift on the active rows,
+    # which an ill-conditioned active set amplifies (measured 2e-6 relative at cond(K) ≈ 1e6)
+    u, v = kkt.refine(u, v, gz, zero)
     return u, v, kkt.ok
 
 
@@ -247,7 +251,9 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
     Weakly active constraints (G_j z = h_j with λ_j = 0, detected within 10·tol relative)
     are treated as active: the gradient holds them at equality. This is one element of the
     generalized (Clarke) Jacobian, the derivative for perturbations that keep them binding;
-    for the projection QP it gives ∂relu(v)/∂v = 0 at v = 0, torch's relu convention.
+    for the projection QP it gives ∂relu(v)/∂v = 0 at v = 0, torch's relu convention. A
+    variable held by both of its bounds (a box narrower than the tolerance) is held by the one
+    with the larger multiplier, the bound the solution rests on.
 
     Args:
         H: (n, n) shared or (M, n, n), symmetric positive semidefinite.

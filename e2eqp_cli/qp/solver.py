@@ -211,13 +211,17 @@ class ActiveSetKKT:
             r1 = r1 + self.rho * rmv(self.C, self.dvec * self.fm)
         return r1, self.dvec
 
-    def refine(self, z, y):
-        """One step of iterative refinement against the unregularized KKT system."""
+    def refine(self, z, y, t1=None, t2=None):
+        """One step of iterative refinement of a solution (z, y) of K [z; y] = [t1; t2] against
+        the unregularized KKT system (default right-hand side: the QP's, −q and the active rows'
+        bounds; the backward pass refines its adjoint system [gz; 0] the same way)."""
         d = self.d
+        t1 = -d.q if t1 is None else t1
+        t2 = self.dvec if t2 is None else t2
         if self.C is None:
-            return z + self.hinv(-d.q - mv(d.H, z)), y
-        r1 = -d.q - mv(d.H, z) - rmv(self.C, y)
-        r2 = (self.dvec - mv(self.C, z)) * self.fm
+            return z + self.hinv(t1 - mv(d.H, z)), y
+        r1 = t1 - mv(d.H, z) - rmv(self.C, y)
+        r2 = (t2 - mv(self.C, z)) * self.fm
         if self.rho != 0.0:
             r1 = r1 + self.rho * rmv(self.C, r2)
         du, dv = self.solve(r1, r2)

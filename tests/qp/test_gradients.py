@@ -97,3 +97,24 @@ def test_no_grad_returns_no_graph_and_batch_of_one_keeps_dim():
     assert z.grad_fn is None and z.shape == (1, 6)
     z = solve_qp(H, qq, G, h[:1], E, b[:1])
     assert z.grad_fn is not None and z.shape == (1, 6)
+
+
+def test_gradient_on_an_ill_conditioned_fully_determined_active_set():
+    # n active rows with cond(C) = 1e3 (cond(K) ~ 1e6) fix z, so ∂z/∂q = 0 exactly; the backward
+    # solve's tiny diagonal shift left 4.5e-7 here before its refinement step
+    g = torch.Generator().manual_seed(3)
+    n = 6
+    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    V, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    C = U @ torch.diag(torch.logspace(0, -3, n, dtype=f64)) @ V.T
+    zs = torch.randn(2, n, generator=g, dtype=f64)
+    H = torch.eye(n, dtype=f64) + 0.1 * torch.ones(n, n, dtype=f64)
+    lam = torch.rand(2, n, generator=g, dtype=f64) + 0.5
+    q = (-(zs @ H) - lam @ C).requires_grad_()
+    G = torch.cat([C, torch.randn(3, n, generator=g, dtype=f64)])
+    h = torch.cat([zs @ C.T, zs @ G[n:].T + 1.0], 1)
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert info.active.sum(1).tolist() == [n, n] and (info.status == SOLVED).all()
+    assert float((z - zs).abs().max()) <= 1e-12
+    (gq,) = torch.autograd.grad(z.sum(), q)
+    assert float(gq.abs().max()) <= 1e-10
