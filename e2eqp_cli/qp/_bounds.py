@@ -408,6 +408,9 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
                 a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
                 keep = ~done
                 work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
+                # the remaining members' solve and factor (read after the loop when this was
+                # its last iteration)
+                zw, sf = zw[keep], sf.take(keep)
         if sf is not None:
             z[work] = zw
             conv[work] = done

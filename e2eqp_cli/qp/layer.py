@@ -18,6 +18,7 @@ from e2eqp_cli.qp.solver import (
     QPInfo,
     h_is_pd,
     mv,
+    one_of_opposite_rows,
     owning_rows,
     pdas,
     residuals,
@@ -120,8 +121,11 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
     return z, info, st
 
 
-def _general_adjoint(d: QPData, kkt, active, rho, gz):
+def _general_adjoint(d: QPData, kkt, active, rho, gz, lam):
     C, dvec = stack_constraints(d)
+    held = one_of_opposite_rows(d.G, active, lam)
+    if held is not active:
+        active, kkt = held, None
     if kkt is None:
         mask = active
         if d.p:
@@ -154,11 +158,11 @@ def _adjoint(st: _State, gz):
         ok = torch.ones_like(st.solved)
         if st.rest is not None:
             idx, sub, kkt2, rho2 = st.rest
-            u2, v2, ok2 = _general_adjoint(sub, kkt2, st.active[idx], rho2, gz[idx])
+            u2, v2, ok2 = _general_adjoint(sub, kkt2, st.active[idx], rho2, gz[idx], st.lam[idx])
             u, v, ok = u.clone(), v.clone(), ok.clone()
             u[idx], v[idx], ok[idx] = u2, v2, ok2
         return u, v, ok
-    return _general_adjoint(d, st.kkt, st.active, st.rho, gz)
+    return _general_adjoint(d, st.kkt, st.active, st.rho, gz, st.lam)
 
 
 class _QPFunction(torch.autograd.Function):
@@ -184,9 +188,11 @@ class _QPFunction(torch.autograd.Function):
         if gz is None:
             return (None,) * 7
         u, v, ok = _adjoint(st, gz.contiguous())
-        keep = (st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)).to(gz.dtype)[:, None]
-        u, v = u * keep, v * keep
-        z = st.z
+        keep = (st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
+        # a failed member contributes exactly zero, also to a shared H, G or E (its u, v, z, λ
+        # may hold NaN or inf: masked by selection, since NaN·0 is NaN)
+        u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
+        z = torch.where(keep, st.z, 0.0)
         need = ctx.needs_input_grad
         sH, sq, sG, sh, sE, sb = ctx.shapes
         if need[1]:
@@ -200,7 +206,7 @@ class _QPFunction(torch.autograd.Function):
             gq = -u
         m = d.m
         vG, vE = v[:, :m], v[:, m:]
-        lam, nu = st.lam * keep, st.nu * keep
+        lam, nu = torch.where(keep, st.lam, 0.0), torch.where(keep, st.nu, 0.0)
         if need[3] and d.G is not None:
             gG = -(lam.T @ u + vG.T @ z) if len(sG) == 2 else -(lam.unsqueeze(-1) * u.unsqueeze(-2) + vG.unsqueeze(-1) * z.unsqueeze(-2))
         if need[4] and d.G is not None:

@@ -335,6 +335,40 @@ def owning_rows(active, lam, col, up, n: int):
     return active & (~both | wins)
 
 
+def _opposite_pairs(G):
+    """(j, k), j < k: the row pairs of G with G_k = −c·G_j, c > 0 (a two-sided constraint, e.g.
+    both bounds of one variable)."""
+    nrm = G.norm(dim=1, keepdim=True)
+    U = G / torch.where(nrm > 0, nrm, torch.ones_like(nrm))
+    C = U @ U.T
+    eps = 1e3 * torch.finfo(G.dtype).eps
+    j, k = torch.nonzero(torch.triu(C <= -1.0 + eps, diagonal=1), as_tuple=True)
+    return j, k
+
+
+_PAIRS_MEMO = _Memo(values_only=True)
+
+
+def one_of_opposite_rows(G, active, lam):
+    """The active set for the backward pass: of two active rows that are opposite multiples of
+    each other (their constraint holds at equality from both sides, e.g. a box narrower than
+    the tolerance), only the one with the larger λ stays (the first on a tie). Keeping both
+    makes the KKT matrix singular, and its regularized solve splits the adjoint between them."""
+    if G is None or G.dim() != 2 or not bool(active.any()):
+        return active
+    j, k = _PAIRS_MEMO.get(G, _opposite_pairs)
+    if j.numel() == 0:
+        return active
+    both = active[:, j] & active[:, k]
+    if not bool(both.any()):
+        return active
+    lose_k = both & (lam[:, j] >= lam[:, k])
+    active = active.clone()
+    active[:, k] &= ~lose_k
+    active[:, j] &= ~(both & ~lose_k)
+    return active
+
+
 def _positive_diagonal(H) -> bool:
     Hd = torch.diagonal(H, dim1=-2, dim2=-1)
     return not (bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()))

@@ -220,3 +220,26 @@ def test_memoized_boxes_follow_new_bounds():
     assert (z2 - zr).abs().max() <= 1e-10 and (z2 - z1).abs().max() > 1e-6
     h3 = h * 2.0  # a new tensor with the first values
     assert (solve_qp(H, q, G, h3) - z1).abs().max() <= 1e-12
+
+
+def test_compaction_on_the_last_iteration(impl):
+    # the torch loop compacts finished members away; when that happened on its last allowed
+    # iteration, the remaining members' solve no longer lined up (a shape-mismatch crash).
+    # cond(H) = 1e6 with many boxes of width ~1e-15 (the recipe that hit it)
+    g = torch.Generator().manual_seed(9)
+    n, M = 10, 32
+    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    H = U @ torch.diag(torch.logspace(0, 6, n, dtype=f64)) @ U.T
+    H = 0.5 * (H + H.T)
+    I = torch.eye(n, dtype=f64)
+    G = torch.cat([I, -I])
+    c = 0.5 * torch.randn(M, n, generator=g, dtype=f64)
+    narrow = torch.rand(M, n, generator=g, dtype=f64) < 0.4
+    wd = torch.where(narrow, 1e-15 * (1 + c.abs()), torch.ones(M, n, dtype=f64))
+    h = torch.cat([c + wd, -c], 1)
+    q = 1e3 * torch.randn(M, n, generator=g, dtype=f64)
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert (info.status == SOLVED).all()
+    lo, hi = c, c + wd
+    assert bool(((z >= lo - 1e-9) & (z <= hi + 1e-9)).all())
+    assert float(info.dual_residual.max()) <= 1e-9

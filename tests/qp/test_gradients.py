@@ -118,3 +118,23 @@ def test_gradient_on_an_ill_conditioned_fully_determined_active_set():
     assert float((z - zs).abs().max()) <= 1e-12
     (gq,) = torch.autograd.grad(z.sum(), q)
     assert float(gq.abs().max()) <= 1e-10
+
+
+@pytest.mark.parametrize("extra_row", [False, True])
+@pytest.mark.parametrize("width", [0.0, 1e-13])
+def test_two_sided_constraint_gives_its_gradient_to_the_side_that_holds(extra_row, width):
+    # 0.3 ≤ z_0 ≤ 0.3 + width with a dense H: both rows active (a zero-width box is not eligible
+    # for the bound path; an extra general row sends everything to the general path). The side
+    # whose multiplier is positive must carry dz/dh alone (one-sided finite differences).
+    H = torch.tensor([[2.0, 0.5, 0.1], [0.5, 1.0, 0.2], [0.1, 0.2, 1.5]], dtype=f64)
+    for q0, expect in ((5.0, [0.0, -1.0]), (-5.0, [1.0, 0.0])):
+        G = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]], dtype=f64)
+        hv = [0.3 + width, -0.3, 5.0, 5.0]
+        if extra_row:
+            G, hv = torch.cat([G, torch.ones(1, 3, dtype=f64)]), hv + [100.0]
+        h = torch.tensor([hv], dtype=f64, requires_grad=True)
+        q = torch.tensor([[q0, 0.3, 0.1]], dtype=f64)
+        z, info = solve_qp(H, q, G, h, return_info=True)
+        assert bool(info.active[0, :2].all()) and int(info.status[0]) == SOLVED
+        (gh,) = torch.autograd.grad(z[0, 0], h)
+        assert torch.allclose(gh[0, :2], torch.tensor(expect, dtype=f64), atol=1e-9), gh

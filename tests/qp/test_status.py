@@ -67,3 +67,22 @@ def test_unconstrained_singular_h_bounded_and_unbounded():
     z, info = solve_qp(H, torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=f64), return_info=True)
     assert info.status.tolist() == [SOLVED, DUAL_INFEASIBLE]
     assert abs(float(z[0, 0]) + 1.0) <= 1e-9 and float(info.dual_residual[0]) <= 1e-9
+
+
+def test_a_failed_member_leaves_the_others_and_shared_gradients_finite():
+    # member 1 is unbounded (H = e0 e0ᵀ, z ≥ 0, q_1 < 0 on a free direction): its z is huge or
+    # non-finite; the shared H and every other member's gradient must stay finite and exact
+    n = 4
+    H = torch.zeros(n, n, dtype=f64)
+    H[0, 0] = 1.0
+    H = H.requires_grad_()
+    q = torch.ones(3, n, dtype=f64)
+    q[1, 1] = -1.0
+    q = q.requires_grad_()
+    h = torch.zeros(3, n, dtype=f64, requires_grad=True)
+    z, info = solve_qp(H, q, -torch.eye(n, dtype=f64), h, return_info=True)
+    assert info.status.tolist() == [SOLVED, DUAL_INFEASIBLE, SOLVED]
+    gH, gq, gh = torch.autograd.grad(z[[0, 2]].sum(), (H, q, h))
+    assert all(bool(torch.isfinite(g).all()) for g in (gH, gq, gh))
+    assert float(gq[1].abs().max()) == 0.0 and float(gh[1].abs().max()) == 0.0
+    assert torch.allclose(gh[[0, 2]], -torch.ones(2, n, dtype=f64))  # z = −h on the held bounds
