@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from e2eqp_cli.qp._checks import _Memo
+from e2eqp_cli.qp.solver import mv, rmv
 
 ELIMINATE = True  # a switch for A/B benchmarks and tests of the general path
 _COND_MAX = {torch.float64: 1e10, torch.float32: 1e4}  # cond(E_B) above which E is kept
@@ -136,28 +137,31 @@ def reduce(plan: Plan, H, q, G, h, b):
     is not positive definite (H singular on the null space of E: the reduced problem would have
     a family of solutions, the full KKT system picks one), so the caller takes the general path."""
     Z = plan.Z
-    if H.dim() == 2 and not (H.requires_grad and torch.is_grad_enabled()) and not Z.requires_grad:
-        Hy, pd = plan.hy.get(H, lambda Hd: (lambda A: (A, _pd(A)))(_sym(Z.T @ Hd @ Z)))
+    if H.dim() == 2 and not _needs_grad(H) and not Z.requires_grad:
+        Hy, pd = plan.hy.get(H, lambda Hd: _reduced_h(Z, Hd))
     else:
-        Hy = _sym(Z.T @ H @ Z)
-        pd = _pd(Hy)
+        Hy, pd = _reduced_h(Z, H)
     if not pd:
         return None
     v = b @ plan.Y.T  # (M, n): the particular solution Y b
-    Hv = v @ H if H.dim() == 2 else torch.matmul(H, v.unsqueeze(-1)).squeeze(-1)
-    qy = (q + Hv) @ Z
+    qy = (q + mv(H, v)) @ Z
     if G is None:
         return Hy, qy, None, None, v
-    if G.dim() == 2 and not (G.requires_grad and torch.is_grad_enabled()) and not Z.requires_grad:
+    if G.dim() == 2 and not _needs_grad(G) and not Z.requires_grad:
         Gy = plan.gy.get(G, lambda Gd: Gd @ Z)
-        hy = h - v @ G.T
-    elif G.dim() == 2:
-        Gy = G @ Z
-        hy = h - v @ G.T
     else:
         Gy = G @ Z
-        hy = h - torch.matmul(G, v.unsqueeze(-1)).squeeze(-1)
-    return Hy, qy, Gy, hy, v
+    return Hy, qy, Gy, h - mv(G, v), v
+
+
+def _needs_grad(x) -> bool:
+    return x.requires_grad and torch.is_grad_enabled()
+
+
+def _reduced_h(Z, H):
+    """(Zᵀ H Z symmetrized, whether it is positive definite)."""
+    Hy = _sym(Z.T @ H @ Z)
+    return Hy, _pd(Hy)
 
 
 def _sym(A):
@@ -166,9 +170,7 @@ def _sym(A):
 
 def equality_multipliers(plan: Plan, H, q, G, z, lam):
     """ν from E_Bᵀ ν = −(Hz + q + Gᵀλ)_B (detached)."""
-    H, q, z = H.detach(), q.detach(), z.detach()
-    r = (z @ H if H.dim() == 2 else torch.matmul(H, z.unsqueeze(-1)).squeeze(-1)) + q
+    r = mv(H.detach(), z.detach()) + q.detach()
     if G is not None:
-        G = G.detach()
-        r = r + (lam @ G if G.dim() == 2 else torch.matmul(lam.unsqueeze(-2), G).squeeze(-2))
+        r = r + rmv(G.detach(), lam)
     return -(r.index_select(1, plan.basic) @ plan.S.detach())
