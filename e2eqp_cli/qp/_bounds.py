@@ -446,10 +446,10 @@ def _verify(d: QPData, bs: BoundStructure, z, a_lo, a_hi, iters, conv, fac, tol)
 class KernelFactor(BoundFactor):
     """The per-member factors written by the compiled kernel (`_kernel`), same interface."""
 
-    def __init__(self, bs: BoundStructure, H, held, useA, kk, idx, L, M):
+    def __init__(self, bs: BoundStructure, H, Hn, Hinvn, held, useA, kk, idx, L, M):
         super().__init__(bs, H, bs.Hinv, bs.X2, held, M)
         self.useA, self.kk, self.idx, self.L = useA, kk, idx, L
-        self.Hn, self.Hinvn = H.detach().contiguous().numpy(), bs.Hinv.contiguous().numpy()
+        self.Hn, self.Hinvn = Hn, Hinvn  # numpy views of H and H⁻¹
 
     def solve(self, r, zb):
         out = torch.empty(r.shape, dtype=r.dtype, device="cpu")
@@ -493,21 +493,21 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
         wlo, whi = (x.contiguous().numpy() for x in bs.vars_from_rows(warm, n))
     else:
         wlo = whi = np.zeros((1, 1), dtype=np.bool_)
-    H = d.H.detach().contiguous()
     np_ = lambda x: x.detach().contiguous().numpy()
-    _kernel.bound_forward(H.numpy(), bs.Hinv.contiguous().numpy(), np_(d.q), np_(bs.lo), np_(bs.hi),
-                          np_(bs.lo_s), np_(bs.hi_s), np_(bs.eligible), wlo, whi, warm is not None,
+    Hn, Hinvn, qn, eln = np_(d.H), np_(bs.Hinv), np_(d.q), np_(bs.eligible)
+    _kernel.bound_forward(Hn, Hinvn, qn, np_(bs.lo), np_(bs.hi),
+                          np_(bs.lo_s), np_(bs.hi_s), eln, wlo, whi, warm is not None,
                           100 * torch.finfo(dt).eps, KERNEL_PDAS_ITER, 3 * n + 20, z.numpy(),
                           a_lo.numpy(), a_hi.numpy(),
                           iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
-    fac = KernelFactor(bs, d.H, a_lo | a_hi, useA, kk, idx, L, M)
+    fac = KernelFactor(bs, d.H, Hn, Hinvn, a_lo | a_hi, useA, kk, idx, L, M)
     mr = bs.col.shape[0]
     lam = torch.empty(M, mr, dtype=dt, device=cpu)
     active = torch.empty(M, mr, dtype=torch.bool, device=cpu)
     pres, dres = torch.empty(M, dtype=dt, device=cpu), torch.empty(M, dtype=dt, device=cpu)
     ok = torch.empty(M, dtype=torch.bool, device=cpu)
-    _kernel.bound_verify(H.numpy(), np_(d.q), z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
-                         np_(bs.coef), np_(d.h), np_(bs.eligible), conv.numpy(), tol, lam.numpy(),
+    _kernel.bound_verify(Hn, qn, z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
+                         np_(bs.coef), np_(d.h), eln, conv.numpy(), tol, lam.numpy(),
                          active.numpy(), pres.numpy(), dres.numpy(), ok.numpy())
     fac.weak_included = True  # `active` already holds the weakly active rows
     return z, lam, active, iters, ok, fac, (pres, dres)
