@@ -216,6 +216,37 @@ def _print_eval(res) -> None:
 
 @app.command()
 @_guard
+def analyze(
+    target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run).")],
+    out_dir: OutOpt = Path("runs"),
+) -> None:
+    """Learned parameters in readable form; for a linear law: K_θ, eigenvalues, H2/H∞ norms next to the baselines (analysis.json)."""
+    from e2eqp_cli.analyze import analyze_run, render, resolve_run
+
+    _edge_defaults()
+    render(analyze_run(resolve_run(target, out_dir)), out)
+
+
+@app.command()
+@_guard
+def compare(
+    targets: Annotated[list[Path], typer.Argument(help="Run directories (their eval.json) or eval JSON files of `e2eqp eval`.")],
+    label: Annotated[list[str] | None, typer.Option("--label", help="Name of each evaluation in the table and figure (one per target, in order).")] = None,
+    metric: Annotated[str | None, typer.Option("--metric", help="Metric of the CDF figure (default: landing_error, rms_error, final_angle_error or J).")] = None,
+    figure: Annotated[Path, typer.Option("--figure", help="Where to write the CDF figure (PNG); compare.json goes beside it.")] = Path("compare.png"),
+) -> None:
+    """One table (each metric's mean, median, p95, p99, max, min, std, unit) and one CDF figure of the main metric per policy."""
+    from e2eqp_cli import compare as cmp_mod
+
+    res = cmp_mod.compare(targets, label, metric)
+    cmp_mod.render(res, out)
+    fig = cmp_mod.cdf_figure(res, figure)
+    js = cmp_mod.write_json(res, figure.with_suffix(".json"))
+    out.print(f"wrote {fig}\nwrote {js}", highlight=False)
+
+
+@app.command()
+@_guard
 def report(
     target: Annotated[Path, typer.Argument(help="A run directory, or a spec (then its newest run).")],
     out_dir: OutOpt = Path("runs"),
