@@ -195,5 +195,9 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
 
         summary["mcap"] = str(path.with_suffix(".mcap"))
         log_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)
+    from e2eqp_cli.compare import unit_of, write_per_vehicle  # per-vehicle values: the worst vehicle can be found
+
+    summary["units"] = {k: unit_of(k) for k in per}
+    summary["per_vehicle"] = str(write_per_vehicle(path.with_suffix(".csv"), per, batch, exp.plant.state_names))
     RunDir(path.parent).write_json(path, summary)
     return EvalResult(name=spec.name, summary=summary, path=path, per_rollout=per)
