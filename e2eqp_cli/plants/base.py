@@ -50,6 +50,12 @@ class Plant:
     disturbance_names: tuple[str, ...] = ()
     output_names: tuple[str, ...] = ()
     randomizable: ClassVar[tuple[str, ...]] = ()
+    #: physical unit of each state, input, disturbance and output by name ("" where unitless or unknown)
+    units: ClassVar[dict[str, str]] = {}
+
+    def unit(self, name: str) -> str:
+        """The unit of a state, input, disturbance or output named `name` ("" when not declared)."""
+        return self.units.get(name, "")
 
     def __init__(self, params: dict | PlantParams | None = None):
         if params is None:

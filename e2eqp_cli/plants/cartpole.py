@@ -48,6 +48,7 @@ class CartPole(ContinuousPlant):
     Params = CartPoleParams
     state_names = ("p", "p_dot", "theta", "theta_dot")
     input_names = ("force",)
+    units: ClassVar[dict[str, str]] = {"p": "m", "p_dot": "m/s", "theta": "rad", "theta_dot": "rad/s", "force": "N", "force_disturbance": "N"}
     disturbance_names = ("force_disturbance",)
     output_names = ("p", "p_dot", "theta", "theta_dot")
     randomizable: ClassVar[tuple[str, ...]] = ("cart_mass", "pole_mass", "pole_length")

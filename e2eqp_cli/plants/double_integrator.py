@@ -34,6 +34,7 @@ class DoubleIntegrator(Plant):
     disturbance_names = ("w",)
     output_names = ("position", "velocity")
     randomizable: ClassVar[tuple[str, ...]] = ("input_gain", "damping")
+    units: ClassVar[dict[str, str]] = {"position": "m", "velocity": "m/s", "u": "m/s²", "w": "m/s²"}
 
     def _step(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
         dt = self.dt

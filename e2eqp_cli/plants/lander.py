@@ -87,6 +87,10 @@ class Lander(ContinuousPlant):
     state_names = ("y", "z", "phi", "psi", "y_dot", "z_dot", "phi_dot", "psi_dot")
     input_names = ("thrust", "gimbal")
     disturbance_names = ("force_y", "force_z")
+    units: ClassVar[dict[str, str]] = {
+        "y": "m", "z": "m", "phi": "rad", "psi": "rad", "y_dot": "m/s", "z_dot": "m/s", "phi_dot": "rad/s",
+        "psi_dot": "rad/s", "thrust": "N", "gimbal": "rad", "force_y": "N", "force_z": "N",
+    }
     output_names = ("y", "z", "phi", "y_dot", "z_dot", "phi_dot")
     rigid_state_names: ClassVar[tuple[str, ...]] = ("y", "z", "phi", "y_dot", "z_dot", "phi_dot")
     randomizable: ClassVar[tuple[str, ...]] = (

@@ -44,6 +44,7 @@ class MassSpringDamper(ContinuousPlant):
     Params = MassSpringDamperParams
     state_names = ("position", "velocity")
     input_names = ("force",)
+    units: ClassVar[dict[str, str]] = {"position": "m", "velocity": "m/s", "force": "N", "force_disturbance": "N"}
     disturbance_names = ("force_disturbance",)
     output_names = ("position",)
     randomizable: ClassVar[tuple[str, ...]] = ("mass", "stiffness", "cubic_stiffness", "damping")

@@ -73,6 +73,11 @@ class Quadrotor(ContinuousPlant):
     state_names = ("px", "py", "pz", "vx", "vy", "vz", "roll", "pitch", "thrust")
     input_names = ("roll_cmd", "pitch_cmd", "thrust_cmd")
     disturbance_names = ("wind_x", "wind_y", "wind_z")
+    units: ClassVar[dict[str, str]] = {
+        "px": "m", "py": "m", "pz": "m", "vx": "m/s", "vy": "m/s", "vz": "m/s", "roll": "rad", "pitch": "rad",
+        "thrust": "N", "roll_cmd": "rad", "pitch_cmd": "rad", "thrust_cmd": "N", "wind_x": "m/s", "wind_y": "m/s",
+        "wind_z": "m/s",
+    }
     output_names = ("px", "py", "pz")
     randomizable: ClassVar[tuple[str, ...]] = ("mass", "drag_coefficient", "attitude_time_constant", "thrust_time_constant")
 
