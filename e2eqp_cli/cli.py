@@ -203,12 +203,19 @@ def _print_eval(res) -> None:
     from rich.table import Table
 
     t = Table(title=f"eval {res.name}: fleet {res.summary['fleet']} (seed {res.summary['seed']})")
-    for col in ("metric", "mean", "median", "p95", "p99", "max"):
-        t.add_column(col, justify="right" if col != "metric" else "left")
+    cols = ("mean", "median", "p95", "p99", "max", "min", "std")
+    for col in ("metric", "unit", *cols):
+        t.add_column(col, justify="right" if col not in ("metric", "unit") else "left")
+    units = res.summary.get("units", {})
     for name, st in res.summary["metrics"].items():
         if isinstance(st, dict) and "mean" in st:
-            t.add_row(name, *(f"{st[k]:.4g}" for k in ("mean", "median", "p95", "p99", "max")))
+            t.add_row(name, units.get(name, ""), *(f"{st[k]:.4g}" if k in st else "—" for k in cols))
     out.print(t)
+    n, fl = res.summary.get("diverged_rollouts", 0), res.summary["fleet"]
+    if n or res.summary.get("failed_rollouts", 0):
+        err.print(f"[yellow]warning[/]: {n} of {fl} rollouts diverged and {res.summary.get('failed_rollouts', 0)} failed "
+                  "(QP failure or non-finite state); their values are in the statistics above (see the `diverged` "
+                  "column of the per-vehicle CSV)", highlight=False, soft_wrap=True)
     for k, v in res.summary.get("experiment", {}).items():
         out.print(f"  {k}: {v}", highlight=False)
     out.print(f"written: {res.path}", highlight=False)

@@ -28,6 +28,7 @@ METRIC_UNITS = {
     "qp_iterations_mean": "iterations",
     "input_bound_violation": "input units",
     "diverged": "0/1",
+    "saturated_fraction": "fraction of steps",
     "landing_error": "m",
     "touchdown_speed": "m/s",
     "tilt": "rad",
@@ -279,3 +280,34 @@ def render(cmp: dict, console) -> None:
                       highlight=False)
     for w in cmp["warnings"]:
         console.print(f"[yellow]warning[/]: {w}", highlight=False, soft_wrap=True)
+
+
+# ------------------------------------------------------------------------ fleet health checks
+#: a rollout diverged when its final deviation exceeds this multiple of its scale (see `diverged`)
+DIVERGENCE_FACTOR = 1e3
+
+
+def diverged(x: np.ndarray, ref: np.ndarray | None = None, factor: float = DIVERGENCE_FACTOR) -> np.ndarray:
+    """(B,) bool: rollouts whose state is non-finite, or whose final deviation from the reference
+    ‖x_T − r‖∞ exceeds `factor` times its largest deviation over the first 10 % of the horizon.
+
+    x: (T+1, B, nx); ref: (nx,) or None (the origin). Measuring the growth against the rollout's
+    own early excursion covers both a dispersed start and a disturbance-driven run from x = r; a
+    closed loop with spectral radius ρ grows ~ρ^{0.9 T}, so ρ ≳ 1 + 7/T is caught."""
+    x = np.asarray(x, dtype=float)
+    r = np.zeros(x.shape[2]) if ref is None else np.asarray(ref, dtype=float).reshape(-1)[: x.shape[2]]
+    with np.errstate(invalid="ignore", over="ignore"):
+        dev = np.abs(x - r).max(axis=2)  # (T+1, B)
+        bad = ~np.isfinite(dev).all(axis=0)
+        n_early = max(1, int(np.ceil(0.1 * (dev.shape[0] - 1)))) + 1
+        early = np.where(np.isfinite(dev[:n_early]), dev[:n_early], np.inf).max(axis=0)
+        return bad | (dev[-1] > factor * np.maximum(early, 1e-300))
+
+
+def saturated_fraction(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """(B,) fraction of the steps at which some input is at (or beyond) a bound; u (T, B, nu)."""
+    u = np.asarray(u, dtype=float)
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    at = (u >= hi - tol * span) | (u <= lo + tol * span)
+    return at.any(axis=2).mean(axis=0)

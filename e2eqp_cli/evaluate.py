@@ -32,6 +32,7 @@ def stats(a: np.ndarray) -> dict:
     return {
         "mean": float(fin.mean()), "median": float(np.median(fin)), "p95": float(np.percentile(fin, 95)),
         "p99": float(np.percentile(fin, 99)), "max": float(fin.max()), "n_nonfinite": int(a.size - fin.size),
+        "min": float(fin.min()), "std": float(fin.std()),
     }
 
 
@@ -166,6 +167,9 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         viol = np.maximum(u - hi, 0).max(axis=(0, 2)) + np.maximum(lo - u, 0).max(axis=(0, 2))
         per["input_bound_violation"] = viol
         experiment["constraints_held_fraction"] = float(np.mean(viol <= 1e-7))
+        from e2eqp_cli.compare import saturated_fraction
+
+        per["saturated_fraction"] = saturated_fraction(u, lo, hi)
     for m in spec.eval.metrics:
         if m not in EXPERIMENT_METRICS:
             from e2eqp_cli.errors import did_you_mean
@@ -174,11 +178,15 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         p, e = EXPERIMENT_METRICS[m](exp, traj, spec)
         per.update(p)
         experiment.update(e)
+    from e2eqp_cli.compare import diverged
+
+    div = diverged(traj.x.cpu().numpy(), getattr(spec.objective.loss, "reference", None))
+    per["diverged"] = div.astype(float)
     status = traj.qp_status.cpu().numpy()
     summary = {
         "name": spec.name, "fleet": int(J.numel()), "seed": spec.eval.seed, "trained": trained,
         "run": str(run.path) if run is not None else None, "horizon": int(traj.u.shape[0]),
-        "wall_s": wall, "failed_rollouts": int(traj.failed.sum()),
+        "wall_s": wall, "failed_rollouts": int(traj.failed.sum()), "diverged_rollouts": int(div.sum()),
         "qp_status_counts": {str(k): int(v) for k, v in zip(*np.unique(status, return_counts=True))},
         "metrics": {k: stats(v) for k, v in per.items()},
         "experiment": experiment,

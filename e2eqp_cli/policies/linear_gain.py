@@ -7,8 +7,10 @@ K is given in the spec (then learned by default) or computed at construction fro
   `lmi`:  the common-Lyapunov H∞ gain over a plant family (`baselines.lmi_hinf_family`; pass
           `family=[(A_i, B_i), ...]` to `make_policy`).
 
-As a QP it is the unconstrained ``z* = argmin ½‖z‖² + (K x)ᵀz = −K x`` (H = I), which `forward`
-solves in closed form (no solver call); `to_cvxpy` states that QP.
+As a QP it is ``z* = argmin ½‖z‖² + (K x)ᵀz s.t. lo ≤ z ≤ hi`` (H = I): ``−K x`` without
+`input_bounds`, its saturation ``clip(−K x, lo, hi)`` with them (the projection onto a box is the
+clip, exactly), which `forward` solves in closed form (no solver call); `to_cvxpy` states that QP.
+A saturated linear gain is the fair baseline beside a constrained MPC: it obeys the same limits.
 """
 
 from __future__ import annotations
@@ -17,7 +19,15 @@ import numpy as np
 import torch
 
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.policies.base import CvxpyForm, QPData, QPPolicy, as_matrix, as_rect, pick_learned
+from e2eqp_cli.policies.base import (
+    CvxpyForm,
+    QPData,
+    QPPolicy,
+    as_matrix,
+    as_rect,
+    pick_learned,
+    resolve_input_bounds,
+)
 
 Tensor = torch.Tensor
 
@@ -78,16 +88,33 @@ class LinearGainPolicy(QPPolicy):
         self.K = torch.nn.Parameter(K.reshape(nu, nx).clone(), requires_grad="K" in learn)
         self.register_buffer("H", torch.eye(nu, dtype=dtype), persistent=False)
         self.register_buffer("u_op", torch.zeros(nu, dtype=dtype))
+        lo = torch.full((nu,), -float("inf"), dtype=dtype)
+        hi = torch.full((nu,), float("inf"), dtype=dtype)
+        if getattr(spec, "input_bounds", None) is not None:
+            lo, hi = resolve_input_bounds(spec.input_bounds, plant, "policy.input_bounds", dtype)
+        self.register_buffer("u_lo", lo, persistent=False)
+        self.register_buffer("u_hi", hi, persistent=False)
+        self.saturated = bool(torch.isfinite(lo).any() or torch.isfinite(hi).any())
 
     def build(self, obs: Tensor) -> QPData:
-        return QPData(self.H, obs[:, : self.nx] @ self.K.T)
+        q = obs[:, : self.nx] @ self.K.T
+        if not self.saturated:
+            return QPData(self.H, q)
+        eye = torch.eye(self.nu, dtype=q.dtype, device=q.device)
+        up, dn = torch.isfinite(self.u_hi), torch.isfinite(self.u_lo)
+        G = torch.cat([eye[up], -eye[dn]])
+        h = torch.cat([self.u_hi[up], -self.u_lo[dn]]).to(q)
+        return QPData(self.H, q, G, h.expand(q.shape[0], -1))
 
     def readout(self, z: Tensor) -> Tensor:
         return z + self.u_op
 
     def forward(self, obs: Tensor, warm_start=None):
         obs = self.check_obs(obs)
-        return self.readout(-(obs[:, : self.nx] @ self.K.T)), None
+        z = -(obs[:, : self.nx] @ self.K.T)
+        if self.saturated:  # the box QP's solution: clip (its derivative is the QP's, 0 where a bound is active)
+            z = torch.clamp(z, self.u_lo.to(z), self.u_hi.to(z))
+        return self.readout(z), None
 
     def to_cvxpy(self) -> CvxpyForm:
         import cvxpy as cp
@@ -96,14 +123,22 @@ class LinearGainPolicy(QPPolicy):
         K = cp.Parameter((self.nu, self.nx), name="K", value=self.K.detach().double().numpy())
         z = cp.Variable(self.nu, name="z")
         x = cp.Variable(self.nx, name="x")  # K @ obs would multiply two parameters (not DPP)
-        prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(z + K @ x)),
-                          [x == obs[: self.nx]])
+        cons = [x == obs[: self.nx]]
+        for i in range(self.nu):
+            if np.isfinite(float(self.u_hi[i])):
+                cons.append(z[i] <= float(self.u_hi[i]))
+            if np.isfinite(float(self.u_lo[i])):
+                cons.append(z[i] >= float(self.u_lo[i]))
+        prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(z + K @ x)), cons)
         return CvxpyForm(prob, obs, z, {"K": K})
 
     def describe(self) -> str:
         return (
             f"linear_gain: u = −K x, K ({self.nu}×{self.nx}) from {self.source}, "
             f"{'learned' if self.K.requires_grad else 'fixed'}\n"
-            f"  as a QP: z* = argmin ½‖z + K x‖² ({self.nu} variables, no constraints; solved in closed form)\n"
-            f"  K = {np.array2string(self.K.detach().numpy(), precision=4)}"
+            + (f"  saturated: u = clip(−K x, lo, hi), lo = {self.u_lo.tolist()}, hi = {self.u_hi.tolist()}\n"
+               f"  as a QP: z* = argmin ½‖z + K x‖² s.t. lo ≤ z ≤ hi ({self.nu} variables; the clip, in closed form)\n"
+               if self.saturated else
+               f"  as a QP: z* = argmin ½‖z + K x‖² ({self.nu} variables, no constraints; solved in closed form)\n")
+            + f"  K = {np.array2string(self.K.detach().numpy(), precision=4)}"
         )

@@ -290,6 +290,9 @@ class LinearGainPolicy(_PolicyBase):
 
     structure: Literal["linear_gain"]
     K: Matrix | Literal["lqr", "hinf", "lmi"] = "lqr"
+    input_bounds: BoundsSpec | None = Field(
+        None, description="saturate u to these bounds (u = clip(−K x); `from_plant: true` takes the actuator limits)"
+    )
 
 
 Policy = Annotated[

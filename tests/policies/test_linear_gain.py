@@ -71,3 +71,35 @@ def test_errors():
         lg(plant, K=[[1.0, 1.0]], obs_kind="history")
     with pytest.raises(SpecError, match="features are not supported"):
         lg(plant, K=[[1.0, 1.0]], features=["pos"])
+
+
+def test_saturated_gain_is_the_box_qp_and_reports_itself():
+    """input_bounds: u = clip(−Kx) equals the box QP solved by Clarabel (cvxpy form) and by our
+    solver on build()'s data; the gradient is the QP's (0 on saturated members)."""
+    from e2eqp_cli.qp import solve_qp
+    from e2eqp_cli.spec.schema import BoundsSpec
+
+    plant = make_plant("mass_spring_damper", {"force_max": 2.0})  # actuator limits ±2 N
+    pol = lg(plant, K=[[3.0, 1.0]], input_bounds=BoundsSpec(from_plant=True))
+    lo, hi = plant.input_bounds()
+    assert pol.saturated and torch.equal(pol.u_hi, hi)
+    x = torch.tensor([[0.1, 0.0], [5.0, 2.0], [-4.0, -1.0]], dtype=torch.float64) * float(hi[0])
+    u, _ = pol(x)
+    assert torch.all(u <= hi) and torch.all(u >= lo) and u[1, 0] == lo[0] and u[2, 0] == hi[0]
+    form = pol.to_cvxpy()
+    for i in range(3):
+        assert np.allclose(form.solve(x[i].numpy()), u[i].detach().numpy(), atol=1e-7)
+    d = pol.build(x)
+    z = solve_qp(*d.as_args())
+    assert torch.allclose(z, u, atol=1e-7)
+    assert "saturated: u = clip(" in pol.describe()
+    K = pol.K.detach().clone().requires_grad_(True)
+    uu = torch.clamp(-(x @ K.T), lo, hi)
+    g, = torch.autograd.grad(uu.sum(), K)
+    assert torch.allclose(g, -x[:1])  # only the unsaturated member contributes
+
+
+def test_unbounded_gain_has_no_constraints():
+    plant = make_plant("double_integrator")
+    pol = lg(plant, K=[[1.0, 2.0]])
+    assert not pol.saturated and pol.build(torch.zeros(2, 2)).G is None
