@@ -1,8 +1,18 @@
-"""Rollouts to MCAP, with JSON-schema channels that Foxglove opens, and a reader back to arrays.
+"""Rollouts to MCAP, written with the Foxglove SDK so that Foxglove opens and plays them.
 
-Topics, per logged rollout i: `/rollout/<i>/state`, `/input`, `/disturbance`, `/estimate`,
-`/qp` (iterations, status), `/loss` (one message at the end), `/pose` (`foxglove.PoseInFrame`,
-for plants with a planar or spatial pose). Log times are the simulated time in nanoseconds.
+Topics, per logged rollout i: `/rollout/<label>/<i>/state`, `/input`, `/disturbance`,
+`/estimate`, `/qp` (iterations, status), `/loss` (one message at the end), `/pose`
+(`foxglove.PoseInFrame`, for plants with a pose). Shared by all rollouts, one after the other:
+`/vehicle/state`, `/vehicle/input`, `/vehicle/rollout` (which rollout is playing), and for
+the cart-pole, the lander and the quadrotor `/tf` (`foxglove.FrameTransforms`) with a
+`/vehicle/scene` (`foxglove.SceneUpdate`) drawing the vehicle in its moving frames, so the 3D
+panel animates (see `e2eqp_cli.logs.scene`; layouts for Foxglove are shipped in
+`e2eqp_cli/logs/layouts/`).
+
+Time axis: every rollout has its own time window on a real clock. The first starts at the
+log's start time (the run's wall-clock start, whole seconds), each next one a second after the
+previous ends; within a window the log time is start + the simulated time, and every message
+also carries the simulated time ``t`` (s). A resumed log keeps the windows already written.
 The resolved spec and package versions are written as metadata.
 
 The file is rewritten whole and replaced atomically each time rollouts are added, so a run that
@@ -14,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +71,15 @@ class LoggedRollout:
     loss: float | None = None
     pose: np.ndarray | None = None  # (T, 7): x, y, z, qx, qy, qz, qw
     label: str = ""
+    start_ns: int | None = None  # the rollout's time window starts here (assigned on flush)
+
+    @property
+    def steps(self) -> int:
+        return max((s.data.shape[0] for s in self.series.values()), default=1)
+
+    @property
+    def end_ns(self) -> int:
+        return int(self.start_ns or 0) + int(round((self.steps - 1) * self.dt * 1e9))
 
 
 def _finite(v: float) -> float | None:
@@ -69,10 +89,14 @@ def _finite(v: float) -> float | None:
 class RolloutLog:
     """Collects rollouts and (re)writes a complete MCAP file atomically on `flush()`."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None):
+    #: gap between two rollouts' time windows
+    GAP_NS = 10**9
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, start_ns: int | None = None):
         self.path = Path(path)
         self.metadata = {k: str(v) for k, v in (metadata or {}).items()}
         self.rollouts: list[LoggedRollout] = []
+        self.start_ns = int(start_ns) if start_ns is not None else (time.time_ns() // 10**9) * 10**9
 
     @classmethod
     def resume(cls, path: str | Path, metadata: dict[str, str] | None = None) -> RolloutLog:
@@ -83,6 +107,8 @@ class RolloutLog:
         back = read_mcap(path)
         found: dict[tuple[str, int], LoggedRollout] = {}
         for topic, rec in back["topics"].items():
+            if not topic.startswith("/rollout/"):
+                continue  # the shared /vehicle/* and /tf topics are rebuilt from the rollouts
             head, idx, group = topic.rsplit("/", 2)
             label = head.removeprefix("/rollout").strip("/")
             key = (label, int(idx))
@@ -91,6 +117,9 @@ class RolloutLog:
             r = found.setdefault(key, LoggedRollout(index=int(idx), dt=dt, label=label))
             if dt:
                 r.dt = dt
+            if len(rec.get("log_time", ())):
+                t0 = int(rec["log_time"][0]) - int(round(float(rec["t"][0]) * 1e9)) if "t" in rec else int(rec["log_time"][0])
+                r.start_ns = t0 if r.start_ns is None else min(r.start_ns, t0)
             if group == "loss":
                 r.loss = float(rec["J"][0])
             elif group == "pose":
@@ -98,7 +127,9 @@ class RolloutLog:
             else:
                 names = [k for k in rec if k not in ("t", "log_time")]
                 r.series[group] = _Series(names, np.stack([rec[k] for k in names], axis=1))
-        log.rollouts = list(found.values())
+        log.rollouts = sorted(found.values(), key=lambda r: (r.start_ns or 0))
+        if log.rollouts:
+            log.start_ns = min(r.start_ns or log.start_ns for r in log.rollouts)
         return log
 
     def add(self, index: int, dt: float, signals: dict[str, tuple[list[str], np.ndarray]], *,
@@ -113,59 +144,91 @@ class RolloutLog:
             r.series[group] = _Series(list(names), arr)
         self.rollouts.append(r)
 
-    def flush(self) -> Path:
-        from mcap.writer import Writer
+    def _assign_windows(self) -> None:
+        nxt = self.start_ns
+        for r in self.rollouts:
+            if r.start_ns is not None:
+                nxt = max(nxt, r.end_ns + self.GAP_NS)
+        for r in self.rollouts:
+            if r.start_ns is None:
+                r.start_ns = nxt
+                nxt = r.end_ns + self.GAP_NS
 
+    def flush(self) -> Path:
+        import foxglove
+
+        from e2eqp_cli.logs import scene as scene_mod
+
+        self._assign_windows()
         tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
-            w = Writer(fh)
-            w.start(profile="", library="e2eqp")
-            if self.metadata:
-                w.add_metadata("e2eqp", self.metadata)
-            schemas: dict[tuple, int] = {}
+        ctx = foxglove.Context()
+        writer = foxglove.open_mcap(tmp, allow_overwrite=True, context=ctx)
+        channels: dict[str, object] = {}
+
+        def json_channel(topic: str, title: str, schema: dict):
+            if topic not in channels:
+                channels[topic] = foxglove.Channel(
+                    topic, schema=foxglove.Schema(name=title, encoding="jsonschema", data=json.dumps(schema).encode()),
+                    message_encoding="json", context=ctx)
+            return channels[topic]
+
+        def log_json(topic, title, schema, msg, ns):
+            json_channel(topic, title, schema).log(json.dumps(msg).encode(), log_time=ns)
+
+        vehicle = scene_mod.vehicle_for(self.metadata)
+        try:
             for r in self.rollouts:
                 prefix = f"/rollout/{r.label + '/' if r.label else ''}{r.index}"
-                for group, s in r.series.items():
-                    key = (group, tuple(s.names))
-                    if key not in schemas:
-                        schemas[key] = w.register_schema(
-                            name=f"e2eqp.{group}", encoding="jsonschema",
-                            data=json.dumps(_schema(f"e2eqp.{group}", s.names)).encode(),
-                        )
-                    ch = w.register_channel(topic=f"{prefix}/{group}", message_encoding="json", schema_id=schemas[key])
-                    for t in range(s.data.shape[0]):
-                        ns = int(round(t * r.dt * 1e9))
-                        msg = {"t": t * r.dt, **{n: _finite(v) for n, v in zip(s.names, s.data[t])}}
-                        w.add_message(ch, log_time=ns, data=json.dumps(msg).encode(), publish_time=ns)
+                t_ns = lambda t, r=r: int(r.start_ns) + int(round(t * r.dt * 1e9))  # noqa: E731
+                for group, ser in r.series.items():
+                    sch = _schema(f"e2eqp.{group}", ser.names)
+                    shared = f"/vehicle/{group}" if group in ("state", "input") else None
+                    for t in range(ser.data.shape[0]):
+                        msg = {"t": t * r.dt, **{n: _finite(v) for n, v in zip(ser.names, ser.data[t])}}
+                        log_json(f"{prefix}/{group}", f"e2eqp.{group}", sch, msg, t_ns(t))
+                        if shared:
+                            log_json(shared, f"e2eqp.{group}", sch, msg, t_ns(t))
+                log_json("/vehicle/rollout", "e2eqp.rollout", ROLLOUT_SCHEMA,
+                         {"t": 0.0, "label": r.label, "index": r.index, "topic_prefix": prefix,
+                          "J": None if r.loss is None else _finite(r.loss),
+                          "duration_s": (r.steps - 1) * r.dt}, t_ns(0))
                 if r.loss is not None:
-                    if ("loss",) not in schemas:
-                        schemas[("loss",)] = w.register_schema(
-                            name="e2eqp.loss", encoding="jsonschema", data=json.dumps(_schema("e2eqp.loss", ["J"])).encode()
-                        )
-                    ch = w.register_channel(topic=f"{prefix}/loss", message_encoding="json", schema_id=schemas[("loss",)])
-                    T = max((s.data.shape[0] for s in r.series.values()), default=1)
-                    ns = int(round((T - 1) * r.dt * 1e9))
-                    w.add_message(ch, log_time=ns, data=json.dumps({"t": (T - 1) * r.dt, "J": _finite(r.loss)}).encode(), publish_time=ns)
+                    T = r.steps
+                    log_json(f"{prefix}/loss", "e2eqp.loss", _schema("e2eqp.loss", ["J"]),
+                             {"t": (T - 1) * r.dt, "J": _finite(r.loss)}, t_ns(T - 1))
                 if r.pose is not None:
-                    if ("pose",) not in schemas:
-                        schemas[("pose",)] = w.register_schema(
-                            name="foxglove.PoseInFrame", encoding="jsonschema", data=json.dumps(POSE_SCHEMA).encode()
-                        )
-                    ch = w.register_channel(topic=f"{prefix}/pose", message_encoding="json", schema_id=schemas[("pose",)])
                     for t, row in enumerate(np.asarray(r.pose, dtype=np.float64)):
-                        ns = int(round(t * r.dt * 1e9))
+                        ns = t_ns(t)
                         msg = {
                             "timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9},
                             "frame_id": "world",
                             "pose": {"position": dict(zip("xyz", map(float, row[:3]))),
                                      "orientation": dict(zip("xyzw", map(float, row[3:7])))},
                         }
-                        w.add_message(ch, log_time=ns, data=json.dumps(msg).encode(), publish_time=ns)
-            w.finish()
-            fh.flush()
+                        log_json(f"{prefix}/pose", "foxglove.PoseInFrame", POSE_SCHEMA, msg, ns)
+                if vehicle is not None and "state" in r.series:
+                    ser = r.series["state"]
+                    u = r.series.get("input")
+                    vehicle.log(ctx, channels, ser.names, ser.data, None if u is None else u.data,
+                                [t_ns(t) for t in range(ser.data.shape[0])])
+            if self.metadata:
+                writer.write_metadata("e2eqp", self.metadata)
+        finally:
+            writer.close()
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, self.path)
         return self.path
+
+
+ROLLOUT_SCHEMA = {
+    "title": "e2eqp.rollout",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number"}, "label": {"type": "string"}, "index": {"type": "integer"},
+        "topic_prefix": {"type": "string"}, "J": {"type": ["number", "null"]}, "duration_s": {"type": "number"},
+    },
+}
 
 
 def read_mcap(path: str | Path) -> dict:
@@ -180,7 +243,12 @@ def read_mcap(path: str | Path) -> dict:
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         for schema, channel, message in reader.iter_messages():
             schemas[channel.topic] = schema.name if schema else ""
+            if channel.message_encoding != "json":  # foxglove protobuf messages (/tf, /vehicle/scene)
+                topics[channel.topic]["log_time"].append(message.log_time)
+                continue
             msg = json.loads(message.data)
+            if not isinstance(msg, dict):
+                continue
             rec = topics[channel.topic]
             rec["log_time"].append(message.log_time)
             if "pose" in msg:
@@ -189,6 +257,8 @@ def read_mcap(path: str | Path) -> dict:
                 rec["orientation"].append([p["orientation"][k] for k in "xyzw"])
             else:
                 for k, v in msg.items():
+                    if isinstance(v, str):
+                        continue
                     rec[k].append(np.nan if v is None else v)
     out = {t: {k: np.asarray(v) for k, v in rec.items()} for t, rec in topics.items()}
     return {"metadata": meta, "schemas": schemas, "topics": out}
