@@ -197,12 +197,12 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     else:
         path = Path(out_root) / spec.name / "eval-untrained.json"
         path.parent.mkdir(parents=True, exist_ok=True)
-    if spec.log.rollouts:  # the first vehicles of the fleet, for Foxglove (pose too if the plant has one)
+    if spec.log.rollouts:  # the worst k vehicles of the fleet, worst first, for Foxglove (pose too if the plant has one)
+        from e2eqp_cli.logs.mcap import log_worst_rollouts
         from e2eqp_cli.spec import resolved_yaml
-        from e2eqp_cli.train import log_rollouts
 
         summary["mcap"] = str(path.with_suffix(".mcap"))
-        log_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)
+        summary["mcap_rollouts"] = log_worst_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)
     from e2eqp_cli.compare import unit_of, write_per_vehicle  # per-vehicle values: the worst vehicle can be found
 
     summary["units"] = {k: unit_of(k) for k in per}

@@ -72,6 +72,7 @@ class LoggedRollout:
     pose: np.ndarray | None = None  # (T, 7): x, y, z, qx, qy, qz, qw
     label: str = ""
     start_ns: int | None = None  # the rollout's time window starts here (assigned on flush)
+    info: dict = field(default_factory=dict)  # extra fields of its /vehicle/rollout message
 
     @property
     def steps(self) -> int:
@@ -191,7 +192,7 @@ class RolloutLog:
                 log_json("/vehicle/rollout", "e2eqp.rollout", ROLLOUT_SCHEMA,
                          {"t": 0.0, "label": r.label, "index": r.index, "topic_prefix": prefix,
                           "J": None if r.loss is None else _finite(r.loss),
-                          "duration_s": (r.steps - 1) * r.dt}, t_ns(0))
+                          "duration_s": (r.steps - 1) * r.dt, **r.info}, t_ns(0))
                 if r.loss is not None:
                     T = r.steps
                     log_json(f"{prefix}/loss", "e2eqp.loss", _schema("e2eqp.loss", ["J"]),
@@ -227,8 +228,42 @@ ROLLOUT_SCHEMA = {
     "properties": {
         "t": {"type": "number"}, "label": {"type": "string"}, "index": {"type": "integer"},
         "topic_prefix": {"type": "string"}, "J": {"type": ["number", "null"]}, "duration_s": {"type": "number"},
+        "vehicle": {"type": "integer", "description": "index of the vehicle in the evaluation fleet (eval.csv)"},
+        "rank": {"type": "integer", "description": "0 = the fleet's worst J"},
     },
 }
+
+
+def log_worst_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, k: int) -> list[dict]:
+    """Log the k rollouts of the fleet with the largest J (non-finite first) as `<label>/0` (the
+    worst), `<label>/1`, …; each one's /vehicle/rollout message names its fleet vehicle index.
+    Returns [{"rank", "vehicle", "J"}]."""
+    import dataclasses
+
+    import torch
+
+    from e2eqp_cli.train import log_rollouts
+
+    Jn = J.detach().double().cpu().numpy().reshape(-1)
+    key = np.where(np.isfinite(Jn), Jn, np.inf)
+    order = np.argsort(-key, kind="stable")[: min(k, len(Jn))]
+    idx = torch.as_tensor(order, dtype=torch.long)
+    sub = {}
+    for f in dataclasses.fields(traj):
+        v = getattr(traj, f.name)
+        if v is None:
+            sub[f.name] = None
+        elif f.name == "failed":
+            sub[f.name] = v[idx]
+        else:
+            sub[f.name] = v[:, idx]
+    t2 = dataclasses.replace(traj, **sub)
+    log = log_rollouts(exp, t2, J.reshape(-1)[idx], Path(path), metadata, label, len(order))
+    picked = [{"rank": r, "vehicle": int(v), "J": _finite(float(Jn[v]))} for r, v in enumerate(order)]
+    for r, p in zip(log.rollouts, picked):
+        r.info = {"vehicle": p["vehicle"], "rank": p["rank"]}
+    log.flush()
+    return picked
 
 
 def read_mcap(path: str | Path) -> dict:

@@ -131,3 +131,21 @@ def test_shipped_layouts(kind):
             t, field = p["value"].split(".", 1)
             assert t == topic and field in names
     assert shipped["configById"]["3D!vehicle"]["topics"] == {"/vehicle/scene": {"visible": True}}
+
+
+def test_eval_logs_the_worst_vehicles_worst_first(tmp_path):
+    from e2eqp_cli.compare import read_per_vehicle
+
+    res = run_evaluation(ROOT / "tests" / "assets" / "di_projection.yaml", tmp_path, untrained=True, fleet=30,
+                         overrides=["log.rollouts=3"])
+    v = read_per_vehicle(Path(res.path).with_suffix(".csv"))
+    worst = np.argsort(-v["J"])[:3]
+    picked = res.summary["mcap_rollouts"]
+    assert [p["vehicle"] for p in picked] == worst.tolist() and [p["rank"] for p in picked] == [0, 1, 2]
+    back = read_mcap(res.summary["mcap"])
+    for p in picked:  # /rollout/eval/<rank> is that vehicle's trajectory
+        st = back["topics"][f"/rollout/eval/{p['rank']}/state"]
+        assert st["position"][0] == pytest.approx(v["x0.position"][p["vehicle"]])
+        assert back["topics"][f"/rollout/eval/{p['rank']}/loss"]["J"][0] == pytest.approx(v["J"][p["vehicle"]])
+    msgs = back["topics"]["/vehicle/rollout"]
+    assert msgs["vehicle"].tolist() == worst.tolist()
