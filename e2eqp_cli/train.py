@@ -179,6 +179,9 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
 
     fixed_batch = None
     small_theta = 0 < sum(p.numel() for p in params.values()) <= SMALL_THETA
+    from e2eqp_cli.logs.sinks import metric_sinks  # metrics.csv, TensorBoard (log.tensorboard)
+
+    progress = metric_sinks(spec, run, exp, progress, iterations=its)
     for it in range(start, its):
         T = horizon_at(spec, it)
         if spec.train.resample or fixed_batch is None:

@@ -426,6 +426,7 @@ class EvalSpec(Strict):
 class LogSpec(Strict):
     rollouts: NonNegInt = Field(4, description="rollouts written to MCAP")
     every: PositiveInt = Field(50, description="log training rollouts every k iterations")
+    tensorboard: bool = Field(False, description="also write TensorBoard event files (run/tensorboard/): scalars, learned parameters, figures")
     signals: list[Literal["state", "input", "disturbance", "qp", "loss", "estimate", "pose"]] = Field(
         default_factory=lambda: ["state", "input", "disturbance", "qp", "loss"]
     )
