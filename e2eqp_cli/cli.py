@@ -135,6 +135,11 @@ def validate(
             err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             continue
         out.print(f"[green]ok[/] {path}: {_summary(ls)}", highlight=False, soft_wrap=True)
+        from e2eqp_cli.spec_compose import extends_chain
+
+        chain = extends_chain(path)
+        if chain:
+            out.print(f"   extends {' -> '.join(str(c) for c in chain)} (merged; `e2eqp show` prints the result)", highlight=False, soft_wrap=True)
     if bad:
         raise typer.Exit(2)
 

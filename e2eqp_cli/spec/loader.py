@@ -219,7 +219,9 @@ def load_spec(path: str | Path | None = None, overrides: list[str] | None = None
             raise SpecError(f"{source}: is a directory, expected a YAML spec file")
         text = p.read_text()
     try:
-        raw = yaml.safe_load(text)
+        from e2eqp_cli.spec_compose import load_composed  # `extends:` (merge rules there)
+
+        raw = load_composed(text, path, source)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
