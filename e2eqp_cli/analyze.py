@@ -301,7 +301,7 @@ def linear_analysis(exp) -> dict:
     if not linear:
         return {"applicable": False,
                 "reason": f"plant `{plant.name}` is not linear (relative residual of its linearization "
-                          f"at `{op}`: {res:.2g}); the closed-loop norms below need a linear plant"}
+                          f"at `{op}`: {res:.2g}); closed-loop H2/H∞ norms need a linear plant"}
     u_pol, K = local_gain(policy, x_op, exp.dtype)
     lin = linear_radius(policy, x_op, u_pol, K, dtype=exp.dtype)
     A, B, Bw = (t.numpy() for t in plant.linearize(torch.as_tensor(x_op), torch.as_tensor(u_op)))

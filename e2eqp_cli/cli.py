@@ -210,7 +210,7 @@ def _print_eval(res) -> None:
     t = Table(title=f"eval {res.name}: fleet {res.summary['fleet']} (seed {res.summary['seed']})")
     cols = ("mean", "median", "p95", "p99", "max", "min", "std")
     for col in ("metric", "unit", *cols):
-        t.add_column(col, justify="right" if col not in ("metric", "unit") else "left")
+        t.add_column(col, justify="right" if col not in ("metric", "unit") else "left", no_wrap=col == "metric")
     units = res.summary.get("units", {})
     for name, st in res.summary["metrics"].items():
         if isinstance(st, dict) and "mean" in st:

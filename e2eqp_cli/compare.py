@@ -256,18 +256,20 @@ def write_json(cmp: dict, path: Path) -> Path:
 
 
 def render(cmp: dict, console) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title=f"compare: {', '.join(cmp['labels'])}", title_justify="left")
-    t.add_column("metric [unit]")
-    t.add_column("policy")
+    t = Table(title=escape(f"compare: {', '.join(cmp['labels'])}"), title_justify="left")
+    t.add_column(escape("metric [unit]"), no_wrap=True)
+    t.add_column("policy", no_wrap=True)
     for k in STATS:
         t.add_column(k, justify="right")
     t.add_column("worst vehicle", justify="right")
     for m in cmp["metrics"]:
         unit = unit_of(m)
         for j, (label, st) in enumerate(cmp["table"][m].items()):
-            name = (f"{m} [{unit}]" if unit else m) if j == 0 else ""
+            name = escape(f"{m} [{unit}]" if unit else m) if j == 0 else ""
+            label = escape(label)
             if st is None:
                 t.add_row(name, label, *(["—"] * (len(STATS) + 1)))
                 continue

@@ -297,7 +297,7 @@ def fleet_figure(run: RunDir) -> Path | None:
         for a_ in (ax1, ax2):
             a_.grid(alpha=0.3)
     fig.suptitle(f"{run.path.parent.name}: evaluation fleet, {len(v['vehicle'])} rollouts (eval.json + eval.csv)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / (2.3 * n + 0.6)))
     path = run.figures / "fleet.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
