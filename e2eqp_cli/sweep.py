@@ -1,6 +1,11 @@
-"""`e2eqp sweep`: one training run per value of a spec's `sweep:` section, in parallel processes
+"""`e2eqp sweep`: one training run per point of a spec's `sweep:` section, in parallel processes
 on this machine or, with `--address`, as Ray tasks (the `ray` extra) so that a cluster is an
-existing distributed engine's job, not ours."""
+existing distributed engine's job, not ours.
+
+Points: one parameter (`path` + `values`), every combination of a `grid` over several dotted
+paths, or `n` points drawn from `random` distributions (seeded by `sweep.seed`). The summary is
+`sweep.json` (one record per point: its parameters, run, final loss), a table, and
+`sweep.png` (final loss against each parameter; a heat map for a two-parameter grid)."""
 
 from __future__ import annotations
 
@@ -27,15 +32,107 @@ def _point(args: tuple[str, list[str], str, str]) -> dict:
     return {"point": label, "run": str(res.run_dir), "final_loss": res.final_loss, "wall_s": res.wall_s}
 
 
+def _fmt(v) -> str:
+    return yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def sweep_params(sw) -> list[dict[str, object]]:
+    """The sweep's points as {dotted path: value}."""
+    import itertools
+
+    if sw.path is not None:
+        return [{sw.path: v} for v in sw.values]
+    if sw.grid is not None:
+        keys = list(sw.grid)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*(sw.grid[k] for k in keys))]
+    import torch
+
+    from e2eqp_cli.sampling import sample_dist
+
+    gen = torch.Generator().manual_seed(int(sw.seed))
+    cols = {k: sample_dist(d, sw.n, gen).tolist() for k, d in sw.random.items()}
+    return [{k: float(cols[k][i]) for k in cols} for i in range(sw.n)]
+
+
 def sweep_points(loaded) -> list[tuple[str, list[str]]]:
     sw = loaded.spec.sweep
     if sw is None:
-        raise SpecError(f"{loaded.path}: no `sweep:` section (e.g. sweep: {{path: objective.over_plants.beta, values: [0.1, 1, 10]}})")
+        raise SpecError(f"{loaded.path}: no `sweep:` section (e.g. sweep: {{path: objective.over_plants.beta, values: [0.1, 1, 10]}}, "
+                        "or sweep: {grid: {train.lr: [0.01, 0.1], policy.horizon: [5, 10]}})")
     pts = []
-    for v in sw.values:
-        val = yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
-        pts.append((f"{sw.path}={val}", list(loaded.overrides) + [f"{sw.path}={val}", "sweep=null"]))
+    for params in sweep_params(sw):
+        sets = [f"{k}={_fmt(v)}" for k, v in params.items()]
+        pts.append((", ".join(sets), list(loaded.overrides) + sets + ["sweep=null"]))
     return pts
+
+
+def summary_figure(results: list[dict], path: Path) -> Path | None:
+    """Final loss against each swept parameter (a heat map for a full two-parameter grid)."""
+    import math
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    if not results:
+        return None
+    keys = list(results[0]["params"])
+    loss = np.array([r["final_loss"] if r["final_loss"] is not None else math.nan for r in results], dtype=float)
+
+    def numeric(k):
+        try:
+            return np.array([float(r["params"][k]) for r in results])
+        except (TypeError, ValueError):
+            return None
+
+    vals = {k: numeric(k) for k in keys}
+    if len(keys) == 2 and all(v is not None for v in vals.values()):
+        xs, ys = np.unique(vals[keys[0]]), np.unique(vals[keys[1]])
+        if len(xs) * len(ys) == len(results) and len(xs) > 1 and len(ys) > 1:
+            Z = np.full((len(ys), len(xs)), np.nan)
+            for r, L in zip(results, loss):
+                Z[np.searchsorted(ys, float(r["params"][keys[1]])), np.searchsorted(xs, float(r["params"][keys[0]]))] = L
+            fig, ax = plt.subplots(figsize=(6.4, 4.8))
+            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs])
+            ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys])
+            for i in range(len(ys)):
+                for j in range(len(xs)):
+                    mid = np.nanmin(Z) + 0.6 * (np.nanmax(Z) - np.nanmin(Z))
+                    ax.text(j, i, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=8, color="k" if Z[i, j] > mid else "w")
+            ax.set_xlabel(keys[0])
+            ax.set_ylabel(keys[1])
+            fig.colorbar(im, ax=ax, label="final training loss L")
+            ax.set_title(f"sweep: final loss over the {len(xs)}×{len(ys)} grid", fontsize=9)
+            fig.tight_layout()
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+            return path
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.8), squeeze=False)
+    best = int(np.nanargmin(loss)) if np.isfinite(loss).any() else None
+    for ax, k in zip(axes[0], keys):
+        x = vals[k]
+        if x is None:
+            labels = [str(r["params"][k]) for r in results]
+            x = np.arange(len(results))
+            ax.set_xticks(x, labels, rotation=30, fontsize=7)
+        order = np.argsort(x)
+        ax.plot(x[order], loss[order], "o-" if len(keys) == 1 else "o", color="C0", ms=4)
+        if best is not None:
+            ax.plot([x[best]], [loss[best]], "r*", ms=11, label=f"best: L = {loss[best]:.4g}")
+            ax.legend(fontsize=7)
+        if x.min() > 0 and x.max() / x.min() > 20:
+            ax.set_xscale("log")
+        ax.set_xlabel(k)
+        ax.set_ylabel("final training loss L")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"sweep: {len(results)} points", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None = None) -> list[str]:
@@ -44,6 +141,7 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
     pts = sweep_points(loaded)
     for _label, ov in pts:  # validate every point before starting any
         load_spec(loaded.path, ov)
+    params = sweep_params(loaded.spec.sweep)
     jobs = [(str(loaded.path), ov, str(out_root), label) for label, ov in pts]
     if address is not None:
         try:
@@ -64,8 +162,17 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             results = list(ex.map(_point, jobs))
+    for r, p in zip(results, params):
+        r["params"] = p
     summary = Path(out_root) / loaded.spec.name / "sweep.json"
     summary.parent.mkdir(parents=True, exist_ok=True)
     summary.write_text(json.dumps(results, indent=2))
-    lines = [f"{r['point']}: final loss {r['final_loss']:.6g} ({r['wall_s']:.1f} s) -> {r['run']}" for r in results]
-    return lines + [f"summary: {summary}"]
+    fig = summary_figure(results, summary.with_suffix(".png"))
+    w = max(len(r["point"]) for r in results)
+    lines = [f"{'point':<{w}}  final loss   wall (s)  run"]
+    ranked = sorted(range(len(results)), key=lambda i: (results[i]["final_loss"] is None, results[i]["final_loss"]))
+    for rank, i in enumerate(ranked):
+        r = results[i]
+        mark = "  ← best" if rank == 0 else ""
+        lines.append(f"{r['point']:<{w}}  {r['final_loss']:<11.6g}  {r['wall_s']:<8.1f}  {r['run']}{mark}")
+    return lines + [f"summary: {summary}"] + ([f"figure: {fig}"] if fig else [])

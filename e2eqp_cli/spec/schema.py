@@ -433,8 +433,29 @@ class LogSpec(Strict):
 
 
 class SweepSpec(Strict):
-    path: str = Field(description="dotted path of the field to sweep, e.g. objective.over_plants.beta")
-    values: list[Any] = Field(min_length=1)
+    """One parameter (`path` + `values`), a grid over several (`grid`), or `n` random points (`random`)."""
+
+    path: str | None = Field(None, description="dotted path of the field to sweep, e.g. objective.over_plants.beta")
+    values: list[Any] | None = Field(None, min_length=1, description="the values of `path`")
+    grid: dict[str, list[Any]] | None = Field(None, description="dotted path -> values: every combination (a tensor grid)")
+    random: dict[str, Dist] | None = Field(None, description="dotted path -> distribution: `n` points drawn independently")
+    n: PositiveInt = Field(20, description="number of random points (with `random`)")
+    seed: int = Field(0, description="seed of the random points")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> SweepSpec:
+        forms = [k for k, v in (("path/values", self.path), ("grid", self.grid), ("random", self.random)) if v is not None]
+        if len(forms) != 1:
+            raise ValueError(f"give exactly one of path + values, grid, random (got {', '.join(forms) or 'none'})")
+        if (self.path is None) != (self.values is None):
+            raise ValueError("path and values go together")
+        for d in (self.grid, self.random):
+            if d is not None and not d:
+                raise ValueError("grid/random needs at least one dotted path")
+        for k, v in (self.grid or {}).items():
+            if not v:
+                raise ValueError(f"grid.{k}: give at least one value")
+        return self
 
 
 class Spec(Strict):
@@ -489,10 +510,13 @@ class Spec(Strict):
                 known = list(cls.randomizable)
                 raise PathError(("eval", "randomize", n), f"`{self.plant.kind}` cannot randomize `{n}`; allowed: {', '.join(known) or '(none)'}.{did_you_mean(n, known)}")
         if self.sweep is not None:
-            try:
-                _resolve_path(self, self.sweep.path)
-            except ValueError as exc:
-                raise PathError(("sweep", "path"), str(exc)) from None
+            sw = self.sweep
+            for where, p in ([(("sweep", "path"), sw.path)] if sw.path is not None else []) + [
+                    (("sweep", form, k), k) for form in ("grid", "random") for k in (getattr(sw, form) or {})]:
+                try:
+                    _resolve_path(self, p)
+                except ValueError as exc:
+                    raise PathError(where, str(exc)) from None
         return self
 
 
