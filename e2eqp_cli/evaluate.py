@@ -203,7 +203,10 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
 
         summary["mcap"] = str(path.with_suffix(".mcap"))
         summary["mcap_rollouts"] = log_worst_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)
-    from e2eqp_cli.compare import unit_of, write_per_vehicle  # per-vehicle values: the worst vehicle can be found
+    from e2eqp_cli.compare import (  # per-vehicle values: the worst vehicle can be found
+        unit_of,
+        write_per_vehicle,
+    )
 
     summary["units"] = {k: unit_of(k) for k in per}
     summary["per_vehicle"] = str(write_per_vehicle(path.with_suffix(".csv"), per, batch, exp.plant.state_names))

@@ -17,7 +17,6 @@ randomized parameter is drawn at its nominal value).
 
 from __future__ import annotations
 
-
 import numpy as np
 
 

@@ -22,9 +22,9 @@ SCALAR_MAX = 16
 
 def _flat_parameters(exp) -> dict[str, list[float]]:
     """name -> flat values of the learned θ in readable form (see `analyze.readable_parameters`)."""
-    from e2eqp_cli.analyze import readable_parameters
-
     import numpy as np
+
+    from e2eqp_cli.analyze import readable_parameters
 
     out = {}
     for name, e in readable_parameters(exp).items():
@@ -90,9 +90,9 @@ class MetricSinks:
             self._fh, self._csv = None, None
         if self.tb is not None:
             try:
-                from e2eqp_cli.report import training_curve
-
                 import matplotlib.image
+
+                from e2eqp_cli.report import training_curve
 
                 img = matplotlib.image.imread(training_curve(self.run))
                 self.tb.add_image("figures/training_curve", img[..., :3], self.iterations, dataformats="HWC")
