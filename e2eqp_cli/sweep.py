@@ -36,6 +36,62 @@ def _fmt(v) -> str:
     return yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
 
 
+def _point_gathered(args: tuple[str, list[str], str, str]) -> dict:
+    """A Ray task: train one point into a node-local scratch directory and return the run
+    directory as a gzipped tar (bytes), so that the driver writes it into its own `--out`,
+    whatever node ran the point."""
+    import io
+    import shutil
+    import tarfile
+    import tempfile
+
+    spec_path, overrides, _out_root, label = args
+    scratch = tempfile.mkdtemp(prefix="e2eqp-point-")
+    try:
+        res = _point((spec_path, overrides, scratch, label))
+        run = Path(res["run"])
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+            tar.add(run, arcname=str(run.relative_to(scratch)))
+        try:
+            import ray
+
+            node = ray.get_runtime_context().get_node_id()
+        except Exception:  # noqa: BLE001 - outside Ray (a direct call): no node id
+            node = None
+        return {**res, "run": str(run.relative_to(scratch)), "archive": buf.getvalue(), "node": node}
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def gather(result: dict, out_root: Path) -> dict:
+    """Unpack a gathered point's run directory into `out_root` (a new name if it exists)."""
+    import io
+    import tarfile
+
+    rel = Path(result["run"])
+    dest = Path(out_root) / rel
+    with tarfile.open(fileobj=io.BytesIO(result["archive"]), mode="r:gz") as tar:
+        members = tar.getmembers()
+        for m in members:  # the archive holds one run directory, nothing outside it
+            if Path(m.name).is_absolute() or ".." in Path(m.name).parts or not (m.isfile() or m.isdir()):
+                raise SpecError(f"sweep: a gathered run archive has an unexpected member `{m.name}`")
+        i = 1
+        while dest.exists():
+            dest = Path(out_root) / rel.parent / f"{rel.name}-{i}"
+            i += 1
+        tmp = dest.parent / f".{dest.name}.partial"
+        tmp.mkdir(parents=True, exist_ok=True)
+        tar.extractall(tmp, members=members, filter="data")
+        (tmp / rel).rename(dest)
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = {k: v for k, v in result.items() if k != "archive"}
+    out["run"] = str(dest)
+    return out
+
+
 def sweep_params(sw) -> list[dict[str, object]]:
     """The sweep's points as {dotted path: value}."""
     import itertools
@@ -152,8 +208,11 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
             ray.init(num_cpus=max(1, workers), include_dashboard=False, ignore_reinit_error=True)
         else:
             ray.init(address=address, ignore_reinit_error=True)
-        remote = ray.remote(_point)
-        results = ray.get([remote.remote(j) for j in jobs])
+        remote = ray.remote(_point_gathered)
+        refs = [remote.remote(j) for j in jobs]
+        results = []
+        for ref in refs:  # one archive in driver memory at a time
+            results.append(gather(ray.get(ref), Path(out_root)))
     elif workers <= 1 or len(jobs) == 1:
         results = [_point(j) for j in jobs]
     else:
