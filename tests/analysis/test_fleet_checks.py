@@ -47,3 +47,19 @@ def test_divergence_scale_for_rollouts_that_start_at_the_reference():
 def test_saturated_fraction():
     u = np.array([[[2.0], [0.0]], [[1.0], [-2.0]], [[-2.0], [0.5]], [[0.0], [0.0]]])  # (T=4, B=2, nu=1)
     np.testing.assert_allclose(saturated_fraction(u, np.array([-2.0]), np.array([2.0])), [0.5, 0.25])
+
+
+def test_saturated_lqr_baseline_obeys_the_actuator_limit(tmp_path):
+    from e2eqp_cli.evaluate import run_evaluation
+
+    spec = ROOT / "specs" / "msd_lqr_saturated.yaml"
+    sat = run_evaluation(spec, tmp_path / "a", untrained=True, fleet=50, overrides=["log.rollouts=0"])
+    free = run_evaluation(spec, tmp_path / "b", untrained=True, fleet=50, overrides=["log.rollouts=0", "policy.input_bounds=null"])
+    assert sat.summary["experiment"]["constraints_held_fraction"] == 1.0
+    assert sat.summary["metrics"]["saturated_fraction"]["max"] > 0  # the limit is reached: saturation is reported
+    assert free.summary["metrics"]["input_bound_violation"]["max"] > 1.0  # unbounded LQR exceeds 2 N
+    # both the MPC and the LQR see the same seeded fleet
+    mpc = run_evaluation(ROOT / "specs" / "msd_mpc_bounded.yaml", tmp_path / "c", untrained=True, fleet=50,
+                         overrides=["log.rollouts=0"])
+    assert np.array_equal(read_per_vehicle(Path(mpc.path).with_suffix(".csv"))["x0.position"],
+                          read_per_vehicle(Path(sat.path).with_suffix(".csv"))["x0.position"])
