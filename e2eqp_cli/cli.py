@@ -139,7 +139,8 @@ def validate(
 
         chain = extends_chain(path)
         if chain:
-            out.print(f"   extends {' -> '.join(str(c) for c in chain)} (merged; `e2eqp show` prints the result)", highlight=False, soft_wrap=True)
+            rel = [os.path.relpath(c) if not os.path.relpath(c).startswith("../..") else str(c) for c in chain]
+            out.print(f"   extends {' -> '.join(rel)} (merged; `e2eqp show` prints the result)", highlight=False, soft_wrap=True)
     if bad:
         raise typer.Exit(2)
 
