@@ -239,7 +239,7 @@ def _linearize_at(plant, x_op, u_op, names, point):
 
 
 def family_worst_hinf(gains: dict[str, np.ndarray], plant, x_op, u_op, randomize, Bw_nom, Qe, Re,
-                      refine: int = 4) -> tuple[dict, dict]:
+                      refine: int = 4, n: int = FAMILY_POINTS) -> tuple[dict, dict]:
     """True worst-case H∞ norm over a grid of the family, per gain (name -> K).
 
     A vectorized sweep of σ_max on N_OMEGA frequencies over every grid plant locates each gain's
@@ -249,7 +249,7 @@ def family_worst_hinf(gains: dict[str, np.ndarray], plant, x_op, u_op, randomize
     from e2eqp_cli.baselines import hinf_norm
     from e2eqp_cli.baselines._checks import psd_sqrt
 
-    names, pts = family_grid(randomize)
+    names, pts = family_grid(randomize, n)
     mats = [_linearize_at(plant, x_op, u_op, names, pt) for pt in pts]
     A = np.stack([m[0] for m in mats])
     B = np.stack([m[1] for m in mats])
@@ -283,7 +283,7 @@ def family_worst_hinf(gains: dict[str, np.ndarray], plant, x_op, u_op, randomize
 
 
 # ------------------------------------------------------------------------------ the analysis
-def linear_analysis(exp) -> dict:
+def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
     """The linear-law analysis of an experiment at its current θ (see the module docstring).
     Returns {"applicable": False, "reason": ...} when the plant or the policy is not linear."""
     from e2eqp_cli import baselines
@@ -360,7 +360,7 @@ def linear_analysis(exp) -> dict:
                              "it bounds the family when (A, B) is affine in the randomized parameters")
             except Exception as exc:  # noqa: BLE001
                 notes.append(f"K_LMI: {exc}")
-        wc, grid = family_worst_hinf(gains, plant, x_op, u_op, randomize, Bw, Qe, Re)
+        wc, grid = family_worst_hinf(gains, plant, x_op, u_op, randomize, Bw, Qe, Re, n=family_points)
         rep["family_grid"] = grid
         for k, v in wc.items():
             ctrl[k]["worst_case_hinf"] = v

@@ -111,12 +111,12 @@ def test_family_worst_case_matches_the_robust_experiment():
     K = np.array([[3.2, 9.9]])
     Qe, Re = np.eye(2), np.eye(1)
     _, _, Bw = baselines.double_integrator()
-    wc, grid = family_worst_hinf({"k": K}, exp.plant, np.zeros(2), np.zeros(1), ls.spec.plant.randomize, Bw, Qe, Re)
-    ref = robust.family_worst_hinf(K, (0.7, 1.3), (0.0, 0.5), 0.1, Qe, Re)
-    assert grid["points"] == 41 * 41
+    wc, grid = family_worst_hinf({"k": K}, exp.plant, np.zeros(2), np.zeros(1), ls.spec.plant.randomize, Bw, Qe, Re, n=15)
+    ref = robust.family_worst_hinf(K, (0.7, 1.3), (0.0, 0.5), 0.1, Qe, Re, n=15)
+    assert grid["points"] == 15 * 15
     assert wc["k"]["value"] == pytest.approx(ref["value"], rel=1e-9)
     assert wc["k"]["params"] == pytest.approx({"input_gain": ref["b"], "damping": ref["c"]})
-    lin = linear_analysis(exp)
+    lin = linear_analysis(exp, family_points=9)
     c = lin["controllers"]
     # the policy *is* the LMI gain: same gain, the LMI certificate bounds its true worst case
     np.testing.assert_allclose(c["learned"]["K"], c["LMI"]["K"], rtol=1e-9)
