@@ -100,7 +100,15 @@ def tracking_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
     return per, {"fraction_settled_10cm": float(np.isfinite(settle).mean())}
 
 
-EXPERIMENT_METRICS = {"landing": landing_metrics, "cartpole_upright": cartpole_metrics, "tracking": tracking_metrics}
+def return_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
+    """The episode return of an environment's rewards (plants/gym_env.py)."""
+    from e2eqp_cli.plants.gym_env import return_metrics as f
+
+    return f(exp, traj, spec)
+
+
+EXPERIMENT_METRICS = {"landing": landing_metrics, "cartpole_upright": cartpole_metrics, "tracking": tracking_metrics,
+                      "return": return_metrics}
 
 
 def _load_target(target: Path, out_root: Path, overrides: list[str], untrained: bool):

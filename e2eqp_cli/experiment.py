@@ -70,7 +70,12 @@ def build_experiment(loaded) -> Experiment:
         u_op = getattr(policy, "u_op", None)
         u0 = torch.zeros(plant.nu, dtype=dtype) if u_op is None else torch.as_tensor(u_op, dtype=dtype)
         est = estimators.HistoryEstimator(est_spec, u0, dtype)
-    loss = Loss(spec, plant, dtype)
+    if spec.objective.loss.kind == "return":  # from the environment's rewards (black-box plants)
+        from e2eqp_cli.plants.gym_env import ReturnLoss
+
+        loss = ReturnLoss(spec)
+    else:
+        loss = Loss(spec, plant, dtype)
     return Experiment(spec=spec, plant=plant, policy=policy, estimator=est, loss=loss, dtype=dtype,
                       data_report=getattr(policy, "data_report", None))
 

@@ -36,6 +36,8 @@ class Trajectory:
 
 
 def rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool = False, warm_start: bool = True) -> Trajectory:
+    if hasattr(plant, "rollout"):  # a stateful black box (gymnasium) closes the loop itself
+        return plant.rollout(policy, estimator, batch, T, keep_obs=keep_obs, warm_start=warm_start)
     scope = getattr(policy, "rollout_scope", None)
     with scope() if scope is not None else contextlib.nullcontext():
         return _rollout(plant, policy, estimator, batch, T, keep_obs=keep_obs, warm_start=warm_start)

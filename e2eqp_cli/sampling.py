@@ -156,6 +156,9 @@ def sample_batch(spec, plant, *, n_plants: int, n_rollouts: int, T: int, gen: to
                  device=None, disturbance=None) -> Batch:
     """Draw a full batch (plant-major grid). `randomize`/`init`/`disturbance` override the spec's
     (evaluation)."""
+    if hasattr(plant, "sample_batch"):  # a black box that draws its own batches (gymnasium: reset seeds)
+        return plant.sample_batch(spec, n_plants=n_plants, n_rollouts=n_rollouts, T=T, gen=gen, randomize=randomize,
+                                  init=init, dtype=dtype, device=device)
     randomize = spec.plant.randomize if randomize is None else randomize
     init = spec.initial_state if init is None else init
     mode = plant_sampling or spec.plant.sampling

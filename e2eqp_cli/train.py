@@ -187,11 +187,20 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         else:
             batch = fixed_batch
         ti = time.perf_counter()
-        L, J, traj, n_bad = batch_loss(exp, batch, T)
+        est = None
+        if spec.train.gradient.kind == "analytic":
+            L, J, traj, n_bad = batch_loss(exp, batch, T)
+        else:  # a black-box estimate (es, spsa) from perturbed rollouts; L, J at θ itself
+            from e2eqp_cli.gradients import estimate_gradient
+
+            est = estimate_gradient(exp, batch, T, gen)
+            L, J, traj, n_bad = est.L, est.J, est.traj, est.n_failed
         frac_bad = n_bad / J.numel()
         row = {"iteration": it, "loss": float(L.detach()), "T": T, "qp_failures": traj.qp_failures,
                "failed_rollouts": n_bad, "J_mean": float(J.detach()[torch.isfinite(J.detach())].mean()) if torch.isfinite(J.detach()).any() else None,
                "J_max": float(J.detach()[torch.isfinite(J.detach())].max()) if torch.isfinite(J.detach()).any() else None}
+        if est is not None:
+            row.update(est.metrics)
         if small_theta:  # θ at which this row's loss was evaluated (before the step), for gain histories
             row["params"] = {k: v.detach().cpu().reshape(-1).tolist() for k, v in params.items()}
         skipped = None
@@ -201,7 +210,11 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
             skipped = f"{n_bad} of {J.numel()} rollouts failed (> train.max_qp_failures)"
         elif opt is not None:
             opt.zero_grad(set_to_none=True)
-            L.backward()
+            if est is None:
+                L.backward()
+            else:
+                for k, g in est.grads.items():
+                    params[k].grad = g
             grads = [p.grad for p in params.values() if p.grad is not None]
             if any(not torch.isfinite(g).all() for g in grads):
                 skipped = "non-finite gradient"

@@ -6,12 +6,15 @@ from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.plants.base import ContinuousPlant, Plant, PlantParams
 from e2eqp_cli.plants.cartpole import CartPole
 from e2eqp_cli.plants.double_integrator import DoubleIntegrator
+from e2eqp_cli.plants.gym_env import GymnasiumPlant
 from e2eqp_cli.plants.lander import Lander
 from e2eqp_cli.plants.lti import LTI
 from e2eqp_cli.plants.mass_spring_damper import MassSpringDamper
+from e2eqp_cli.plants.pendulum import Pendulum
 from e2eqp_cli.plants.quadrotor import Quadrotor
 
 PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander, Quadrotor)}
+PLANTS.update({cls.name: cls for cls in (Pendulum, GymnasiumPlant)})  # black boxes: differentiable = False
 
 
 def get_plant_class(name: str) -> type[Plant]:

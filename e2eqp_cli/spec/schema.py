@@ -12,13 +12,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
+from e2eqp_cli.blackbox_spec import Gradient, ReturnLoss, gradient_tag
 from e2eqp_cli.errors import did_you_mean
 from e2eqp_cli.spec.types import Dist, Matrix, NonNegInt, PathError, PositiveInt, RiskOp, Strict
 
 STRUCTURES = ("projection", "mlp", "mpc", "deepc", "cvxpy", "linear_gain")
 ESTIMATORS = ("none", "luenberger", "history")
 DISTURBANCES = ("none", "gaussian", "constant", "sinusoid_bank", "wind")
-LOSSES = ("quadratic", "gain_ratio")
+LOSSES = ("quadratic", "gain_ratio", "return")
 
 
 def _check_tag(v: Any, key: str, allowed: tuple[str, ...], what: str, default: str | None = None) -> Any:
@@ -56,6 +57,18 @@ class PlantSpec(Strict):
         "random", description="plant instances drawn at random each iteration, or a fixed tensor grid"
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _lift_plant_fields(cls, v: Any) -> Any:
+        """`{kind: gymnasium, id: Pendulum-v1}`: a plant may take its parameters next to `kind`."""
+        if isinstance(v, dict) and isinstance(v.get("kind"), str):
+            from e2eqp_cli.plants import PLANTS
+            from e2eqp_cli.plants.gym_env import lift_spec_fields
+
+            if v["kind"] in PLANTS:
+                return lift_spec_fields(PLANTS[v["kind"]], v)
+        return v
+
     @field_validator("kind")
     @classmethod
     def _known_kind(cls, v: str) -> str:
@@ -79,7 +92,7 @@ class PlantSpec(Strict):
             e = exc.errors()[0]
             raise PathError(("params", *e["loc"]), _clean(e["msg"]) + _given(e)) from None
         for name, dist in self.randomize.items():
-            if name not in cls.randomizable:
+            if not _can_randomize(cls, name):
                 known = list(cls.randomizable)
                 raise PathError(
                     ("randomize", name),
@@ -97,6 +110,13 @@ class PlantSpec(Strict):
                         f"the distribution reaches {end:g}, outside the physical range: {_clean(e['msg'])}",
                     ) from None
         return self
+
+
+def _can_randomize(cls, name: str) -> bool:
+    """A plant class lists its randomizable parameters, or (a model-defined plant such as
+    `mujoco`) recognizes their names."""
+    accepts = getattr(cls, "accepts_randomizable", None)
+    return name in cls.randomizable or (accepts is not None and accepts(name))
 
 
 def _clean(msg: str) -> str:
@@ -352,7 +372,7 @@ class GainRatioLoss(Strict):
     discard: NonNegInt = Field(0, description="transient steps left out of both sums")
 
 
-Loss = Annotated[QuadraticLoss | GainRatioLoss, Field(discriminator="kind")]
+Loss = Annotated[QuadraticLoss | GainRatioLoss | ReturnLoss, Field(discriminator="kind")]
 
 
 class ObjectiveSpec(Strict):
@@ -407,6 +427,12 @@ class TrainSpec(Strict):
     max_qp_failures: Annotated[float, Field(ge=0, le=1)] = Field(
         0.05, description="fraction of failed QPs in an iteration above which the step is skipped"
     )
+    gradient: Gradient = Field(default_factory=lambda: {"kind": "analytic"}, description="where ∇L comes from: analytic, es, spsa")
+
+    @field_validator("gradient", mode="before")
+    @classmethod
+    def _gradient_tag(cls, v: Any) -> Any:
+        return gradient_tag(v)
 
 
 class EvalSpec(Strict):
@@ -471,17 +497,18 @@ class Spec(Strict):
         from e2eqp_cli.plants import PLANTS
 
         cls = PLANTS[self.plant.kind]
+        _check_blackbox(self, cls)
         states = list(cls.state_names)
-        checks = [(("initial_state", "states", n), n) for n in self.initial_state.states]
-        if self.eval.initial_state is not None:
+        checks = [] if getattr(cls, "names_from_model", False) else [(("initial_state", "states", n), n) for n in self.initial_state.states]
+        if self.eval.initial_state is not None and not getattr(cls, "names_from_model", False):
             checks += [(("eval", "initial_state", "states", n), n) for n in self.eval.initial_state.states]
-        if self.objective.loss.kind == "quadratic":
+        if self.objective.loss.kind == "quadratic" and not getattr(cls, "names_from_model", False):
             checks += [(("objective", "loss", "wrap"), n) for n in self.objective.loss.wrap]
         for path, n in checks:
             if n not in states:
                 raise PathError(path, f"`{self.plant.kind}` has no state `{n}`; states: {', '.join(states)}.{did_you_mean(n, states)}")
         for n in self.eval.randomize or {}:
-            if n not in cls.randomizable:
+            if not _can_randomize(cls, n):
                 known = list(cls.randomizable)
                 raise PathError(("eval", "randomize", n), f"`{self.plant.kind}` cannot randomize `{n}`; allowed: {', '.join(known) or '(none)'}.{did_you_mean(n, known)}")
         if self.sweep is not None:
@@ -490,6 +517,23 @@ class Spec(Strict):
             except ValueError as exc:
                 raise PathError(("sweep", "path"), str(exc)) from None
         return self
+
+
+def _check_blackbox(spec: Spec, cls) -> None:
+    """Analytic gradients need a differentiable plant; a return loss needs one with rewards."""
+    if spec.train.gradient.kind == "analytic" and not getattr(cls, "differentiable", True):
+        raise PathError(
+            ("train", "gradient", "kind"),
+            f"plant `{spec.plant.kind}` is a black box (no derivatives), so `analytic` gradients are "
+            "not available; choose a gradient estimator: train.gradient: {kind: es} (antithetic "
+            "evolution strategies) or {kind: spsa}; allowed: analytic (differentiable plants), es, spsa",
+        )
+    if spec.objective.loss.kind == "return" and not getattr(cls, "has_rewards", False):
+        raise PathError(
+            ("objective", "loss", "kind"),
+            f"`return` forms the loss from the rewards of an environment; plant `{spec.plant.kind}` "
+            "reports none; use quadratic (or gain_ratio), or a gymnasium plant",
+        )
 
 
 def _resolve_path(spec: Spec, path: str) -> Any:
