@@ -89,8 +89,8 @@ class GymnasiumPlant(Plant):
     spec_fields: ClassVar[tuple[str, ...]] = tuple(GymnasiumParams.model_fields)
 
     def __init__(self, params=None):
+        gym = import_gymnasium()  # first: a missing package is this error, not a params one
         super().__init__(params)
-        gym = import_gymnasium()
         p = self.params
         env = self._make_one()
         try:

@@ -23,8 +23,11 @@ PLANT_CASES: dict[str, dict | None] = {
     "cartpole": {"force_max": 20.0},
     "lander": None,
     "quadrotor": None,
+    "pendulum": {"max_torque": 2.0},
 }
-KINDS = sorted(PLANTS)
+# Black boxes (differentiable = False: gymnasium, mujoco) have no pure differentiable step; their
+# own tests cover them (tests/plants/test_plants_gymnasium.py, test_plants_mujoco.py).
+KINDS = sorted(k for k, cls in PLANTS.items() if getattr(cls, "differentiable", True))
 
 
 def plant_of(kind: str) -> Plant:
@@ -47,7 +50,7 @@ def sample_xuw(plant: Plant, M: int, scale: float = 0.1, gen_seed: int = 0):
 
 
 def test_registry_complete():
-    assert set(PLANTS) == set(PLANT_CASES)
+    assert set(KINDS) == set(PLANT_CASES)
     for kind, cls in PLANTS.items():
         assert cls.name == kind
 
