@@ -47,7 +47,7 @@ def build_experiment(loaded) -> Experiment:
 
     spec = loaded.spec
     dtype = _dtype(spec.dtype)
-    plant = make_plant(spec.plant.kind, spec.plant.params)
+    plant = make_plant(spec.plant.kind, spec.plant.params, base_dir=loaded.base_dir)
     est_spec = spec.estimator
     obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
     family = None

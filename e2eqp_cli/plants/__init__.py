@@ -10,11 +10,12 @@ from e2eqp_cli.plants.gym_env import GymnasiumPlant
 from e2eqp_cli.plants.lander import Lander
 from e2eqp_cli.plants.lti import LTI
 from e2eqp_cli.plants.mass_spring_damper import MassSpringDamper
+from e2eqp_cli.plants.mujoco_model import MujocoPlant
 from e2eqp_cli.plants.pendulum import Pendulum
 from e2eqp_cli.plants.quadrotor import Quadrotor
 
 PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander, Quadrotor)}
-PLANTS.update({cls.name: cls for cls in (Pendulum, GymnasiumPlant)})  # black boxes: differentiable = False
+PLANTS.update({cls.name: cls for cls in (Pendulum, GymnasiumPlant, MujocoPlant)})  # black boxes: differentiable = False
 
 
 def get_plant_class(name: str) -> type[Plant]:
@@ -28,9 +29,13 @@ def get_plant_class(name: str) -> type[Plant]:
         ) from None
 
 
-def make_plant(name: str, params: dict | PlantParams | None = None) -> Plant:
-    """Instantiate the plant registered as `name` with validated `params`."""
-    return get_plant_class(name)(params)
+def make_plant(name: str, params: dict | PlantParams | None = None, base_dir=None) -> Plant:
+    """Instantiate the plant registered as `name` with validated `params`; a plant that reads a
+    file (mujoco) resolves a relative path against `base_dir` (the spec file's directory)."""
+    cls = get_plant_class(name)
+    if base_dir is not None and isinstance(params, dict) and hasattr(cls, "resolve_params"):
+        params = cls.resolve_params(params, base_dir)
+    return cls(params)
 
 
 __all__ = ["PLANTS", "Plant", "ContinuousPlant", "PlantParams", "get_plant_class", "make_plant"]

@@ -97,7 +97,7 @@ class PlantSpec(Strict):
                 raise PathError(
                     ("randomize", name),
                     f"`{self.kind}` cannot randomize `{name}`; allowed: "
-                    f"{', '.join(known) or '(none)'}.{did_you_mean(name, known)}",
+                    f"{', '.join(known) or getattr(cls, 'randomizable_hint', '(none)')}.{did_you_mean(name, known)}",
                 )
             lo, hi = dist.support
             for end in (lo, hi):  # both ends of the support must be physical
