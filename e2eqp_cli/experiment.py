@@ -48,6 +48,8 @@ def build_experiment(loaded) -> Experiment:
     spec = loaded.spec
     dtype = _dtype(spec.dtype)
     plant = make_plant(spec.plant.kind, spec.plant.params, base_dir=loaded.base_dir)
+    if hasattr(type(plant), "resolve_params"):  # the resolved spec names the file read (mujoco: eval of a run)
+        spec.plant.params = type(plant).resolve_params(spec.plant.params, loaded.base_dir)
     est_spec = spec.estimator
     obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
     family = None

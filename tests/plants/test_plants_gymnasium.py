@@ -156,3 +156,32 @@ def test_cli_train_es_eval_return_and_mcap(tmp_path):
     rows_b = [json.loads(x) for x in next((tmp_path / "b" / "gym_pendulum").iterdir()).joinpath("metrics.jsonl").read_text().splitlines()]
     strip = lambda rs: [{k: v for k, v in r.items() if k != "time_s"} for r in rs]  # noqa: E731
     assert strip(rows) == strip(rows_b)
+
+
+def test_trained_policy_as_a_gymnasium_agent(tmp_path):
+    """PolicyAgent in a plain Gymnasium loop reproduces the returns `e2eqp eval` computes for the
+    same reset seeds; batched calls equal single ones."""
+    from e2eqp_cli.agent import PolicyAgent
+    from e2eqp_cli.evaluate import evaluate_experiment
+    from e2eqp_cli.train import run_training
+
+    res = run_training(load_spec(GYM_SPEC, TINY[:4]), tmp_path)
+    agent = PolicyAgent.from_run(res.run_dir)
+    traj, _, batch = evaluate_experiment(agent.exp, fleet=3, seed=11, T=50)
+    env = gym.make("Pendulum-v1")
+    for b, seed in enumerate(batch.seeds.tolist()):
+        obs, _ = env.reset(seed=seed)
+        ret = 0.0
+        for _ in range(50):
+            obs, r, term, trunc, _ = env.step(agent(obs))
+            ret += float(r)
+        assert ret == pytest.approx(float(traj.reward[:, b].sum()), rel=1e-9)
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(5, 3))
+    a = agent(obs)
+    assert a.shape == (5, 1) and a.dtype == np.float32 and np.all(np.abs(a) <= 2.0)
+    assert np.array_equal(np.stack([agent(o) for o in obs]), a)
+    assert agent.action_space.contains(a[0])
+    with pytest.raises(Exception, match=r"obs: expected shape \(3,\) or \(B, 3\), got \(2, 4\)"):
+        agent(np.zeros((2, 4)))
+    with pytest.raises(SpecError, match=r"no trained run with a checkpoint"):
+        PolicyAgent.from_run(GYM_SPEC, tmp_path / "nothing")
