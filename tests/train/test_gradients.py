@@ -14,7 +14,13 @@ import torch
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.experiment import build_experiment
-from e2eqp_cli.gradients import estimate_gradient, flat, policy_parameters, population_losses, shape_losses
+from e2eqp_cli.gradients import (
+    estimate_gradient,
+    flat,
+    policy_parameters,
+    population_losses,
+    shape_losses,
+)
 from e2eqp_cli.sampling import sample_batch
 from e2eqp_cli.spec import load_spec
 from e2eqp_cli.train import batch_loss
