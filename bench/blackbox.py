@@ -6,8 +6,9 @@ Reads two finished runs (trained with `e2eqp train`):
 and scores both final policies on Gymnasium's Pendulum-v1 over the same seeded episodes (the
 analytic policy's θ is loaded into the gymnasium spec's policy: the same layout). Reports the
 simulator steps and the training wall time in total and until the training return first reached
-a threshold (moving average over 10 iterations, at the full 200-step horizon), and the final
-returns. Usage:
+a threshold (moving average over 10 iterations at the final training horizon; both specs train on
+the same horizon and cost, so the two training returns measure the same thing), and the final
+returns over full 200-step episodes. Usage:
 
     python bench/blackbox.py --analytic runs/pendulum_projection/<stamp> --es runs/gym_pendulum/<stamp>
 """
@@ -34,7 +35,7 @@ def cost_curve(run: Path, scale: float, rollouts: int) -> dict:
     steps = np.cumsum([r.get("sim_steps", rollouts * r["T"]) for r in rs])
     wall = np.cumsum([r["time_s"] for r in rs])
     ret = np.array([-r["loss"] / scale for r in rs])
-    full = np.array([r["T"] == 200 for r in rs])
+    full = np.array([r["T"] == max(x["T"] for x in rs) for r in rs])  # the final training horizon
     return {"steps": steps, "wall": wall, "ret": ret, "full": full}
 
 
@@ -69,12 +70,12 @@ def main() -> None:
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     print(f"machine: {platform.processor() or platform.machine()}, {platform.system()}, torch {torch.__version__}, 1 thread")
-    print(f"| training | simulator | iterations | simulator steps | wall time (s) | to training return ≥ {a.threshold:g}: steps / wall s | Gymnasium Pendulum-v1 return over {a.episodes} seeded episodes: mean / median / min |")
+    print(f"| training | simulator | iterations | simulator steps | wall time (s) | to training return ≥ {a.threshold:g}: steps / wall s (iteration) | Gymnasium Pendulum-v1 return over {a.episodes} seeded episodes: mean / median / min |")
     print("|---|---|---|---|---|---|---|")
-    for label, sim, run, B in (("analytic (BPTT)", "our torch model", a.analytic, None), ("antithetic ES", "Gymnasium env", a.es, None)):
-        spec_rows = rows(run)
-        import yaml
+    import yaml
 
+    for label, sim, run in (("analytic (BPTT)", "our torch model", a.analytic), ("antithetic ES", "Gymnasium env", a.es)):
+        spec_rows = rows(run)
         res = yaml.safe_load((run / "resolved.yaml").read_text())
         scale = res["objective"]["loss"].get("scale", 1.0)
         B = res["train"]["rollouts"] * res["train"]["plants"]

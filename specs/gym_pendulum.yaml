@@ -17,20 +17,24 @@ policy:
   output_scale: 2.0
   input_bounds: {from_plant: true}
 objective:
-  horizon: 200                 # one full episode (the registered limit)
+  horizon: 100                 # training episodes cut at 5 s (the swing-up is decided in them); eval: full 200
   loss: {kind: return, scale: 0.001}
   over_disturbances: mean
   over_plants: mean
+# 250 iterations × (1 + 2·24) θ × 3 episodes × 100 steps = 3.7 M environment steps, about 5 min
+# of one core. A first setting (200-step episodes, 16 pairs, σ 0.05, lr 0.03, 150 iterations,
+# 4 episodes) reached only −668 (bench/blackbox.md).
 train:
-  iterations: 150
-  rollouts: 4                  # episodes per perturbed θ (the same 4 reset seeds for all of them)
+  iterations: 250
+  rollouts: 3                  # episodes per perturbed θ (the same 3 reset seeds for all of them)
   optimizer: adam
-  lr: 0.03
+  lr: 0.05
   grad_clip: null
-  gradient: {kind: es, pairs: 16, sigma: 0.05, shaping: rank}
+  gradient: {kind: es, pairs: 24, sigma: 0.1, shaping: rank}
   checkpoint_every: 25
 eval:
   fleet: 100                   # 100 seeded evaluation episodes
   seed: 12345
+  horizon: 200                 # full episodes
   metrics: [return]
 log: {rollouts: 4, every: 50, signals: [state, input, qp, loss]}

@@ -27,7 +27,7 @@ from e2eqp_cli.spec import load_spec
 ROOT = Path(__file__).resolve().parents[2]
 GYM_SPEC = ROOT / "specs" / "gym_pendulum.yaml"
 TINY = ["train.iterations=2", "train.rollouts=2", "objective.horizon=20", "train.gradient={kind: es, pairs: 2, sigma: 0.05}",
-        "eval.fleet=3", "log.every=1"]
+        "eval.fleet=3", "eval.horizon=20", "log.every=1"]
 runner = CliRunner()
 
 
