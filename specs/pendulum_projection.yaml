@@ -21,7 +21,7 @@ policy:
   output_scale: 2.0
   input_bounds: {from_plant: true}
 objective:
-  horizon: 200
+  horizon: 100                   # as gym_pendulum: 5 s training episodes, full 200-step evaluation
   loss:
     kind: quadratic
     Q: [1.0, 0.1]                # Pendulum-v1's reward: −(θ² + 0.1 θ̇² + 0.001 u²)
@@ -30,14 +30,17 @@ objective:
     scale: 0.001
   over_disturbances: mean
   over_plants: mean
+# lr 0.03 reached a training return of about −140 (100 steps) by iteration 100 and then diverged
+# (−580 at the end); lr 0.01 is slower and stays (bench/blackbox.md).
 train:
-  iterations: 150
+  iterations: 250
   rollouts: 32
-  lr: 0.03
+  lr: 0.01
   grad_clip: 10.0
-  curriculum: {horizons: [50, 100, 200], iterations: [40, 40, 70]}
+  curriculum: {horizons: [25, 50, 100], iterations: [50, 50, 150]}
   checkpoint_every: 25
 eval:
   fleet: 100
   seed: 12345
+  horizon: 200
 log: {rollouts: 4, every: 50}
