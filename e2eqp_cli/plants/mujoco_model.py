@@ -98,11 +98,12 @@ class MujocoPlant(Plant):
 
     @classmethod
     def resolve_params(cls, params: dict, base_dir) -> dict:
-        """The model path relative to the spec file's directory."""
+        """The model path relative to the spec file's directory, made absolute (a run's resolved
+        spec then finds the file from the run directory)."""
         params = dict(params)
         path = Path(params.get("model", ""))
         if params.get("model") and not path.is_absolute():
-            params["model"] = str(Path(base_dir) / path)
+            params["model"] = str((Path(base_dir) / path).resolve())
         return params
 
     def __init__(self, params=None):

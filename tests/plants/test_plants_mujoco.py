@@ -127,3 +127,24 @@ def test_one_es_iteration_through_mujoco(tmp_path):
     res = run_training(ls, tmp_path)
     row = json.loads((res.run_dir / "metrics.jsonl").read_text().splitlines()[0])
     assert row["sim_steps"] == 3 * 2 * 10 and np.isfinite(row["grad_norm"]) and row["grad_norm"] > 0
+
+
+def test_eval_of_a_run_directory_finds_the_model(tmp_path, monkeypatch):
+    """The resolved spec of a run names the model file by an absolute path: `e2eqp eval RUN` works
+    from anywhere, after the run directory was moved."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from e2eqp_cli.cli import app
+    from e2eqp_cli.train import run_training
+
+    monkeypatch.chdir(ROOT)  # a spec given by a relative path, as on the command line
+    ls = load_spec("specs/mujoco_cartpole.yaml", ["train.iterations=0", "train.plants=2", "objective.horizon=5", "eval.horizon=5", "log.rollouts=0"])
+    res = run_training(ls, tmp_path / "runs")
+    monkeypatch.chdir(tmp_path)
+    model = [ln for ln in (res.run_dir / "resolved.yaml").read_text().splitlines() if "model:" in ln][0]
+    assert Path(model.split("model:")[1].strip()).is_absolute()
+    moved = shutil.copytree(res.run_dir, tmp_path / "moved")
+    out = CliRunner().invoke(app, ["eval", str(moved), "--fleet", "4"])
+    assert out.exit_code == 0, out.output
