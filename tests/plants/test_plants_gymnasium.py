@@ -185,3 +185,16 @@ def test_trained_policy_as_a_gymnasium_agent(tmp_path):
         agent(np.zeros((2, 4)))
     with pytest.raises(SpecError, match=r"no trained run with a checkpoint"):
         PolicyAgent.from_run(GYM_SPEC, tmp_path / "nothing")
+
+
+def test_async_vectorization_gives_the_sync_rollout():
+    ls = load_spec(GYM_SPEC, ["objective.horizon=5"])
+    la = load_spec(GYM_SPEC, ["objective.horizon=5", "plant.vectorization=async"])
+    out = []
+    for spec in (ls, la):
+        exp = build_experiment(spec)
+        batch = sample_batch(spec.spec, exp.plant, n_plants=1, n_rollouts=2, T=5, gen=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            out.append(rollout(exp.plant, exp.policy, exp.estimator, batch, 5))
+        exp.plant.close()
+    assert torch.equal(out[0].x, out[1].x) and torch.equal(out[0].reward, out[1].reward)
