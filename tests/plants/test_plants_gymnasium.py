@@ -198,3 +198,16 @@ def test_async_vectorization_gives_the_sync_rollout():
             out.append(rollout(exp.plant, exp.policy, exp.estimator, batch, 5))
         exp.plant.close()
     assert torch.equal(out[0].x, out[1].x) and torch.equal(out[0].reward, out[1].reward)
+
+
+def test_core_package_does_not_import_the_black_box_simulators():
+    import subprocess
+
+    code = (
+        "import sys; from e2eqp_cli.spec import load_spec; from e2eqp_cli.experiment import build_experiment; "
+        f"ls = load_spec({str(ROOT / 'tests' / 'assets' / 'di_projection.yaml')!r}); build_experiment(ls); "
+        "import e2eqp_cli.gradients, e2eqp_cli.agent; "
+        "bad = [m for m in ('gymnasium', 'mujoco') if m in sys.modules]; assert not bad, bad"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
