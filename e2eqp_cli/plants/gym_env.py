@@ -175,12 +175,18 @@ class GymnasiumPlant(Plant):
 
     # ------------------------------------------------------------- batches and rollouts
     def sample_batch(self, spec, *, n_plants: int, n_rollouts: int, T: int, gen: torch.Generator, randomize=None,
-                     init=None, dtype=torch.float64, device=None, **_: Any) -> EnvBatch:
+                     init=None, dtype=torch.float64, device=None, **kw: Any) -> EnvBatch:
         """One reset seed per rollout from `gen`; the environment has no randomizable parameters and
         draws its own initial states."""
         randomize = spec.plant.randomize if randomize is None else randomize
         if randomize:
             raise SpecError(f"plant.randomize: `gymnasium` ({self.params.id}) has no randomizable parameters")
+        dist = kw.get("disturbance") or spec.disturbance
+        if dist.kind != "none" or (spec.eval.disturbance is not None and spec.eval.disturbance.kind != "none"):
+            raise SpecError(
+                f"disturbance: `gymnasium` ({self.params.id}) has no disturbance input (any noise is the "
+                "environment's own); set disturbance.kind: none"
+            )
         init = spec.initial_state if init is None else init
         if init.states or init.operating_point:
             raise SpecError(

@@ -121,6 +121,9 @@ def test_bounds_names_and_refusals():
     with pytest.raises(SpecError, match=r"initial_state: `gymnasium` \(Pendulum-v1\) draws its initial states itself"):
         ls = load_spec(GYM_SPEC, ["initial_state.operating_point=down"])
         sample_batch(ls.spec, build_experiment(ls).plant, n_plants=1, n_rollouts=1, T=2, gen=torch.Generator())
+    with pytest.raises(SpecError, match=r"disturbance: `gymnasium` \(Pendulum-v1\) has no disturbance input"):
+        ls = load_spec(GYM_SPEC, ["disturbance={kind: gaussian, std: 0.1}"])
+        sample_batch(ls.spec, build_experiment(ls).plant, n_plants=1, n_rollouts=1, T=2, gen=torch.Generator())
     # `id` next to `kind` and `id` under params are the same spec
     a = load_spec(GYM_SPEC).spec.plant
     b = load_spec(text=GYM_SPEC.read_text().replace("  id: Pendulum-v1\n", "  params: {id: Pendulum-v1}\n")).spec.plant
