@@ -290,11 +290,12 @@ def estimate_gradient(exp, batch, T: int, gen: torch.Generator, cfg=None) -> Gra
         sp, sm = s[:n], s[n:]
     else:
         sp, sm = Lp, Lm
+    # a pair with a non-finite loss (every rollout of a θ failed) is left out; with none left the
+    # estimate is NaN and the trainer skips the step as it does a non-finite analytic gradient
     finite = torch.isfinite(sp) & torch.isfinite(sm)
     diff = torch.where(finite, sp - sm, torch.zeros_like(sp))
-    g = (diff[:, None] * eps).sum(0) / (2.0 * step * max(1, int(finite.sum())))
-    if not bool(finite.all()):
-        g = torch.full_like(g, float("nan")) if not bool(finite.any()) else g
+    n_ok = int(finite.sum())
+    g = (diff[:, None] * eps).sum(0) / (2.0 * step * n_ok) if n_ok else torch.full((d,), float("nan"), dtype=dtype)
     B = batch.size
     metrics = {
         "sim_steps": int(thetas.shape[0] * B * T),
