@@ -47,7 +47,9 @@ def build_experiment(loaded) -> Experiment:
 
     spec = loaded.spec
     dtype = _dtype(spec.dtype)
-    plant = make_plant(spec.plant.kind, spec.plant.params)
+    plant = make_plant(spec.plant.kind, spec.plant.params, base_dir=loaded.base_dir)
+    if hasattr(type(plant), "resolve_params"):  # the resolved spec names the file read (mujoco: eval of a run)
+        spec.plant.params = type(plant).resolve_params(spec.plant.params, loaded.base_dir)
     est_spec = spec.estimator
     obs_kind = {"none": "state", "luenberger": "estimate", "history": "history"}[est_spec.kind]
     family = None
@@ -70,7 +72,12 @@ def build_experiment(loaded) -> Experiment:
         u_op = getattr(policy, "u_op", None)
         u0 = torch.zeros(plant.nu, dtype=dtype) if u_op is None else torch.as_tensor(u_op, dtype=dtype)
         est = estimators.HistoryEstimator(est_spec, u0, dtype)
-    loss = Loss(spec, plant, dtype)
+    if spec.objective.loss.kind == "return":  # from the environment's rewards (black-box plants)
+        from e2eqp_cli.plants.gym_env import ReturnLoss
+
+        loss = ReturnLoss(spec)
+    else:
+        loss = Loss(spec, plant, dtype)
     return Experiment(spec=spec, plant=plant, policy=policy, estimator=est, loss=loss, dtype=dtype,
                       data_report=getattr(policy, "data_report", None))
 
