@@ -45,6 +45,7 @@ class Pendulum(Plant):
     disturbance_names = ("torque_disturbance",)
     output_names = ("theta", "theta_dot")
     randomizable: ClassVar[tuple[str, ...]] = ("mass", "length")
+    units: ClassVar[dict[str, str]] = {"theta": "rad", "theta_dot": "rad/s", "torque": "N·m", "torque_disturbance": "N·m"}
 
     def _step(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
         m, l = P["mass"], P["length"]

@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("kind", sorted(k for k in PLANTS if k != "lti"))
+# lti, gymnasium and mujoco take their coordinates from the user's matrices / environment / model
+@pytest.mark.parametrize("kind", sorted(k for k in PLANTS if k not in ("lti", "gymnasium", "mujoco")))
 def test_every_named_plant_declares_units(kind):
     plant = make_plant(kind)
     for name in (*plant.state_names, *plant.input_names, *plant.disturbance_names):
