@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from e2eqp_cli.errors import SpecError
 from e2eqp_cli.runs import RunDir, resolve_target, runs_of
 
 
@@ -35,72 +34,20 @@ def stats(a: np.ndarray) -> dict:
     }
 
 
-# ------------------------------------------------------------------------ experiment metrics
-def _idx(plant, *names):
-    """Index of the first of `names` that is a state of the plant (spellings differ: ydot, y_dot)."""
-    states = list(plant.state_names)
-    for n in names:
-        if n in states:
-            return states.index(n)
-    raise SpecError(f"eval.metrics: plant `{plant.name}` has no state {' or '.join(f'`{n}`' for n in names)}; states: {', '.join(states)}")
+_MOVED = {"landing_metrics": "landing", "cartpole_metrics": "cartpole", "tracking_metrics": "tracking"}
 
 
-def landing_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
-    """Touchdown at the final time: horizontal miss distance, speed, tilt, constraint checks."""
-    plant = exp.plant
-    x = traj.x.detach().cpu().numpy()
-    xT = x[-1]
-    ref = np.asarray(spec.objective.loss.reference or [0.0] * plant.nx)
-    iy, iz, iphi = _idx(plant, "y"), _idx(plant, "z"), _idx(plant, "phi")
-    ivy, ivz = _idx(plant, "ydot", "y_dot"), _idx(plant, "zdot", "z_dot")
-    err = np.abs(xT[:, iy] - ref[iy])
-    speed = np.hypot(xT[:, ivy], xT[:, ivz])
-    tilt = np.abs(xT[:, iphi])
-    per = {"landing_error": err, "touchdown_speed": speed, "tilt": tilt, "final_altitude": xT[:, iz]}
-    exp_out = {f"fraction_within_{r:g}m": float(np.mean(err <= r)) for r in spec.eval.radii}
-    return per, exp_out
+def __getattr__(name: str):
+    """The experiment metrics' old names (their home is `e2eqp_cli.metrics` now)."""
+    import importlib
 
+    if name == "EXPERIMENT_METRICS":
+        from e2eqp_cli.metrics import METRICS
 
-def cartpole_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
-    """Upright over the last second: |θ − π| < 0.1 rad and |θ̇| < 0.5 rad/s at every step."""
-    plant = exp.plant
-    x = traj.x.detach().cpu().numpy()
-    ith, ithd = _idx(plant, "theta"), _idx(plant, "theta_dot")
-    n_last = max(1, int(round(1.0 / plant.dt)))
-    th = x[-n_last:, :, ith]
-    dev = np.abs(np.arctan2(np.sin(th - np.pi), np.cos(th - np.pi)))
-    ok = (dev < 0.1).all(0) & (np.abs(x[-n_last:, :, ithd]) < 0.5).all(0)
-    per = {"final_angle_error": dev[-1], "upright": ok.astype(float)}
-    return per, {"success_rate": float(ok.mean())}
-
-
-def tracking_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
-    """Position error to the reference: time to reach 10 cm and stay, steady-state (last 2 s), RMS."""
-    plant = exp.plant
-    ref = np.asarray(spec.objective.loss.reference or [0.0] * plant.nx)
-    idx = [i for i, n in enumerate(plant.state_names) if n in ("px", "py", "pz", "x", "y", "z")][:3]
-    x = traj.x.detach().cpu().numpy()
-    e = np.linalg.norm(x[:, :, idx] - ref[idx], axis=2)  # (T+1, B)
-    dt = plant.dt
-    inside = e < 0.10
-    T1 = e.shape[0]
-    settle = np.full(e.shape[1], np.nan)
-    for b in range(e.shape[1]):
-        outside = np.nonzero(~inside[:, b])[0]
-        if outside.size == 0:
-            settle[b] = 0.0
-        elif outside[-1] < T1 - 1:
-            settle[b] = (outside[-1] + 1) * dt
-    n_last = max(1, int(round(2.0 / dt)))
-    u = traj.u.detach().cpu().numpy()
-    per = {
-        "time_to_10cm": settle, "steady_state_error": e[-n_last:].mean(0),
-        "rms_error": np.sqrt((e ** 2).mean(0)), "control_effort": np.sqrt((np.diff(u, axis=0) ** 2).sum(axis=(0, 2))),
-    }
-    return per, {"fraction_settled_10cm": float(np.isfinite(settle).mean())}
-
-
-EXPERIMENT_METRICS = {"landing": landing_metrics, "cartpole_upright": cartpole_metrics, "tracking": tracking_metrics}
+        return {k: m.fn for k, m in METRICS.items()}
+    if name in _MOVED:
+        return getattr(importlib.import_module(f"e2eqp_cli.metrics.{_MOVED[name]}"), name)
+    raise AttributeError(name)
 
 
 def _load_target(target: Path, out_root: Path, overrides: list[str], untrained: bool):
@@ -166,12 +113,10 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         viol = np.maximum(u - hi, 0).max(axis=(0, 2)) + np.maximum(lo - u, 0).max(axis=(0, 2))
         per["input_bound_violation"] = viol
         experiment["constraints_held_fraction"] = float(np.mean(viol <= 1e-7))
-    for m in spec.eval.metrics:
-        if m not in EXPERIMENT_METRICS:
-            from e2eqp_cli.errors import did_you_mean
+    from e2eqp_cli.metrics import get_metric
 
-            raise SpecError(f"eval.metrics: unknown metric `{m}`; known: {', '.join(EXPERIMENT_METRICS)}.{did_you_mean(m, list(EXPERIMENT_METRICS))}")
-        p, e = EXPERIMENT_METRICS[m](exp, traj, spec)
+    for m in spec.eval.metrics:
+        p, e = get_metric(m).fn(exp, traj, spec)
         per.update(p)
         experiment.update(e)
     status = traj.qp_status.cpu().numpy()
@@ -190,8 +135,8 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         path = Path(out_root) / spec.name / "eval-untrained.json"
         path.parent.mkdir(parents=True, exist_ok=True)
     if spec.log.rollouts:  # the first vehicles of the fleet, for Foxglove (pose too if the plant has one)
+        from e2eqp_cli.logs.rollouts import log_rollouts
         from e2eqp_cli.spec import resolved_yaml
-        from e2eqp_cli.train import log_rollouts
 
         summary["mcap"] = str(path.with_suffix(".mcap"))
         log_rollouts(exp, traj, J, path.with_suffix(".mcap"), {"spec": resolved_yaml(spec)}, "eval", spec.log.rollouts)

@@ -101,7 +101,7 @@ class Context:
 
 
 def _versions() -> dict[str, str]:
-    from e2eqp_cli.train import package_versions
+    from e2eqp_cli.runs import package_versions
 
     return package_versions()
 

@@ -7,10 +7,15 @@ Every operator reduces one dimension of a tensor of losses and is differentiable
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
+from pydantic import Field
 
-from e2eqp_cli.errors import ShapeError
+from e2eqp_cli.errors import ShapeError, did_you_mean
+from e2eqp_cli.spec.types import Strict
 
 
 def mean(J: torch.Tensor, dim: int = -1) -> torch.Tensor:
@@ -61,20 +66,74 @@ def trapezoid_mean(J: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return (Jm * trapezoid_weights(Jm.shape[-1], J.dtype, J.device)).sum(-1)
 
 
+# ------------------------------------------------------------------------------ the registry
+class MeanRiskSpec(Strict):
+    """The mean of the group's losses."""
+
+    kind: Literal["mean"] = "mean"
+
+
+class MaxRiskSpec(Strict):
+    """The worst loss of the group (robust design)."""
+
+    kind: Literal["max"]
+
+
+class EntropicRiskSpec(Strict):
+    """(1/β) log mean exp(β J): β→0 the mean, β→∞ the max."""
+
+    kind: Literal["entropic"]
+    beta: Annotated[float, Field(gt=0, description="entropic risk parameter β > 0 (β→0: mean, β→∞: max)")]
+
+
+class CVaRRiskSpec(Strict):
+    """The mean of the worst α fraction of the group's losses."""
+
+    kind: Literal["cvar"]
+    alpha: Annotated[float, Field(gt=0, le=1, description="CVaR level α in (0, 1]: mean of the worst α fraction")]
+
+
+class TrapezoidMeanRiskSpec(Strict):
+    """Normalized trapezoid weights over an ordered bank (e.g. frequencies)."""
+
+    kind: Literal["trapezoid_mean"]
+
+
+@dataclass(frozen=True)
+class RiskKind:
+    """A registered risk operator: its spec model and `fn(J, spec, dim) -> reduced J`."""
+
+    name: str
+    spec: type
+    fn: Callable
+
+
+RISKS: dict[str, RiskKind] = {}
+
+
+def register_risk(name: str, spec: type, fn: Callable) -> None:
+    """Register a risk operator: `spec` the strict model of `objective.over_*` (its `kind` a
+    Literal of `name`), `fn(J, spec, dim)` a differentiable reduction of dimension `dim`."""
+    RISKS[name] = RiskKind(name, spec, fn)
+    from e2eqp_cli.spec import registry
+
+    registry.changed()
+
+
+register_risk("mean", MeanRiskSpec, lambda J, op, dim: mean(J, dim))
+register_risk("max", MaxRiskSpec, lambda J, op, dim: maximum(J, dim))
+register_risk("entropic", EntropicRiskSpec, lambda J, op, dim: entropic(J, op.beta, dim))
+register_risk("cvar", CVaRRiskSpec, lambda J, op, dim: cvar(J, op.alpha, dim))
+register_risk("trapezoid_mean", TrapezoidMeanRiskSpec, lambda J, op, dim: trapezoid_mean(J, dim))
+
+
 def apply(op, J: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """Apply a spec `RiskOp` (kind, beta, alpha) along `dim`."""
-    kind = op.kind
-    if kind == "mean":
-        return mean(J, dim)
-    if kind == "max":
-        return maximum(J, dim)
-    if kind == "entropic":
-        return entropic(J, op.beta, dim)
-    if kind == "cvar":
-        return cvar(J, op.alpha, dim)
-    if kind == "trapezoid_mean":
-        return trapezoid_mean(J, dim)
-    raise ValueError(f"unknown risk operator `{kind}`; allowed: mean, max, entropic, cvar, trapezoid_mean")
+    """Apply a spec risk operator (one of the registered `*RiskSpec`) along `dim`."""
+    kind = RISKS.get(op.kind)
+    if kind is None:
+        known = list(RISKS)
+        raise ValueError(f"unknown risk operator `{op.kind}`; allowed: {', '.join(known)}.{did_you_mean(str(op.kind), known)}")
+    return kind.fn(J, op, dim)
 
 
 def nested(J: torch.Tensor, over_disturbances, over_plants) -> torch.Tensor:
@@ -84,8 +143,9 @@ def nested(J: torch.Tensor, over_disturbances, over_plants) -> torch.Tensor:
     return apply(over_plants, apply(over_disturbances, J, dim=1), dim=0)
 
 
-def gain_ratio(e: torch.Tensor, w: torch.Tensor, discard: int = 0) -> torch.Tensor:
-    """G = Σ_k ‖e_k‖² / Σ_k ‖w_k‖² per rollout, for e (T, B, ne), w (T, B, nw), after `discard` steps."""
-    num = (e[discard:] ** 2).sum(dim=(0, 2))
-    den = (w[discard:] ** 2).sum(dim=(0, 2))
-    return num / den.clamp_min(torch.finfo(w.dtype).tiny)
+def __getattr__(name: str):
+    if name == "gain_ratio":  # its home is the objective module now
+        from e2eqp_cli.objective import gain_ratio
+
+        return gain_ratio
+    raise AttributeError(name)

@@ -1,4 +1,4 @@
-"""The batched closed loop of DESIGN.md and the per-rollout losses J_i.
+"""The batched closed loop of DESIGN.md (the losses and L live in `e2eqp_cli.objective`).
 
 for t in 0..T-1:  y_t = output(x_t) + σ v_t;  obs_t = estimator(…);  u_t = π_θ(obs_t);
                   x_{t+1} = f_p(x_t, u_t, w_t)
@@ -10,10 +10,13 @@ silently becomes a NaN in the loss.
 from __future__ import annotations
 
 import contextlib
-import math
 from dataclasses import dataclass
 
 import torch
+
+# old homes of names the objective module owns now (kept importable for code written against them)
+from e2eqp_cli.objective import QuadraticLoss as Loss  # noqa: F401
+from e2eqp_cli.objective import finite_or_masked  # noqa: F401
 
 
 @dataclass
@@ -91,115 +94,3 @@ def _fallback_input(policy, u: torch.Tensor) -> torch.Tensor:
     if u_op is not None:
         return torch.as_tensor(u_op).to(u).expand_as(u)
     return torch.zeros_like(u)
-
-
-def _mat(value, n: int, dtype, device=None) -> torch.Tensor:
-    """Spec matrix -> (n, n): scalar × I, list -> diag, rows -> matrix."""
-    t = torch.as_tensor(value, dtype=dtype, device=device)
-    if t.dim() == 0:
-        return t * torch.eye(n, dtype=dtype, device=device)
-    if t.dim() == 1:
-        if t.numel() != n:
-            from e2eqp_cli.errors import SpecError
-
-            raise SpecError(f"expected a diagonal of {n} values, got {t.numel()}")
-        return torch.diag(t)
-    if tuple(t.shape) != (n, n):
-        from e2eqp_cli.errors import SpecError
-
-        raise SpecError(f"expected a {n}×{n} matrix, got {tuple(t.shape)}")
-    return t
-
-
-def _sqrtm_psd(M: torch.Tensor) -> torch.Tensor:
-    evals, evecs = torch.linalg.eigh(M)
-    return evecs @ torch.diag(evals.clamp_min(0).sqrt()) @ evecs.T
-
-
-class Loss:
-    """Per-rollout loss J_i (B,) from a trajectory, as the spec's `objective.loss` says."""
-
-    def __init__(self, spec, plant, dtype=torch.float64):
-        self.cfg = spec.objective.loss
-        self.kind = self.cfg.kind
-        nx, nu = plant.nx, plant.nu
-        c = self.cfg
-        if self.kind == "gain_ratio":
-            self.Qh = _sqrtm_psd(_mat(c.Q_e, nx, dtype))
-            self.Rh = _sqrtm_psd(_mat(c.R_e, nu, dtype))
-            return
-        self.Q = _mat(c.Q, nx, dtype)
-        self.R = _mat(c.R, nu, dtype)
-        names = list(plant.state_names)
-        from e2eqp_cli.errors import SpecError, did_you_mean
-
-        for n in c.wrap:
-            if n not in names:
-                raise SpecError(f"objective.loss.wrap: `{plant.name}` has no state `{n}`; states: {', '.join(names)}.{did_you_mean(n, names)}")
-        self.wrap = torch.tensor([names.index(n) for n in c.wrap], dtype=torch.long)
-        ref = torch.zeros(nx, dtype=dtype) if c.reference is None else torch.as_tensor(c.reference, dtype=dtype)
-        if ref.numel() != nx:
-            raise SpecError(f"objective.loss.reference: expected {nx} values (states of `{plant.name}`), got {ref.numel()}")
-        self.ref = ref
-        if c.input_reference == "operating_point":
-            op = c.terminal_operating_point or "hover"
-            self.uref = torch.as_tensor(plant.operating_point(op)[1], dtype=dtype)
-        elif c.input_reference is None:
-            self.uref = torch.zeros(nu, dtype=dtype)
-        else:
-            self.uref = torch.as_tensor(c.input_reference, dtype=dtype)
-        self.P = None
-        if c.terminal == "dare":
-            if c.terminal_operating_point is None:
-                raise SpecError("objective.loss.terminal: `dare` needs objective.loss.terminal_operating_point")
-            import numpy as np
-            import scipy.linalg
-
-            x0, u0 = plant.operating_point(c.terminal_operating_point)
-            A, Bm, _ = plant.linearize(torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(u0, dtype=torch.float64))
-            Rm = self.R.numpy() if float(self.R.abs().sum()) > 0 else np.eye(nu)
-            P = scipy.linalg.solve_discrete_are(A.numpy(), Bm.numpy(), self.Q.numpy(), Rm)
-            self.P = torch.as_tensor(P, dtype=dtype)
-        elif c.terminal != "none":
-            self.P = _mat(c.terminal, nx, dtype)
-
-    def error(self, x: torch.Tensor) -> torch.Tensor:
-        e = x - self.ref.to(x)
-        if self.wrap.numel():
-            ew = e[..., self.wrap]
-            e = e.clone()
-            e[..., self.wrap] = torch.atan2(torch.sin(ew), torch.cos(ew))
-        return e
-
-    def __call__(self, traj) -> torch.Tensor:
-        c = self.cfg
-        x, u = traj.x, traj.u
-        if self.kind == "gain_ratio":
-            e = torch.cat([x[:-1] @ self.Qh.to(x).T, u @ self.Rh.to(x).T], dim=-1)
-            from e2eqp_cli.risk import gain_ratio
-
-            return gain_ratio(e, traj.w, c.discard)
-        T = u.shape[0]
-        ex = self.error(x[c.discard:T])
-        du = u[c.discard:] - self.uref.to(u)
-        J = torch.einsum("tbi,ij,tbj->b", ex, self.Q.to(x), ex) + torch.einsum("tbi,ij,tbj->b", du, self.R.to(x), du)
-        if self.P is not None:
-            eT = self.error(x[T])
-            term = torch.einsum("bi,ij,bj->b", eT, self.P.to(x), eT)
-            if c.terminal_gate is not None and self.wrap.numel():
-                near = eT[:, self.wrap].abs().amax(dim=1) < c.terminal_gate
-                term = torch.where(near, term, torch.zeros_like(term))
-            J = J + term
-        return c.scale * J
-
-
-def finite_or_masked(J: torch.Tensor, failed: torch.Tensor) -> tuple[torch.Tensor, int]:
-    """Replace the losses of failed (or non-finite) rollouts by the detached worst finite loss, so
-    they carry no gradient and no NaN, and say how many there were."""
-    bad = failed | ~torch.isfinite(J)
-    n_bad = int(bad.sum())
-    if n_bad == 0:
-        return J, 0
-    good = J.detach()[~bad]
-    fill = good.max() if good.numel() else torch.tensor(math.inf, dtype=J.dtype)
-    return torch.where(bad, fill.to(J), J), n_bad

@@ -14,6 +14,19 @@ from pathlib import Path
 from e2eqp_cli.errors import SpecError
 
 
+def package_versions() -> dict[str, str]:
+    """Installed versions of this package and of the libraries a run's numbers depend on."""
+    import importlib.metadata as md
+
+    out = {}
+    for pkg in ("e2eqp-cli", "torch", "numpy", "cvxpy", "clarabel", "control", "scipy", "mcap"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
 def spec_hash(resolved_text: str) -> str:
     return hashlib.sha256(resolved_text.encode()).hexdigest()[:16]
 

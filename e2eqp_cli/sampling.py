@@ -92,63 +92,19 @@ def initial_states(plant, init, n: int, gen: torch.Generator, dtype=torch.float6
 
 
 def disturbances(dist, plant, B: int, n_rollouts: int, T: int, gen: torch.Generator, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Disturbance sequences w (T, B, nw) and, for a sinusoid bank, the frequency of each rollout."""
-    nw = plant.nw
-    kind = dist.kind
-    if kind == "none" or nw == 0:
-        return torch.zeros(T, B, nw, dtype=dtype), None
-    if kind == "gaussian":
-        std = torch.as_tensor(dist.std, dtype=dtype).reshape(-1)
-        if std.numel() not in (1, nw):
-            raise SpecError(f"disturbance.std: expected 1 or {nw} values (nw of `{plant.name}`), got {std.numel()}")
-        return std * torch.randn(T, B, nw, generator=gen, dtype=dtype), None
-    if kind == "constant":
-        vals = dist.value if isinstance(dist.value, list) else [dist.value] * nw
-        if len(vals) != nw:
-            raise SpecError(f"disturbance.value: expected {nw} distributions (nw of `{plant.name}`), got {len(vals)}")
-        c = torch.stack([sample_dist(d, B, gen, dtype) for d in vals], dim=-1)
-        return c.expand(T, B, nw).clone(), None
-    if kind == "sinusoid_bank":
-        nf = dist.n_frequencies
-        lo, hi = dist.omega_range
-        omegas = torch.linspace(lo, hi, nf, dtype=dtype)
-        omega = omegas.repeat(B // nf)  # rollout b of each plant has ω_{b mod nf}
-        k = torch.arange(T, dtype=dtype)[:, None]
-        s = dist.amplitude * torch.cos(omega[None, :] * k + dist.phase)  # (T, B)
-        direc = torch.zeros(nw, dtype=dtype)
-        if dist.direction is None:
-            direc[0] = 1.0
-        else:
-            direc = torch.as_tensor(dist.direction, dtype=dtype)
-            if direc.numel() != nw:
-                raise SpecError(f"disturbance.direction: expected {nw} values, got {direc.numel()}")
-            direc = direc / direc.norm()
-        return s[..., None] * direc, omega
-    if kind == "wind":
-        if nw < 2:
-            raise SpecError(f"disturbance.kind: wind needs a plant with a wind input (nw ≥ 2); `{plant.name}` has nw = {nw}")
-        speed = sample_dist(dist.speed, B, gen, dtype)
-        head = sample_dist(dist.direction, B, gen, dtype)
-        mean = torch.zeros(B, nw, dtype=dtype)
-        mean[:, 0] = speed * torch.cos(head)
-        mean[:, 1] = speed * torch.sin(head)
-        w = mean.expand(T, B, nw).clone()
-        if dist.gust_std > 0:
-            a = math.exp(-plant.dt / dist.gust_tau)
-            g = dist.gust_std * torch.randn(B, nw, generator=gen, dtype=dtype)
-            gust = []
-            for _ in range(T):
-                gust.append(g)
-                g = a * g + dist.gust_std * math.sqrt(1 - a * a) * torch.randn(B, nw, generator=gen, dtype=dtype)
-            w = w + torch.stack(gust)
-        return w, None
-    raise SpecError(f"disturbance.kind: unknown `{kind}`")
+    """Disturbance sequences w (T, B, nw) and, for a sinusoid bank, the frequency of each rollout
+    (the registered kind's sampler, `e2eqp_cli.disturbances`)."""
+    from e2eqp_cli.disturbances import sample_disturbance
+
+    return sample_disturbance(dist, plant, B, n_rollouts, T, gen, dtype)
 
 
 def rollouts_per_plant(spec) -> int:
-    """The sinusoid bank fixes the rollouts of each plant to its frequencies."""
-    d = spec.disturbance
-    return d.n_frequencies if d.kind == "sinusoid_bank" else spec.train.rollouts
+    """The rollouts of each plant: a disturbance bank fixes them (one per frequency), else train.rollouts."""
+    from e2eqp_cli.disturbances import fixed_rollouts
+
+    n = fixed_rollouts(spec.disturbance)
+    return spec.train.rollouts if n is None else n
 
 
 def sample_batch(spec, plant, *, n_plants: int, n_rollouts: int, T: int, gen: torch.Generator,

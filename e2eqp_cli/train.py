@@ -1,12 +1,17 @@
-"""The optimization loop: sample a batch, roll out, L = ρ_p(ρ_w(J)), backward, step.
+"""Training: one pure step, and the driver around it that owns the run directory.
 
-The trainer never prints: it calls `progress(step, metrics)`. It writes the run directory as it
-goes (metrics per iteration, periodic checkpoints, MCAP of a few rollouts), so an interrupted run
-keeps everything it had written and `--resume RUN` continues from the last checkpoint.
+`train_step` is one iteration of the paper's loop (rollout, L = ρ_p(ρ_w(J)), backward, guard,
+clip, learning-rate schedule, optimizer step) and returns one metrics row; it touches no file.
+`run_training` is the driver: it creates (or resumes) the run directory, draws the batches, calls
+the step, and writes metrics per iteration, periodic checkpoints and the MCAP of a few rollouts,
+so an interrupted run keeps everything it had written and `--resume RUN` continues from the last
+checkpoint exactly (the same θ as a run that was never interrupted). The trainer never prints: it
+calls `progress(step, metrics)`.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -15,12 +20,17 @@ from pathlib import Path
 import torch
 
 from e2eqp_cli.errors import RunError, SpecError
-from e2eqp_cli.runs import RunDir, atomic_torch_save
+from e2eqp_cli.logs.rollouts import log_rollouts
+from e2eqp_cli.objective import batch_loss
+from e2eqp_cli.runs import RunDir, atomic_torch_save, atomic_write_text, package_versions
 from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
 
 #: θ with at most this many entries is written into every metrics row (`params`), so that the
 #: history of a small policy (e.g. an MPC's Q, R, P) can be replayed after training.
 SMALL_THETA = 64
+
+#: consecutive skipped steps after which a run has diverged.
+MAX_CONSECUTIVE_SKIPS = 10
 
 
 @dataclass
@@ -30,18 +40,6 @@ class TrainResult:
     wall_s: float
     iterations: int
     notes: list[str] = field(default_factory=list)
-
-
-def package_versions() -> dict[str, str]:
-    import importlib.metadata as md
-
-    out = {}
-    for pkg in ("e2eqp-cli", "torch", "numpy", "cvxpy", "clarabel", "control", "scipy", "mcap"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 def horizon_at(spec, it: int) -> int:
@@ -54,18 +52,6 @@ def horizon_at(spec, it: int) -> int:
         if it < acc:
             return T
     return cur.horizons[-1]
-
-
-def batch_loss(exp, batch, T: int):
-    """Roll out and reduce: returns (L, J (B,), traj, n_failed)."""
-    from e2eqp_cli.risk import nested
-    from e2eqp_cli.rollout import finite_or_masked, rollout
-
-    traj = rollout(exp.plant, exp.policy, exp.estimator, batch, T)
-    J = exp.loss(traj)
-    Jm, n_bad = finite_or_masked(J, traj.failed)
-    L = nested(Jm.reshape(batch.n_plants, batch.n_rollouts), exp.spec.objective.over_disturbances, exp.spec.objective.over_plants)
-    return L, J, traj, n_bad
 
 
 def make_optimizer(spec, params):
@@ -90,139 +76,168 @@ def lr_factor(spec, it: int) -> float:
     return 1.0
 
 
-def log_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, n: int, log: object | None = None):
-    """Append the first n rollouts of a trajectory to the MCAP log (rewritten atomically)."""
-    from e2eqp_cli.logs.mcap import RolloutLog
+@dataclass
+class StepResult:
+    """One iteration: its metrics row (with `skipped` when no step was taken), the trajectory and
+    the per-rollout losses (for the MCAP log)."""
 
-    if log is None:
-        log = RolloutLog(path, metadata)
-    plant = exp.plant
-    sig = exp.spec.log.signals
-    n = min(n, traj.x.shape[1])
-    for i in range(n):
-        s = {}
-        if "state" in sig:
-            s["state"] = (list(plant.state_names), traj.x[:, i].detach().cpu().numpy())
-        if "input" in sig:
-            s["input"] = (list(plant.input_names), traj.u[:, i].detach().cpu().numpy())
-        if "disturbance" in sig and plant.nw:
-            s["disturbance"] = (list(plant.disturbance_names), traj.w[:, i].detach().cpu().numpy())
-        if "qp" in sig:
-            import numpy as np
+    row: dict
+    traj: object
+    J: torch.Tensor
 
-            s["qp"] = (["iterations", "status"], np.stack([traj.qp_iters[:, i].cpu().numpy(), traj.qp_status[:, i].cpu().numpy()], 1))
-        pose = None
-        if "pose" in sig and hasattr(plant, "pose"):
-            pose = plant.pose(traj.x[:, i].detach()).cpu().numpy()
-        log.add(i, plant.dt, s, loss=float(J[i]) if "loss" in sig else None, pose=pose, label=label)
-    log.flush()
-    return log
+    @property
+    def skipped(self) -> str | None:
+        return self.row.get("skipped")
+
+
+def _finite_stat(J: torch.Tensor, fn) -> float | None:
+    Jd = J.detach()
+    fin = torch.isfinite(Jd)
+    return float(fn(Jd[fin])) if bool(fin.any()) else None
+
+
+def train_step(exp, opt, params: dict, batch, T: int, *, it: int, lr_scale: float = 1.0) -> StepResult:
+    """One training iteration on `batch`: roll out, L, backward, guard, clip, schedule, step.
+
+    The step is skipped (θ and the optimizer untouched) when L is not finite, when more than
+    `train.max_qp_failures` of the rollouts failed, or when a gradient is not finite.
+    """
+    spec = exp.spec
+    L, J, traj, n_bad = batch_loss(exp, batch, T)
+    row = {"iteration": it, "loss": float(L.detach()), "T": T, "qp_failures": traj.qp_failures,
+           "failed_rollouts": n_bad, "J_mean": _finite_stat(J, torch.mean), "J_max": _finite_stat(J, torch.max)}
+    if 0 < sum(p.numel() for p in params.values()) <= SMALL_THETA:
+        # θ at which this row's loss was evaluated (before the step), for gain histories
+        row["params"] = {k: v.detach().cpu().reshape(-1).tolist() for k, v in params.items()}
+    if not torch.isfinite(L):
+        row["skipped"] = "non-finite loss"
+    elif n_bad / J.numel() > spec.train.max_qp_failures:
+        row["skipped"] = f"{n_bad} of {J.numel()} rollouts failed (> train.max_qp_failures)"
+    elif opt is not None:
+        opt.zero_grad(set_to_none=True)
+        L.backward()
+        grads = [p.grad for p in params.values() if p.grad is not None]
+        if any(not torch.isfinite(g).all() for g in grads):
+            row["skipped"] = "non-finite gradient"
+        else:
+            row["grad_norm"] = float(torch.sqrt(sum((g ** 2).sum() for g in grads))) if grads else 0.0
+            if spec.train.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(list(params.values()), spec.train.grad_clip)
+            for g in opt.param_groups:
+                g["lr"] = spec.train.lr * lr_factor(spec, it) * lr_scale
+            opt.step()
+    return StepResult(row=row, traj=traj, J=J)
+
+
+class _Batches:
+    """The batch of each iteration: a fresh draw from the run's generator (`train.resample`), or
+    one fixed batch drawn at the first iteration. The fixed batch is redrawn on resume from the
+    generator state it was first drawn from, so a resumed run trains on the same batch."""
+
+    def __init__(self, exp, gen: torch.Generator, n_rollouts: int):
+        self.exp, self.gen, self.n_rollouts = exp, gen, n_rollouts
+        self.fixed = None
+        self.fixed_from: torch.Tensor | None = None  # generator state before the fixed draw
+
+    def _draw(self, T: int, gen: torch.Generator):
+        spec = self.exp.spec
+        return sample_batch(spec, self.exp.plant, n_plants=spec.train.plants, n_rollouts=self.n_rollouts, T=T,
+                            gen=gen, dtype=self.exp.dtype)
+
+    def at(self, T: int):
+        if self.exp.spec.train.resample:
+            return self._draw(T, self.gen)
+        if self.fixed is None:
+            self.fixed_from = self.gen.get_state()
+            self.fixed = self._draw(T, self.gen)
+        return self.fixed
+
+    def state(self) -> dict:
+        if self.fixed is None:
+            return {}
+        return {"fixed_from": self.fixed_from, "fixed_T": int(self.fixed.w.shape[0])}
+
+    def restore(self, st: dict) -> None:
+        if st.get("fixed_from") is not None:
+            g = torch.Generator().set_state(st["fixed_from"])
+            self.fixed_from = st["fixed_from"]
+            self.fixed = self._draw(st["fixed_T"], g)
+
+
+def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches: _Batches) -> tuple[int, float, int]:
+    """Load the run's checkpoint into the experiment, optimizer, generator and batches; drop
+    metric rows written after it. Returns (start iteration, lr scale, consecutive skips)."""
+    if not run.checkpoint.exists():
+        raise SpecError(f"--resume {run.path}: no checkpoint.pt in that directory")
+    ck = torch.load(run.checkpoint, weights_only=False)
+    if ck.get("resolved") != resolved:
+        raise SpecError(f"--resume {run.path}: the run was made from a different spec (its resolved.yaml differs); resume with the same spec and --set options")
+    exp.load_state_dict(ck["model"])
+    if opt is not None and ck.get("optimizer"):
+        opt.load_state_dict(ck["optimizer"])
+    gen.set_state(ck["generator"])
+    batches.restore(ck.get("batches", {}))
+    start = ck["iteration"]
+    rows = run.read_metrics()
+    if rows and rows[-1].get("iteration", -1) >= start:  # drop rows after the checkpoint
+        keep = [r for r in rows if r.get("iteration", -1) < start]
+        atomic_write_text(run.metrics, "".join(json.dumps(r) + "\n" for r in keep))
+    return start, ck.get("lr_scale", 1.0), ck.get("consecutive_bad", 0)
 
 
 def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress=None) -> TrainResult:
+    """Train the spec of `loaded` into a new run directory under `out_root` (or continue `resume`)."""
     from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.logs.mcap import RolloutLog
     from e2eqp_cli.spec import resolved_yaml
 
     progress = progress or (lambda step, metrics: None)
     spec = loaded.spec
     t0 = time.perf_counter()
     exp = build_experiment(loaded)
-    dtype = exp.dtype
     params = exp.parameters()
     opt = make_optimizer(spec, params)
     gen = torch.Generator().manual_seed(spec.seed)
-    start = 0
+    batches = _Batches(exp, gen, rollouts_per_plant(spec))
+    start, lr_scale, consecutive_bad = 0, 1.0, 0
     notes: list[str] = []
-    lr_scale = 1.0
     resolved = resolved_yaml(spec)
     if resume is not None:
         run = RunDir(Path(resume))
-        if not run.checkpoint.exists():
-            raise SpecError(f"--resume {resume}: no checkpoint.pt in that directory")
-        ck = torch.load(run.checkpoint, weights_only=False)
-        if ck.get("resolved") != resolved:
-            raise SpecError(f"--resume {resume}: the run was made from a different spec (its resolved.yaml differs); resume with the same spec and --set options")
-        exp.load_state_dict(ck["model"])
-        if opt is not None and ck.get("optimizer"):
-            opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["generator"])
-        start = ck["iteration"]
-        lr_scale = ck.get("lr_scale", 1.0)
+        start, lr_scale, consecutive_bad = _resume(run, resolved, exp, opt, gen, batches)
         notes.append(f"resumed at iteration {start}")
-        rows = run.read_metrics()
-        if rows and rows[-1].get("iteration", -1) >= start:  # drop rows after the checkpoint
-            import json
-
-            from e2eqp_cli.runs import atomic_write_text
-
-            keep = [r for r in rows if r.get("iteration", -1) < start]
-            atomic_write_text(run.metrics, "".join(json.dumps(r) + "\n" for r in keep))
     else:
         run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides)
     if exp.data_report:
         run.append_metrics({"event": "data", "report": exp.data_report})
     metadata = {"spec": resolved, **{f"version.{k}": v for k, v in package_versions().items()}}
-    n_roll = rollouts_per_plant(spec)
     its = spec.train.iterations
     last_loss = math.nan
-    consecutive_bad = 0
-    from e2eqp_cli.logs.mcap import RolloutLog
-
     mlog = RolloutLog.resume(run.mcap, metadata) if resume is not None else None
 
     def save_checkpoint(it: int) -> None:
         atomic_torch_save({
             "model": exp.state_dict(), "optimizer": opt.state_dict() if opt else None,
             "generator": gen.get_state(), "iteration": it, "resolved": resolved, "lr_scale": lr_scale,
+            "consecutive_bad": consecutive_bad, "batches": batches.state(),
             "params": {k: v.detach().cpu() for k, v in params.items()},
         }, run.checkpoint)
 
-    fixed_batch = None
-    small_theta = 0 < sum(p.numel() for p in params.values()) <= SMALL_THETA
     for it in range(start, its):
         T = horizon_at(spec, it)
-        if spec.train.resample or fixed_batch is None:
-            batch = sample_batch(spec, exp.plant, n_plants=spec.train.plants, n_rollouts=n_roll, T=T, gen=gen, dtype=dtype)
-            fixed_batch = batch
-        else:
-            batch = fixed_batch
+        batch = batches.at(T)
         ti = time.perf_counter()
-        L, J, traj, n_bad = batch_loss(exp, batch, T)
-        frac_bad = n_bad / J.numel()
-        row = {"iteration": it, "loss": float(L.detach()), "T": T, "qp_failures": traj.qp_failures,
-               "failed_rollouts": n_bad, "J_mean": float(J.detach()[torch.isfinite(J.detach())].mean()) if torch.isfinite(J.detach()).any() else None,
-               "J_max": float(J.detach()[torch.isfinite(J.detach())].max()) if torch.isfinite(J.detach()).any() else None}
-        if small_theta:  # θ at which this row's loss was evaluated (before the step), for gain histories
-            row["params"] = {k: v.detach().cpu().reshape(-1).tolist() for k, v in params.items()}
-        skipped = None
-        if not torch.isfinite(L):
-            skipped = "non-finite loss"
-        elif frac_bad > spec.train.max_qp_failures:
-            skipped = f"{n_bad} of {J.numel()} rollouts failed (> train.max_qp_failures)"
-        elif opt is not None:
-            opt.zero_grad(set_to_none=True)
-            L.backward()
-            grads = [p.grad for p in params.values() if p.grad is not None]
-            if any(not torch.isfinite(g).all() for g in grads):
-                skipped = "non-finite gradient"
-            else:
-                gnorm = torch.sqrt(sum((g ** 2).sum() for g in grads)) if grads else torch.tensor(0.0)
-                row["grad_norm"] = float(gnorm)
-                if spec.train.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(list(params.values()), spec.train.grad_clip)
-                for g in opt.param_groups:
-                    g["lr"] = spec.train.lr * lr_factor(spec, it) * lr_scale
-                opt.step()
-        if skipped:
+        step = train_step(exp, opt, params, batch, T, it=it, lr_scale=lr_scale)
+        row = step.row
+        if step.skipped:
             consecutive_bad += 1
             lr_scale *= 0.5
-            row["skipped"] = skipped
             row["lr_scale"] = lr_scale
-            notes.append(f"iteration {it}: step skipped ({skipped}); parameters kept, learning rate halved")
-            if consecutive_bad >= 10:
+            notes.append(f"iteration {it}: step skipped ({step.skipped}); parameters kept, learning rate halved")
+            if consecutive_bad >= MAX_CONSECUTIVE_SKIPS:
                 run.append_metrics(row)
                 save_checkpoint(it)
-                raise RunError(f"{spec.name}: training diverged: 10 consecutive iterations skipped (last: {skipped}); run directory {run.path}")
+                raise RunError(f"{spec.name}: training diverged: {MAX_CONSECUTIVE_SKIPS} consecutive iterations skipped (last: {step.skipped}); run directory {run.path}")
         else:
             consecutive_bad = 0
             last_loss = row["loss"]
@@ -231,16 +246,20 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
             run.append_metrics(row)
         progress(it + 1, row)
         if spec.log.rollouts and (it % spec.log.every == 0 or it == its - 1):
-            mlog = log_rollouts(exp, traj, J.detach(), run.mcap, metadata, f"train/it{it}", spec.log.rollouts, mlog)
+            mlog = log_rollouts(exp, step.traj, step.J.detach(), run.mcap, metadata, f"train/it{it}", spec.log.rollouts, mlog)
         if (it + 1) % spec.train.checkpoint_every == 0:
             save_checkpoint(it + 1)
     save_checkpoint(max(its, start))
     if its == 0 or start >= its:
         with torch.no_grad():
             T = spec.objective.horizon
-            batch = sample_batch(spec, exp.plant, n_plants=spec.train.plants, n_rollouts=n_roll, T=T, gen=gen, dtype=dtype)
+            batch = sample_batch(spec, exp.plant, n_plants=spec.train.plants, n_rollouts=batches.n_rollouts, T=T, gen=gen, dtype=exp.dtype)
             L, J, traj, _ = batch_loss(exp, batch, T)
             last_loss = float(L)
             if spec.log.rollouts and not run.mcap.exists():
                 log_rollouts(exp, traj, J, run.mcap, metadata, "train/final", spec.log.rollouts)
     return TrainResult(run_dir=run.path, final_loss=last_loss, wall_s=time.perf_counter() - t0, iterations=its, notes=notes[-5:])
+
+
+__all__ = ["SMALL_THETA", "StepResult", "TrainResult", "batch_loss", "horizon_at", "log_rollouts", "lr_factor",
+           "make_optimizer", "package_versions", "run_training", "train_step"]

@@ -5,9 +5,15 @@ import pytest
 import torch
 
 from e2eqp_cli import risk
-from e2eqp_cli.spec.types import RiskOp
+from e2eqp_cli.objective import gain_ratio
 
 J = np.array([0.3, 1.7, 0.9, 2.4, 0.1, 1.2, 3.3, 0.8])
+
+
+def RiskOp(kind: str = "mean", **kw):
+    """The registered spec model of a risk operator."""
+    return risk.RISKS[kind].spec(kind=kind, **kw)
+
 
 
 def test_mean_max():
@@ -80,7 +86,7 @@ def test_gradcheck(op):
 def test_gain_ratio():
     e = torch.randn(50, 3, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     w = torch.randn(50, 3, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    G = risk.gain_ratio(e, w, discard=10)
+    G = gain_ratio(e, w, discard=10)
     ref = (e[10:] ** 2).sum((0, 2)) / (w[10:] ** 2).sum((0, 2))
     assert torch.allclose(G, ref, rtol=1e-14)
 

@@ -13,9 +13,64 @@ in prediction form (it corrects with y_t), the history appends y_{t+1}.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
 import torch
+from pydantic import Field
 
 from e2eqp_cli.errors import SpecError
+from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
+
+
+@dataclass(frozen=True)
+class EstimatorKind:
+    """A registered estimator: its spec model, what it feeds the policy (`state`, `estimate`,
+    `history`), and `build(spec, plant, policy, dtype)`."""
+
+    name: str
+    spec: type
+    obs_kind: str
+    build: Callable
+
+
+ESTIMATORS: dict[str, EstimatorKind] = {}
+
+
+def register_estimator(name: str, spec: type, obs_kind: str, build: Callable) -> None:
+    ESTIMATORS[name] = EstimatorKind(name, spec, obs_kind, build)
+    from e2eqp_cli.spec import registry
+
+    registry.changed()
+
+
+def build_estimator(spec, plant, policy, dtype=torch.float64):
+    return ESTIMATORS[spec.kind].build(spec, plant, policy, dtype)
+
+
+class NoEstimatorSpec(Strict):
+    """The policy sees the plant state."""
+
+    kind: Literal["none"] = "none"
+
+
+class LuenbergerSpec(Strict):
+    """[x; c]⁺ = [[A, E], [0, I]][x; c] + [B; 0]u + [L_x; L_c](y − ŷ), E = [0; dt·I]."""
+
+    kind: Literal["luenberger"]
+    L_x: Matrix = Field(0.5, description="initial state-correction gain (scalar, diagonal or matrix)")
+    L_c: Matrix = Field(1.0, description="initial disturbance-correction gain")
+    learn: bool = True
+    measurement_noise: Annotated[float, Field(ge=0)] = Field(0.0, description="std of noise on y")
+
+
+class HistorySpec(Strict):
+    """The last T_ini inputs and outputs (for DeePC)."""
+
+    kind: Literal["history"]
+    T_ini: PositiveInt = 4
+    measurement_noise: Annotated[float, Field(ge=0)] = 0.0
 
 
 class NoEstimator(torch.nn.Module):
@@ -140,3 +195,38 @@ class HistoryEstimator(torch.nn.Module):
 
     def learnable(self):
         return {}
+
+
+# --------------------------------------------------------------------------------- builders
+def _build_luenberger(spec, plant, policy, dtype):
+    model = policy.prediction_model()
+    if model is None:
+        raise SpecError(
+            f"estimator.kind: luenberger needs a model-based policy (mpc); `{policy.structure}` has no prediction model"
+        )
+    A, B, idx = model.A, model.B, list(model.state_idx)
+    n = A.shape[0]
+    names = [plant.state_names[i] for i in idx]
+    C = torch.zeros(plant.ny, n, dtype=dtype)
+    for r, out_name in enumerate(plant.output_names):
+        if out_name not in names:
+            raise SpecError(
+                f"estimator.kind: luenberger: the plant output `{out_name}` is not a state of the policy's model ({', '.join(names)})"
+            )
+        C[r, names.index(out_name)] = 1.0
+    x_op = torch.as_tensor(model.x_op, dtype=dtype)
+    return LuenbergerEstimator(spec, A, B, C, model.E.to(dtype), x_op, model.u_op, C @ x_op, idx, dtype)
+
+
+def _build_history(spec, plant, policy, dtype):
+    pol_T = getattr(policy, "T_ini", spec.T_ini)
+    if pol_T != spec.T_ini:
+        raise SpecError(f"estimator.T_ini ({spec.T_ini}) must equal policy.T_ini ({pol_T})")
+    u_op = getattr(policy, "u_op", None)
+    u0 = torch.zeros(plant.nu, dtype=dtype) if u_op is None else torch.as_tensor(u_op, dtype=dtype)
+    return HistoryEstimator(spec, u0, dtype)
+
+
+register_estimator("none", NoEstimatorSpec, "state", lambda spec, plant, policy, dtype: NoEstimator())
+register_estimator("luenberger", LuenbergerSpec, "estimate", _build_luenberger)
+register_estimator("history", HistorySpec, "history", _build_history)

@@ -135,8 +135,8 @@ def step_seconds(exps: dict, T: int = 40, reps: int = 5) -> dict:
     on one fixed batch so that both see the same machine load."""
     import time
 
+    from e2eqp_cli.objective import batch_loss
     from e2eqp_cli.sampling import sample_batch
-    from e2eqp_cli.train import batch_loss
 
     e0 = next(iter(exps.values()))
     b = sample_batch(e0.spec, e0.plant, n_plants=1, n_rollouts=e0.spec.train.rollouts, T=T,

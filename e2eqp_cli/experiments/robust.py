@@ -91,8 +91,8 @@ def gain_history(run_dir: Path, exp, every: int = 1) -> tuple[list[int], np.ndar
 def sampled_objective(exp, spec) -> tuple[float, np.ndarray]:
     """The training objective L = ρ_p(ρ_w(J)) at the experiment's current θ on the training batch
     (the first batch the trainer draws from the spec's seed) and the per-rollout J (n_plants, M)."""
+    from e2eqp_cli.objective import batch_loss
     from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
-    from e2eqp_cli.train import batch_loss
 
     gen = torch.Generator().manual_seed(spec.seed)
     T = spec.objective.horizon

@@ -14,6 +14,16 @@ from e2eqp_cli.plants.quadrotor import Quadrotor
 PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrator, MassSpringDamper, CartPole, Lander, Quadrotor)}
 
 
+def register_plant(cls: type[Plant]) -> type[Plant]:
+    """Register a plant class under its `name` (usable as a decorator); the schema's plant kinds,
+    "did you mean" and `validate --explain` read `PLANTS`."""
+    PLANTS[cls.name] = cls
+    from e2eqp_cli.spec import registry
+
+    registry.changed()
+    return cls
+
+
 def get_plant_class(name: str) -> type[Plant]:
     """The plant class registered as `name`; unknown names raise SpecError with a suggestion."""
     try:
@@ -30,4 +40,4 @@ def make_plant(name: str, params: dict | PlantParams | None = None) -> Plant:
     return get_plant_class(name)(params)
 
 
-__all__ = ["PLANTS", "Plant", "ContinuousPlant", "PlantParams", "get_plant_class", "make_plant"]
+__all__ = ["PLANTS", "register_plant", "Plant", "ContinuousPlant", "PlantParams", "get_plant_class", "make_plant"]

@@ -1,5 +1,9 @@
 """QP policy structures, one module each, registered by name in `STRUCTURES`.
 
+A structure is one file: its spec model (`*Spec`, the YAML `policy:` section whose `structure`
+field is a Literal of its name), its torch module, and one `register_structure(name, spec,
+build)` call, where `build(spec, ctx: BuildContext)` returns the module. The schema's `policy`
+union, `validate --explain` and "did you mean" come from this registry.
 `make_policy(policy_spec, plant, obs_kind=..., base_dir=...)` builds the torch module a rollout
 calls as ``u, info = policy(obs, warm_start)``.
 """
@@ -7,32 +11,57 @@ calls as ``u, info = policy(obs, warm_start)``.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import torch
 
 from e2eqp_cli.errors import SpecError, did_you_mean
-from e2eqp_cli.policies.base import CvxpyForm, Policy, QPData, QPPolicy
-
-# structure -> "module:Class", imported on first use
-STRUCTURES: dict[str, str] = {
-    "projection": "e2eqp_cli.policies.projection:ProjectionPolicy",
-    "mlp": "e2eqp_cli.policies.mlp:MLPPolicy",
-    "mpc": "e2eqp_cli.policies.mpc:MPCPolicy",
-    "linear_gain": "e2eqp_cli.policies.linear_gain:LinearGainPolicy",
-    "deepc": "e2eqp_cli.policies.deepc:DeePCPolicy",
-    "cvxpy": "e2eqp_cli.policies.cvxpy_qp:CvxpyQPPolicy",
-}
+from e2eqp_cli.policies.base import (
+    BuildContext,
+    CvxpyForm,
+    Policy,
+    PredictionModel,
+    QPData,
+    QPPolicy,
+)
 
 
-def get_structure(name: str) -> type[Policy]:
-    """The policy class registered as `name`; unknown names raise SpecError with a suggestion."""
+@dataclass(frozen=True)
+class StructureKind:
+    name: str
+    spec: type
+    build: Callable  # (spec, ctx: BuildContext) -> Policy
+    example: tuple | None = None  # (policy section, estimator section) on the double integrator, for the contract test
+
+
+STRUCTURES: dict[str, StructureKind] = {}
+
+#: the structures shipped with the package, imported (and so registered) with it
+BUILTIN = ("projection", "mlp", "mpc", "linear_gain", "deepc", "cvxpy_qp")
+
+
+def register_structure(name: str, spec: type, build: Callable, example: tuple | None = None) -> None:
+    """Register a QP structure: `spec` its strict pydantic model, `build(spec, ctx)` its module,
+    `example` a (policy, estimator) section pair the contract test builds on the double integrator."""
+    STRUCTURES[name] = StructureKind(name, spec, build, example)
+    from e2eqp_cli.spec import registry
+
+    registry.changed()
+
+
+def _known(name: str) -> StructureKind:
     if name not in STRUCTURES:
         known = list(STRUCTURES)
         raise SpecError(f"unknown policy structure `{name}`; known: {', '.join(known)}.{did_you_mean(str(name), known)}")
-    mod, cls = STRUCTURES[name].split(":")
-    return getattr(importlib.import_module(mod), cls)
+    return STRUCTURES[name]
+
+
+def get_structure(name: str) -> StructureKind:
+    """The structure registered as `name`; unknown names raise SpecError with a suggestion."""
+    return _known(name)
 
 
 def make_policy(
@@ -46,11 +75,12 @@ def make_policy(
     loss=None,
     family=None,
     generator: torch.Generator | None = None,
+    randomize: dict | None = None,
 ) -> Policy:
     """Build the policy a spec's `policy` section describes.
 
     Args:
-        policy_spec: one of the spec's policy models (`ProjectionPolicy`, `MPCPolicy`, ...).
+        policy_spec: one of the registered spec models (`ProjectionSpec`, `MPCSpec`, ...).
         plant: the plant (names, sizes, linearization, operating points, input bounds).
         obs_kind: what the rollout feeds: the plant state, an estimate
             [x̂ (model coordinates); ĉ], or the input/output history.
@@ -59,24 +89,25 @@ def make_policy(
         history: T_ini of the history estimator (DeePC checks it matches its own T_ini).
         loss: the objective's loss spec; a `linear_gain` with K: lqr/hinf takes its weights from it
             (identity when None).
-        family: plant family [(A_i, B_i), ...] for a `linear_gain` with K: lmi.
+        family: plant family [(A_i, B_i), ...] for a `linear_gain` with K: lmi (default: the
+            vertices of `randomize`).
         generator: random generator for the initial weights of projection/mlp.
+        randomize: the plant's randomized parameters (the family a design may need).
     """
-    if obs_kind not in ("state", "estimate", "history"):
-        raise SpecError(f"obs_kind must be one of state, estimate, history; got `{obs_kind}`")
-    cls = get_structure(policy_spec.structure)
-    kw = dict(obs_kind=obs_kind, dtype=dtype)
-    s = policy_spec.structure
-    if s in ("projection", "mlp"):
-        kw["generator"] = generator
-    elif s == "linear_gain":
-        kw["loss"] = loss
-        kw["family"] = family
-    elif s == "deepc":
-        kw["history"] = history
-    elif s == "cvxpy":
-        kw["base_dir"] = Path(base_dir)
-    return cls(policy_spec, plant, **kw)
+    ctx = BuildContext(plant=plant, obs_kind=obs_kind, base_dir=Path(base_dir), dtype=dtype, history=history,
+                       loss=loss, generator=generator, randomize=randomize, family_override=family)
+    return build_policy(policy_spec, ctx)
 
 
-__all__ = ["STRUCTURES", "Policy", "QPPolicy", "QPData", "CvxpyForm", "make_policy", "get_structure"]
+def build_policy(policy_spec, ctx: BuildContext) -> Policy:
+    """The policy of a spec's `policy` section in a construction context."""
+    if ctx.obs_kind not in ("state", "estimate", "history"):
+        raise SpecError(f"obs_kind must be one of state, estimate, history; got `{ctx.obs_kind}`")
+    return _known(policy_spec.structure).build(policy_spec, ctx)
+
+
+for _m in BUILTIN:
+    importlib.import_module(f"e2eqp_cli.policies.{_m}")
+
+__all__ = ["STRUCTURES", "BuildContext", "Policy", "PredictionModel", "QPPolicy", "QPData", "CvxpyForm",
+           "build_policy", "get_structure", "make_policy", "register_structure"]

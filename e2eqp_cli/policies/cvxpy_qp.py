@@ -13,12 +13,33 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
+from pydantic import Field, field_validator
 
 from e2eqp_cli.errors import SpecError, did_you_mean
-from e2eqp_cli.policies.base import CvxpyForm, QPData, QPPolicy
+from e2eqp_cli.policies.base import CvxpyForm, PolicySpecBase, QPData, QPPolicy
+from e2eqp_cli.spec.types import Matrix
+
+
+class CvxpySpec(PolicySpecBase):
+    """A user's DPP QP in cvxpy: `problem: path/to/file.py:function` returning
+    (problem, {name: Parameter}, output Variable)."""
+
+    structure: Literal["cvxpy"]
+    problem: str = Field(description="`path/to/file.py:function`, relative to the spec file")
+    theta: list[str] = Field(description="cvxpy parameter names that are learned")
+    observation: list[str] = Field(description="cvxpy parameter names filled from the observation, in order")
+    init: dict[str, Matrix] = Field(default_factory=dict, description="initial values of the θ parameters")
+
+    @field_validator("problem")
+    @classmethod
+    def _ref(cls, v: str) -> str:
+        if ":" not in v or not v.split(":", 1)[0].endswith(".py"):
+            raise ValueError(f"expected `path/to/file.py:function`, got `{v}`")
+        return v
 
 Tensor = torch.Tensor
 
@@ -170,3 +191,13 @@ class CvxpyQPPolicy(QPPolicy):
             f"  u = the output variable `{self.out_var.name()}`",
             "  problem: " + str(self.problem).replace("\n", "\n    "),
         ])
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("cvxpy", CvxpySpec, lambda spec, ctx: CvxpyQPPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, base_dir=Path(ctx.base_dir)))
+
+
+_register()

@@ -23,14 +23,18 @@ with zero-mean excitation; no operating-point offset).
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
+    BoundsSpec,
     CvxpyForm,
     PDWeight,
+    PolicySpecBase,
     QPData,
     QPPolicy,
     as_matrix,
@@ -38,6 +42,30 @@ from e2eqp_cli.policies.base import (
     reference_vector,
     resolve_input_bounds,
 )
+from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
+
+
+class DeePCDataSpec(Strict):
+    length: PositiveInt = Field(200, description="samples of the exciting experiment")
+    excitation: Literal["prbs", "gaussian", "uniform"] = "prbs"
+    amplitude: Annotated[float, Field(gt=0)] = 1.0
+    noise_std: Annotated[float, Field(ge=0)] = 0.0
+    seed: int = 0
+
+
+class DeePCSpec(PolicySpecBase):
+    """Data-enabled predictive control from Hankel matrices of generated input-output data."""
+
+    structure: Literal["deepc"]
+    T_ini: PositiveInt = 4
+    horizon: PositiveInt = 10
+    data: DeePCDataSpec = Field(default_factory=DeePCDataSpec)
+    Q: Matrix = 1.0
+    R: Matrix = 0.1
+    lambda_g: Annotated[float, Field(gt=0)] = 1.0
+    lambda_y: Annotated[float, Field(gt=0)] = 1e3
+    reference: list[float] | None = None
+    input_bounds: BoundsSpec | None = None
 
 Tensor = torch.Tensor
 PARAMS = ["Q", "R", "lambda_g", "lambda_y"]
@@ -225,3 +253,13 @@ class DeePCPolicy(QPPolicy):
             f"  data: {d['length']} samples ({d['excitation']}), {d['columns']} Hankel columns, rank {d['data_rank']} "
             f"(LTI: {d['lti_rank']}), σ_max {d['sv_max']:.3g}, σ_min {d['sv_min']:.3g}",
         ])
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("deepc", DeePCSpec, lambda spec, ctx: DeePCPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, history=ctx.history))
+
+
+_register()

@@ -13,11 +13,29 @@ solves in closed form (no solver call); `to_cvxpy` states that QP.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
 
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.policies.base import CvxpyForm, QPData, QPPolicy, as_matrix, as_rect, pick_learned
+from e2eqp_cli.policies.base import (
+    CvxpyForm,
+    PolicySpecBase,
+    QPData,
+    QPPolicy,
+    as_matrix,
+    as_rect,
+    pick_learned,
+)
+from e2eqp_cli.spec.types import Matrix
+
+
+class LinearGainSpec(PolicySpecBase):
+    """u = −K x with K from a baseline (lqr, hinf, lmi) or given."""
+
+    structure: Literal["linear_gain"]
+    K: Matrix | Literal["lqr", "hinf", "lmi"] = "lqr"
 
 Tensor = torch.Tensor
 
@@ -107,3 +125,14 @@ class LinearGainPolicy(QPPolicy):
             f"  as a QP: z* = argmin ½‖z + K x‖² ({self.nu} variables, no constraints; solved in closed form)\n"
             f"  K = {np.array2string(self.K.detach().numpy(), precision=4)}"
         )
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("linear_gain", LinearGainSpec, lambda spec, ctx: LinearGainPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, loss=ctx.loss,
+        family=ctx.family() if spec.K == "lmi" else None))
+
+
+_register()

@@ -3,10 +3,18 @@ projection QP is equivalent to. Same parameter layout as `projection` (copy the 
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 
 from e2eqp_cli.policies.base import Policy
-from e2eqp_cli.policies.projection import OneHiddenLayer
+from e2eqp_cli.policies.projection import OneHiddenLayer, ProjectionSpec
+
+
+class MLPSpec(ProjectionSpec):
+    """u = W2 relu(W1 x + b1) + b2, same parameter layout as `projection`."""
+
+    structure: Literal["mlp"]  # type: ignore[assignment]
 
 Tensor = torch.Tensor
 
@@ -27,3 +35,13 @@ class MLPPolicy(OneHiddenLayer, Policy):
             f"mlp (no QP): u = s·(W2 relu(W1 φ(x) + b1) + b2), hidden width {self.hidden}\n  "
             + self._layout_text()
         )
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("mlp", MLPSpec, lambda spec, ctx: MLPPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, generator=ctx.generator))
+
+
+_register()

@@ -30,23 +30,81 @@ subtracted); `estimate` → [x̂ (n, model coordinates); ĉ (nc)] from the distu
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+from pydantic import Field, model_validator
 
 from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.policies.base import (
+    BoundsSpec,
     CvxpyForm,
     PDWeight,
+    PolicySpecBase,
+    PredictionModel,
     QPData,
     QPPolicy,
     as_matrix,
     as_rect,
+    disturbance_input_matrix,
     pick_learned,
     reference_vector,
     resolve_input_bounds,
     state_indices,
 )
+from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
+
+
+class ModelSpec(Strict):
+    """Prediction model of a model-based QP: given matrices, or the plant's linearization at a
+    named operating point (optionally a named reduced model of the plant, e.g. the lander's rigid
+    body), restricted to a subset of state coordinates."""
+
+    source: Literal["plant", "matrices"] = "plant"
+    operating_point: str | None = Field(None, description="named operating point of the plant")
+    reduced: str | None = Field(None, description="a reduced model the plant provides (e.g. `rigid`, `hover`)")
+    states: list[str] | None = Field(None, description="plant state names kept in the model (default: all)")
+    A: Matrix | None = None
+    B: Matrix | None = None
+    learn: list[Literal["A", "B"]] = Field(default_factory=list, description="model matrices that are learned")
+
+    @model_validator(mode="after")
+    def _check(self) -> ModelSpec:
+        if self.source == "matrices" and (self.A is None or self.B is None):
+            raise ValueError("source: matrices needs A and B")
+        return self
+
+
+class CostSpec(Strict):
+    """Initial QP cost weights. Q, R, P: scalar, diagonal list or full matrix; P may be `dare`."""
+
+    Q: Matrix = 1.0
+    R: Matrix = 1.0
+    P: Matrix | Literal["dare", "Q"] = "dare"
+    parametrization: Literal["log_diag", "cholesky"] = Field(
+        "log_diag", description="positive-definite parametrization of learned weights"
+    )
+
+
+class SoftStateBoundsSpec(Strict):
+    states: list[str]
+    lo: list[float]
+    hi: list[float]
+    slack_weight: Annotated[float, Field(gt=0)] = 1e3
+
+
+class MPCSpec(PolicySpecBase):
+    """Condensed trajectory-optimization QP over the horizon N on a linear model."""
+
+    structure: Literal["mpc"]
+    horizon: PositiveInt = Field(10, description="MPC horizon N (steps)")
+    model: ModelSpec = Field(default_factory=ModelSpec)
+    cost: CostSpec = Field(default_factory=CostSpec)
+    input_bounds: BoundsSpec | None = None
+    state_bounds: SoftStateBoundsSpec | None = None
+    reference: list[float] | None = Field(None, description="set-point in model coordinates (default 0)")
+    disturbance_input: bool = Field(False, description="offset-free: the estimator's disturbance enters the prediction")
 
 Tensor = torch.Tensor
 
@@ -167,8 +225,7 @@ class MPCPolicy(QPPolicy):
         self.n_obs = plant.nx if obs_kind == "state" else n + nc
         self.register_buffer("x_op", x_op)
         self.register_buffer("u_op", u_op)
-        E = torch.zeros(n, nc, dtype=dtype)
-        E[n - nc:] = plant.dt * torch.eye(nc, dtype=dtype)
+        E = disturbance_input_matrix(n, plant.dt, dtype)
         self.register_buffer("E", E)
 
         model_learn = list(spec.model.learn)
@@ -425,6 +482,10 @@ class MPCPolicy(QPPolicy):
             cons.append(s >= 0)
         return CvxpyForm(cp.Problem(cp.Minimize(cost), cons), obs, z, theta)
 
+    def prediction_model(self) -> PredictionModel:
+        return PredictionModel(A=self.A.detach(), B=self.B.detach(), E=self.E, x_op=self.x_op, u_op=self.u_op,
+                               state_idx=list(self.state_idx))
+
     def describe(self) -> str:
         N, n, nu, nb = self.N, self.n, self.nu, self.nb
         learned = ", ".join(self.learn_names) or "(none)"
@@ -450,4 +511,12 @@ class MPCPolicy(QPPolicy):
         return "\n".join(lines)
 
 
-__all__ = ["MPCPolicy", "condense", "dare", "resolve_model", "steady_state_target", "did_you_mean"]
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("mpc", MPCSpec, lambda spec, ctx: MPCPolicy(spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype))
+
+
+_register()
+
+__all__ = ["MPCPolicy", "MPCSpec", "condense", "dare", "resolve_model", "steady_state_target", "did_you_mean"]

@@ -11,18 +11,33 @@ solution is relu(W1 φ + b1), hence the `mlp` structure (same parameter layout) 
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal
 
 import torch
+from pydantic import Field
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
+    BoundsSpec,
     CvxpyForm,
     FeatureMap,
+    PolicySpecBase,
     QPData,
     QPPolicy,
     pick_learned,
     resolve_input_bounds,
 )
+from e2eqp_cli.spec.types import PositiveInt
+
+
+class ProjectionSpec(PolicySpecBase):
+    """z* = argmin_{z≥0} ½‖z − (W1 x + b1)‖², u = W2 z* + b2 (≡ one-hidden-layer ReLU)."""
+
+    structure: Literal["projection"]
+    hidden: PositiveInt = 64
+    init_scale: Annotated[float, Field(gt=0)] = 1.0
+    output_scale: Annotated[float, Field(gt=0)] = Field(1.0, description="u = output_scale·(W2 z + b2)")
+    input_bounds: BoundsSpec | None = Field(None, description="clip the action to these bounds (saturation)")
 
 Tensor = torch.Tensor
 LAYER_PARAMS = ["W1", "b1", "W2", "b2"]
@@ -122,3 +137,13 @@ class ProjectionPolicy(OneHiddenLayer, QPPolicy):
             f"  q = −(W1 φ(x) + b1) depends on θ (W1, b1) and on the observation\n"
             f"  u = C z* + d with C = s·W2, d = s·b2 (θ)\n  " + self._layout_text()
         )
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("projection", ProjectionSpec, lambda spec, ctx: ProjectionPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, generator=ctx.generator))
+
+
+_register()

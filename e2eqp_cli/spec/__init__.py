@@ -1,6 +1,14 @@
-"""Spec schema and loading (torch-free at import time)."""
+"""Spec schema and loading: the models of `schema` (generated from the registries) and `load_spec`."""
 
 from e2eqp_cli.spec.loader import LoadedSpec, load_spec, resolved_yaml
-from e2eqp_cli.spec.schema import Spec
+
+
+def __getattr__(name: str):
+    if name == "Spec":  # the model of the registries as they are now
+        from e2eqp_cli.spec.schema import current
+
+        return current()
+    raise AttributeError(name)
+
 
 __all__ = ["LoadedSpec", "Spec", "load_spec", "resolved_yaml"]

@@ -7,7 +7,7 @@ import typing
 from pydantic import BaseModel
 from pydantic_core import PydanticUndefined
 
-from e2eqp_cli.spec.schema import Spec
+from e2eqp_cli.spec.schema import current
 
 
 def _models(ann: typing.Any) -> list[type[BaseModel]]:
@@ -47,9 +47,21 @@ def explain_schema() -> str:
                 if sub is not model and sub.__name__ not in ("Distribution",):
                     walk(sub, f"{prefix}{name}.", depth + 1)
 
-    walk(Spec, "", 0)
+    walk(current(), "", 0)
+    from e2eqp_cli.disturbances import DISTURBANCES
+    from e2eqp_cli.estimators import ESTIMATORS
+    from e2eqp_cli.metrics import METRICS
+    from e2eqp_cli.objective import LOSSES
     from e2eqp_cli.plants import PLANTS
+    from e2eqp_cli.policies import STRUCTURES
+    from e2eqp_cli.risk import RISKS
 
+    lines.append("")
+    lines.append("registered kinds (each from its registry):")
+    for what, reg in (("policy.structure", STRUCTURES), ("estimator.kind", ESTIMATORS), ("disturbance.kind", DISTURBANCES),
+                      ("objective.loss.kind", LOSSES), ("objective.over_*.kind", RISKS)):
+        lines.append(f"  {what}: " + ", ".join(f"{k} ({_first_line(v.spec)})" for k, v in reg.items()))
+    lines.append("  eval.metrics: " + ", ".join(f"{k} ({m.description})" for k, m in METRICS.items()))
     lines.append("")
     lines.append("plant kinds and their params:")
     for kind, cls in sorted(PLANTS.items()):
@@ -59,3 +71,7 @@ def explain_schema() -> str:
     lines.append("")
     lines.append("distributions: a number, {uniform: [lo, hi]}, {normal: [mean, std]}, {loguniform: [lo, hi]}, {choice: [...]}")
     return "\n".join(lines)
+
+
+def _first_line(model: type) -> str:
+    return ((model.__doc__ or "").strip().splitlines() or [""])[0].rstrip(".")

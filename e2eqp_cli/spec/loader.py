@@ -11,7 +11,7 @@ import yaml
 from pydantic import ValidationError
 
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.schema import Spec
+from e2eqp_cli.spec import schema
 from e2eqp_cli.spec.types import PathError
 
 
@@ -19,7 +19,7 @@ from e2eqp_cli.spec.types import PathError
 class LoadedSpec:
     """A validated spec with where it came from."""
 
-    spec: Spec
+    spec: Any
     path: Path | None
     raw: dict[str, Any]
     text: str
@@ -178,7 +178,7 @@ def _allowed_fields(loc: tuple) -> str:
     """The known keys of the section that holds an unknown key, with a suggestion."""
     from e2eqp_cli.errors import did_you_mean
 
-    model: Any = Spec
+    model: Any = schema.current()
     for p in loc[:-1]:
         if isinstance(p, int):
             continue
@@ -232,7 +232,7 @@ def load_spec(path: str | Path | None = None, overrides: list[str] | None = None
     merged, touched = apply_overrides(raw, overrides)
     lines = _Lines(text)
     try:
-        spec = Spec.model_validate(merged)
+        spec = schema.current().model_validate(merged)
     except ValidationError as exc:
         raise SpecError(format_validation(exc, merged, lines, source, touched)) from None
     return LoadedSpec(spec=spec, path=Path(path) if path is not None else None, raw=merged, text=text, overrides=overrides)
@@ -251,7 +251,7 @@ def _repr_list(dumper: yaml.SafeDumper, data: list):
 _Dumper.add_representer(list, _repr_list)
 
 
-def resolved_yaml(spec: Spec) -> str:
+def resolved_yaml(spec: Any) -> str:
     """The spec with every default filled in, as YAML."""
     data = spec.model_dump(mode="json")
     return yaml.dump(data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=100)

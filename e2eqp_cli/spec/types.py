@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer
 
 DIST_KINDS = ("uniform", "normal", "choice", "loguniform")
 
@@ -150,35 +150,3 @@ Matrix = Annotated[float | list[float] | list[list[float]], BeforeValidator(_par
 
 PositiveInt = Annotated[int, Field(gt=0)]
 NonNegInt = Annotated[int, Field(ge=0)]
-
-
-class RiskOp(Strict):
-    """A risk operator over a set of rollout losses: mean, max, entropic(beta), cvar(alpha),
-    trapezoid_mean (normalized trapezoid weights over an ordered bank, e.g. frequencies)."""
-
-    kind: Literal["mean", "max", "entropic", "cvar", "trapezoid_mean"] = Field(
-        "mean", description="aggregation over the group of rollouts"
-    )
-    beta: float | None = Field(None, description="entropic risk parameter β > 0 (β→0: mean, β→∞: max)")
-    alpha: float | None = Field(None, description="CVaR level α in (0, 1]: mean of the worst α fraction")
-
-    @model_validator(mode="before")
-    @classmethod
-    def _shorthand(cls, v: Any) -> Any:
-        if isinstance(v, str):
-            return {"kind": v}
-        return v
-
-    @model_validator(mode="after")
-    def _check(self) -> RiskOp:
-        if self.kind == "entropic":
-            if self.beta is None or not self.beta > 0:
-                raise ValueError("entropic risk needs beta > 0 (e.g. {kind: entropic, beta: 1.0})")
-        elif self.beta is not None:
-            raise ValueError(f"beta is only allowed with kind: entropic, not {self.kind}")
-        if self.kind == "cvar":
-            if self.alpha is None or not (0 < self.alpha <= 1):
-                raise ValueError("cvar needs alpha in (0, 1] (e.g. {kind: cvar, alpha: 0.1})")
-        elif self.alpha is not None:
-            raise ValueError(f"alpha is only allowed with kind: cvar, not {self.kind}")
-        return self

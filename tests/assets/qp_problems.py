@@ -64,3 +64,12 @@ def no_value():
 def bad_return():
     u = cp.Variable(2)
     return cp.Problem(cp.Minimize(cp.sum_squares(u)))
+
+
+def di_box():
+    """For the double integrator (x (2,), u (1,)): min (u − p)² + u (x₀ + x₁) s.t. |u| ≤ 1, θ = p."""
+    x = cp.Parameter(2, name="x")
+    p = cp.Parameter(1, name="p", value=np.zeros(1))
+    u = cp.Variable(1, name="u")
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - p) + u @ (np.ones((1, 2)) @ x)), [u <= 1, u >= -1])
+    return prob, {"x": x, "p": p}, u

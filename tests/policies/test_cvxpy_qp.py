@@ -14,8 +14,8 @@ from torch.func import functional_call
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
 from e2eqp_cli.policies.base import QPData
+from e2eqp_cli.policies.cvxpy_qp import CvxpySpec as CvxpyPolicy
 from e2eqp_cli.qp.compile import compile_qp
-from e2eqp_cli.spec.schema import CvxpyPolicy
 
 ASSETS = Path(__file__).parent.parent / "assets"
 

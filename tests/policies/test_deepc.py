@@ -10,7 +10,8 @@ from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
-from e2eqp_cli.spec.schema import DeePCPolicy, MPCPolicy
+from e2eqp_cli.policies.deepc import DeePCSpec as DeePCPolicy
+from e2eqp_cli.policies.mpc import MPCSpec as MPCPolicy
 
 
 def deepc(plant, **kw):

@@ -8,9 +8,11 @@ from policy_helpers import double_integrator, ref_solve
 from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
+from e2eqp_cli.objective import GainRatioLossSpec as GainRatioLoss
+from e2eqp_cli.objective import QuadraticLossSpec as QuadraticLoss
 from e2eqp_cli.plants import make_plant
 from e2eqp_cli.policies import make_policy
-from e2eqp_cli.spec.schema import GainRatioLoss, LinearGainPolicy, QuadraticLoss
+from e2eqp_cli.policies.linear_gain import LinearGainSpec as LinearGainPolicy
 
 
 def lg(plant, **kw):

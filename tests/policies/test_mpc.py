@@ -11,7 +11,7 @@ from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
-from e2eqp_cli.spec.schema import MPCPolicy
+from e2eqp_cli.policies.mpc import MPCSpec as MPCPolicy
 
 
 def mpc(plant, obs_kind="state", **kw):

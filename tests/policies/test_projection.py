@@ -9,7 +9,8 @@ from policy_helpers import LinPlant, double_integrator, needs_solver, ref_solve
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
-from e2eqp_cli.spec.schema import MLPPolicy, ProjectionPolicy
+from e2eqp_cli.policies.mlp import MLPSpec as MLPPolicy
+from e2eqp_cli.policies.projection import ProjectionSpec as ProjectionPolicy
 
 
 def cartpole_like():

@@ -16,9 +16,11 @@ import torch
 
 from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.logs.mcap import read_mcap
+from e2eqp_cli.logs.rollouts import log_rollouts
+from e2eqp_cli.objective import batch_loss
 from e2eqp_cli.sampling import sample_batch
 from e2eqp_cli.spec import load_spec
-from e2eqp_cli.train import batch_loss, log_rollouts, run_training
+from e2eqp_cli.train import run_training
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEC = ROOT / "tests" / "assets" / "di_projection.yaml"
@@ -141,9 +143,9 @@ def test_constrained_mpc_trains_below_threshold(tmp_path):
 
 def test_nan_guard_skips_the_step_and_keeps_parameters(tmp_path, monkeypatch):
     """A non-finite loss never trains on: the step is skipped, θ kept, the lr halved, and it is said."""
-    from e2eqp_cli import rollout as ro
+    from e2eqp_cli import objective as ob
 
-    real = ro.Loss.__call__
+    real = ob.QuadraticLoss.__call__
     calls = {"n": 0}
 
     def flaky(self, traj):
@@ -151,7 +153,7 @@ def test_nan_guard_skips_the_step_and_keeps_parameters(tmp_path, monkeypatch):
         J = real(self, traj)
         return J * float("nan") if calls["n"] in (3, 4) else J
 
-    monkeypatch.setattr(ro.Loss, "__call__", flaky)
+    monkeypatch.setattr(ob.QuadraticLoss, "__call__", flaky)
     res = run_training(load_spec(SPEC, ["train.iterations=6", "log.rollouts=0"]), tmp_path)
     rows = metrics(res.run_dir)
     assert [r.get("skipped") for r in rows][2:4] == ["non-finite loss", "non-finite loss"]
@@ -162,10 +164,10 @@ def test_nan_guard_skips_the_step_and_keeps_parameters(tmp_path, monkeypatch):
 
 
 def test_divergence_is_a_failed_run(tmp_path, monkeypatch):
-    from e2eqp_cli import rollout as ro
+    from e2eqp_cli import objective as ob
     from e2eqp_cli.errors import RunError
 
-    monkeypatch.setattr(ro.Loss, "__call__", lambda self, traj: traj.x[-1, :, 0] * float("nan"))
+    monkeypatch.setattr(ob.QuadraticLoss, "__call__", lambda self, traj: traj.x[-1, :, 0] * float("nan"))
     with pytest.raises(RunError, match="training diverged: 10 consecutive iterations skipped"):
         run_training(load_spec(SPEC, ["train.iterations=20", "log.rollouts=0"]), tmp_path)
 
@@ -233,3 +235,41 @@ def test_rollout_scope_is_reentrant_and_keyed_by_grad_mode():
         with torch.no_grad():
             assert pol.scoped("k", make) is not a and len(made) == 2
     assert pol.scoped("k", make) is not a and len(made) == 3  # outside: never cached
+
+
+FIXED_BATCH_SPEC = """
+name: fixed_batch
+plant: {kind: double_integrator, params: {dt: 0.1}, randomize: {input_gain: {uniform: [0.7, 1.3]}}}
+initial_state: {states: {position: {uniform: [-1, 1]}, velocity: {uniform: [-1, 1]}}}
+policy: {structure: mpc, horizon: 5, cost: {Q: [1.0, 1.0], R: 1.0, P: [1.0, 1.0]}, learn: [Q, R, P]}
+objective: {horizon: 12, loss: {kind: quadratic, Q: 1.0, R: 1.0}, over_plants: {kind: entropic, beta: 1.0}}
+train: {iterations: 8, plants: 2, rollouts: 4, lr: 0.1, lr_schedule: cosine, checkpoint_every: 4}
+log: {rollouts: 0}
+"""
+
+
+@pytest.mark.parametrize("resample", [False, True])
+def test_resume_is_exact(tmp_path, resample):
+    """N iterations straight and N/2 + a kill + resume end at the same θ, with one fixed batch
+    (`train.resample: false`, where a resume used to draw a different batch) and with fresh ones."""
+    sets = [f"train.resample={str(resample).lower()}"]
+    straight = run_training(load_spec(None, sets, text=FIXED_BATCH_SPEC), tmp_path / "a")
+
+    class Kill(Exception):
+        pass
+
+    def kill_after_the_checkpoint(step, metrics):
+        if step == 6:  # the checkpoint of iteration 4 is written, iteration 5's row too
+            raise Kill
+
+    with pytest.raises(Kill):
+        run_training(load_spec(None, sets, text=FIXED_BATCH_SPEC), tmp_path / "b", progress=kill_after_the_checkpoint)
+    (run_dir,) = (tmp_path / "b" / "fixed_batch").iterdir()
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["iteration"] == 4
+    resumed = run_training(load_spec(None, sets, text=FIXED_BATCH_SPEC), tmp_path / "b", resume=run_dir)
+    a = torch.load(straight.run_dir / "checkpoint.pt", weights_only=False)["params"]
+    b = torch.load(resumed.run_dir / "checkpoint.pt", weights_only=False)["params"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), (k, a[k], b[k])
+    assert [r["loss"] for r in metrics(straight.run_dir)] == [r["loss"] for r in metrics(resumed.run_dir)]
