@@ -11,6 +11,8 @@ are that model's classes. Plant parameters are validated against the plant's own
 
 from __future__ import annotations
 
+import functools
+import operator
 from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
@@ -176,7 +178,7 @@ def _risk_shorthand(v: Any) -> Any:
 def _union(models: list[type], key: str) -> Any:
     if len(models) == 1:
         return models[0]
-    return Annotated[tuple(models), Field(discriminator=key)]
+    return Annotated[functools.reduce(operator.or_, models), Field(discriminator=key)]
 
 
 def _build() -> dict[str, type]:
