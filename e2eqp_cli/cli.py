@@ -129,7 +129,12 @@ def validate(
     bad = 0
     for path in specs:
         try:
+            from e2eqp_cli.experiment import check_buildable, check_sweep
+
+            _edge_defaults()
             ls = load_spec(path, _overrides(set_, seed))
+            check_buildable(ls)  # validate means "will train": everything train builds, no rollout
+            check_sweep(ls)
         except SpecError as exc:
             bad += 1
             err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)

@@ -66,15 +66,22 @@ class GaussianDisturbanceSpec(Strict):
     """w_t ~ N(0, std²) i.i.d. per channel and step."""
 
     kind: Literal["gaussian"]
-    std: Annotated[float, Field(ge=0)] | list[Annotated[float, Field(ge=0)]] = Field(
-        description="standard deviation ≥ 0 (scalar or per channel)")
+    std: float | list[float] = Field(description="standard deviation ≥ 0 (scalar or per channel)")
+
+    @field_validator("std")
+    @classmethod
+    def _nonneg(cls, v: float | list[float]) -> float | list[float]:
+        if any(a < 0 for a in (v if isinstance(v, list) else [v])):
+            raise ValueError(f"a standard deviation is >= 0, got {v}")
+        return v
 
 
 def _gaussian(d, plant, B, n_rollouts, T, gen, dtype):
     nw = plant.nw
     std = torch.as_tensor(d.std, dtype=dtype).reshape(-1)
     if std.numel() not in (1, nw):
-        raise SpecError(f"disturbance.std: expected 1 or {nw} values (nw of `{plant.name}`), got {std.numel()}")
+        n = "1" if nw == 1 else f"1 or {nw}"
+        raise SpecError(f"disturbance.std: expected {n} values (nw of `{plant.name}`), got {std.numel()}")
     return std * torch.randn(T, B, nw, generator=gen, dtype=dtype), None
 
 
@@ -102,7 +109,7 @@ class SinusoidBankSpec(Strict):
 
     kind: Literal["sinusoid_bank"]
     n_frequencies: Annotated[int, Field(ge=2)] = Field(64, description="number of frequencies on the grid")
-    omega_range: tuple[float, float] = Field((0.0, math.pi), description="frequency range in rad/sample")
+    omega_range: tuple[float, float] = Field((0.0, math.pi), strict=False, description="frequency range [lo, hi] in rad/sample")
     amplitude: Annotated[float, Field(gt=0)] = 1.0
     phase: float = Field(0.0, description="phase (rad) of every sinusoid")
     direction: list[float] | None = Field(None, description="direction in w-space, normalized (default: first channel)")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from e2eqp_cli.errors import SpecError
 
 @dataclass
 class Experiment:
@@ -57,9 +60,174 @@ def build_experiment(loaded) -> Experiment:
         history=getattr(est_spec, "T_ini", None), loss=spec.objective.loss, randomize=dict(spec.plant.randomize),
         generator=torch.Generator().manual_seed(spec.seed),  # initial weights are seeded
     )
-    policy = build_policy(spec.policy, ctx)
-    est = build_estimator(est_spec, plant, policy, dtype)
-    objective = Objective(spec.objective, plant, dtype)
+    try:
+        policy = build_policy(spec.policy, ctx)
+        est = build_estimator(est_spec, plant, policy, dtype)
+        objective = Objective(spec.objective, plant, dtype)
+    except SpecError as exc:
+        locate = getattr(loaded, "locate", None)
+        raise (locate(exc) if locate is not None else exc) from None
     return Experiment(spec=spec, plant=plant, policy=policy, estimator=est, objective=objective, dtype=dtype,
                       data_report=getattr(policy, "data_report", None))
 
+
+
+# ------------------------------------------------------------------------ validate = will train
+#: bytes per float the autograd graph of a rollout keeps per stored value (the value, its
+#: gradient and the saved intermediates of the step that made it): a deliberate overestimate.
+_GRAPH_FACTOR = 6
+
+
+def machine_memory() -> int:
+    """Physical memory of this machine in bytes."""
+    import os
+
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not on this platform: assume 16 GiB
+        return 16 * 2**30
+
+
+def memory_estimate(spec, plant, *, rollouts: int, T: int, with_grad: bool) -> int:
+    """Bytes a batch of `rollouts` rollouts of T steps needs: the trajectory (x, u, w, y, noise
+    and the observation per step; with the autograd graph when training) plus the policy's own
+    (its spec model's `memory_bytes(plant, rollouts)` when it has one)."""
+    itemsize = 8 if spec.dtype == "float64" else 4
+    per_step = plant.nx + plant.nu + plant.nw + 2 * plant.ny + plant.nx
+    traj = rollouts * (T + 1) * per_step * itemsize * (_GRAPH_FACTOR if with_grad else 1)
+    pol = getattr(spec.policy, "memory_bytes", None)
+    return traj + (int(pol(plant, rollouts, itemsize)) if pol is not None else 0)
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB"
+
+
+def check_memory(spec, plant, *, fleet: int | None = None) -> None:
+    """Refuse (SpecError) a training batch or an evaluation fleet that does not fit this machine."""
+    from e2eqp_cli.sampling import rollouts_per_plant
+
+    avail = machine_memory()
+    n_train = spec.train.plants * rollouts_per_plant(spec)
+    T_train = max([spec.objective.horizon] + (list(spec.train.curriculum.horizons) if spec.train.curriculum else []))
+    need = memory_estimate(spec, plant, rollouts=n_train, T=T_train, with_grad=True)
+    pol = getattr(spec.policy, "memory_bytes", None)
+    pol_need = int(pol(plant, n_train, 8 if spec.dtype == "float64" else 4)) if pol is not None else 0
+    if pol_need > avail:
+        raise SpecError(
+            f"policy: the {spec.policy.structure} policy's QP for a batch of {n_train} needs about {_gib(pol_need)}, "
+            f"more than this machine's {_gib(avail)} (lower its horizon or size)"
+        )
+    if need > avail:
+        raise SpecError(
+            f"train.rollouts: a training batch of {spec.train.plants}×{rollouts_per_plant(spec)} rollouts of "
+            f"{T_train} steps needs about {_gib(need)}, more than this machine's {_gib(avail)} "
+            "(lower train.plants, train.rollouts, objective.horizon or the policy's size)"
+        )
+    n_eval = fleet or spec.eval.fleet
+    T_eval = spec.eval.horizon or spec.objective.horizon
+    need = memory_estimate(spec, plant, rollouts=n_eval, T=T_eval, with_grad=False)
+    if need > avail:
+        raise SpecError(
+            f"eval.fleet: an evaluation fleet of {n_eval} rollouts of {T_eval} steps needs about {_gib(need)}, "
+            f"more than this machine's {_gib(avail)} (lower eval.fleet or eval.horizon)"
+        )
+
+
+def _check_plant_finite(exp, batch, T: int) -> None:
+    """The plant alone, from the batch's initial states with the policy's fallback input (the
+    operating point's), stays finite over the horizon: a dt so large that the integration
+    overflows is a spec error, not a run that trains on NaN."""
+    plant = exp.plant
+    x = batch.x0
+    u = torch.zeros(x.shape[0], plant.nu, dtype=x.dtype)
+    fb = getattr(exp.policy, "fallback_input", None)
+    if fb is not None:
+        with torch.no_grad():
+            u = fb(x.shape[0]).to(x)
+    with torch.no_grad():
+        for t in range(T):
+            try:
+                x = plant.step(x, u, batch.w[t], batch.p)
+            except (OverflowError, FloatingPointError):
+                x = torch.full_like(x, math.inf)
+            if not bool(torch.isfinite(x).all()):
+                raise SpecError(
+                    f"plant.params.dt: the plant's state is not finite after {t + 1} steps of dt = {plant.dt:g} s "
+                    "from the initial states (held at the operating input): the integration overflows; lower dt"
+                )
+
+
+def _dummy_trajectory(exp, batch, T: int):
+    from e2eqp_cli.rollout import Trajectory
+
+    plant, B = exp.plant, batch.size
+    z = lambda *s: torch.zeros(*s, dtype=exp.dtype)  # noqa: E731
+    return Trajectory(
+        x=z(T + 1, B, plant.nx), u=z(T, B, plant.nu), w=batch.w[:T], y=z(T + 1, B, plant.ny),
+        qp_iters=torch.zeros(T, B, dtype=torch.int32), qp_status=torch.zeros(T, B, dtype=torch.int32),
+        failed=torch.zeros(B, dtype=torch.bool),
+    )
+
+
+def check_buildable(loaded) -> Experiment:
+    """Build everything `train` and `eval` build, without a rollout: the memory estimate, the
+    plant, policy, estimator and objective, a training batch and an evaluation batch, the plant
+    alone over the horizon, the per-rollout loss and every eval metric on a trajectory of zeros.
+    Raises SpecError (with the field's file and line) on the first problem."""
+    from e2eqp_cli.metrics import get_metric
+    from e2eqp_cli.plants import make_plant
+    from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
+
+    spec = loaded.spec
+    try:
+        check_memory(spec, make_plant(spec.plant.kind, spec.plant.params))
+        try:
+            exp = build_experiment(loaded)
+        except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            raise SpecError(
+                f"plant.params: building the policy and loss from the plant's linearization failed numerically ({exc}); "
+                f"is dt = {spec.plant.params.get('dt', '(default)')} sensible?"
+            ) from None
+        gen = torch.Generator().manual_seed(spec.seed)
+        n_roll = rollouts_per_plant(spec)
+        T = min(spec.objective.horizon, 1000)
+        batch = sample_batch(spec, exp.plant, n_plants=min(spec.train.plants, 2), n_rollouts=n_roll, T=T, gen=gen, dtype=exp.dtype)
+        _check_plant_finite(exp, batch, T)
+        J = exp.objective.per_rollout(_dummy_trajectory(exp, batch, T))
+        exp.objective.reduce(J, torch.zeros_like(J, dtype=torch.bool), batch.n_plants, batch.n_rollouts)
+        ev = spec.eval
+        d = ev.disturbance if ev.disturbance is not None else spec.disturbance
+        from e2eqp_cli.disturbances import fixed_rollouts
+
+        n_ev = fixed_rollouts(d) or 1
+        Te = min(ev.horizon or spec.objective.horizon, 1000)
+        eb = sample_batch(spec, exp.plant, n_plants=1, n_rollouts=n_ev, T=Te, gen=gen,
+                          randomize=ev.randomize if ev.randomize is not None else spec.plant.randomize,
+                          init=ev.initial_state, plant_sampling="random", dtype=exp.dtype, disturbance=ev.disturbance)
+        traj = _dummy_trajectory(exp, eb, Te)
+        for m in ev.metrics:
+            get_metric(m).fn(exp, traj, spec)
+    except SpecError as exc:
+        raise loaded.locate(exc) from None
+    return exp
+
+
+def check_sweep(loaded) -> list[str]:
+    """`check_buildable` at every point of the spec's sweep (as `e2eqp sweep` makes them);
+    returns the points (`path=value`)."""
+    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.sweep import sweep_points
+
+    if loaded.spec.sweep is None:
+        return []
+    points = []
+    for point, overrides in sweep_points(loaded):
+        try:
+            ls = load_spec(loaded.path, overrides, text=None if loaded.path is not None else loaded.text)
+            check_buildable(ls)
+        except SpecError as exc:
+            msg = str(exc).removeprefix(f"{loaded.source}: ")
+            raise SpecError(f"{loaded.source}: sweep point {point}: {msg}") from None
+        points.append(point)
+    return points

@@ -187,14 +187,14 @@ def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches:
 
 def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress=None) -> TrainResult:
     """Train the spec of `loaded` into a new run directory under `out_root` (or continue `resume`)."""
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.experiment import check_buildable
     from e2eqp_cli.logs.mcap import RolloutLog
     from e2eqp_cli.spec import resolved_yaml
 
     progress = progress or (lambda step, metrics: None)
     spec = loaded.spec
     t0 = time.perf_counter()
-    exp = build_experiment(loaded)
+    exp = check_buildable(loaded)  # memory, every part, the plant's overflow: before the run directory
     params = exp.parameters()
     opt = make_optimizer(spec, params)
     gen = torch.Generator().manual_seed(spec.seed)

@@ -106,6 +106,14 @@ class MPCSpec(PolicySpecBase):
     reference: list[float] | None = Field(None, description="set-point in model coordinates (default 0)")
     disturbance_input: bool = Field(False, description="offset-free: the estimator's disturbance enters the prediction")
 
+    def memory_bytes(self, plant, rollouts: int, itemsize: int = 8) -> int:
+        """The condensed QP's matrices (N·nu)², (N·n)×(N·nu), (N·n)×n and a batch of QP
+        variables and multipliers (before anything is allocated)."""
+        n = len(self.model.states) if self.model.states else plant.nx
+        N, nu = self.horizon, plant.nu
+        nz = N * nu
+        return itemsize * (3 * nz * nz + 2 * N * n * nz + N * n * n + 8 * rollouts * nz)
+
 Tensor = torch.Tensor
 
 
@@ -115,7 +123,11 @@ def resolve_model(mspec, plant, dtype=torch.float64):
     x_full = torch.zeros(plant.nx, dtype=torch.float64)
     u_op = torch.zeros(nu, dtype=torch.float64)
     if mspec.operating_point is not None:
-        x_full, u_op = (t.to(torch.float64) for t in plant.operating_point(mspec.operating_point))
+        try:
+            op = plant.operating_point(mspec.operating_point)
+        except SpecError as exc:
+            raise SpecError(f"policy.model.operating_point: {exc}") from None
+        x_full, u_op = (t.to(torch.float64) for t in op)
     if mspec.source == "plant":
         src = plant
         if mspec.reduced is not None:

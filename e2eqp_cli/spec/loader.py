@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,72 @@ from e2eqp_cli.spec import schema
 from e2eqp_cli.spec.types import PathError
 
 
+#: a YAML document that expands (through aliases) to more nodes than this is refused: a spec is
+#: a few hundred nodes, and the "billion laughs" alias bomb is 10⁹ from 1 KB.
+MAX_NODES = 100_000
+
+_FLOAT = re.compile(r"^[-+]?(\d[\d_]*)?\.?\d*[eE][-+]?\d+$")
+
+
+class SpecLoader(yaml.SafeLoader):
+    """Safe YAML with three fixes for specs: `1e-3` is a float (YAML 1.1 needs a dot: `1.0e-3`),
+    a key given twice in one mapping is an error (not the last one silently winning), and a
+    document that expands through aliases past MAX_NODES is refused before it is constructed."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for k, _ in node.value:
+            if not isinstance(k, yaml.ScalarNode):
+                continue
+            key = k.value
+            if key in seen:
+                raise SpecError(
+                    f"duplicate key `{key}` at line {k.start_mark.line + 1} (first at line {seen[key]}): "
+                    "a key may appear once per section"
+                )
+            seen[key] = k.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+SpecLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT, list("-+0123456789."))
+
+
+def _expanded_size(node: yaml.Node, memo: dict) -> int:
+    """Nodes of the document with every alias expanded (memoized per node: linear time)."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    memo[key] = 1  # a recursive alias counts once
+    n = 1
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            n += _expanded_size(k, memo) + _expanded_size(v, memo)
+            if n > MAX_NODES:
+                break
+    elif isinstance(node, yaml.SequenceNode):
+        for v in node.value:
+            n += _expanded_size(v, memo)
+            if n > MAX_NODES:
+                break
+    memo[key] = n
+    return n
+
+
+def safe_load(text: str, source: str = "<spec>") -> Any:
+    """Parse a spec's YAML (see `SpecLoader`); SpecError names the line of a problem."""
+    try:
+        node = yaml.compose(text, Loader=SpecLoader)
+        if node is not None and _expanded_size(node, {}) > MAX_NODES:
+            raise SpecError(f"the YAML expands to more than {MAX_NODES} nodes through aliases (an alias bomb?); a spec is a few hundred")
+        loader = SpecLoader(text)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except SpecError as exc:
+        raise SpecError(f"{source}: {exc}") from None
+
+
 @dataclass
 class LoadedSpec:
     """A validated spec with where it came from."""
@@ -24,10 +91,37 @@ class LoadedSpec:
     raw: dict[str, Any]
     text: str
     overrides: list[str] = field(default_factory=list)
+    touched: set = field(default_factory=set)
 
     @property
     def base_dir(self) -> Path:
         return self.path.parent if self.path is not None else Path.cwd()
+
+    @property
+    def source(self) -> str:
+        return str(self.path) if self.path is not None else "<spec>"
+
+    def locate(self, exc: Exception) -> SpecError:
+        """A build error (`field.path: message`) as a spec error with the file and YAML line of
+        the field, formatted like the schema's errors."""
+        msg = str(exc)
+        if msg.startswith(self.source + ":"):
+            return exc if isinstance(exc, SpecError) else SpecError(msg)
+        m = _FIELD.match(msg)
+        if m is None:
+            return SpecError(f"{self.source}: {msg}")
+        path = tuple(int(p) if p.isdigit() else p for p in re.split(r"[.\[\]]+", m.group(1)) if p)
+        if any(path[: len(t)] == t or t[: len(path)] == path for t in self.touched):
+            at = "from --set"
+        else:
+            line = _Lines(self.text).find(path)
+            at = f"line {line}" if line else "not in the file"
+        return SpecError(f"{self.source}: invalid spec (1 error)\n  • {m.group(1)} ({at}): {m.group(2)}")
+
+
+_SECTIONS = ("name", "description", "seed", "dtype", "plant", "initial_state", "disturbance", "policy", "estimator",
+             "objective", "train", "eval", "log", "sweep")
+_FIELD = re.compile(r"^((?:" + "|".join(_SECTIONS) + r")(?:\.[A-Za-z_]\w*|\[\d+\])*):\s+(.*)$", re.S)
 
 
 class _Lines:
@@ -36,8 +130,10 @@ class _Lines:
     def __init__(self, text: str):
         self.lines: dict[tuple, int] = {}
         try:
-            node = yaml.compose(text)
-        except yaml.YAMLError:
+            node = yaml.compose(text, Loader=SpecLoader)
+            if node is not None and _expanded_size(node, {}) > MAX_NODES:
+                node = None
+        except (yaml.YAMLError, SpecError):
             node = None
         if node is not None:
             self._walk(node, ())
@@ -82,7 +178,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     if not key or any(not part for part in key.split(".")):
         raise SpecError(f"--set {item!r}: empty field name in `{key}`")
     try:
-        parsed = yaml.safe_load(value) if value.strip() else None
+        parsed = safe_load(value, f"--set {item!r}") if value.strip() else None
     except yaml.YAMLError as exc:
         raise SpecError(f"--set {item!r}: value is not valid YAML ({exc})") from None
     return key.split("."), parsed
@@ -152,7 +248,7 @@ def format_validation(exc: ValidationError, raw: dict, lines: _Lines, source: st
             loc = loc + err.path
             msg = err.msg
         if e["type"] == "extra_forbidden":
-            msg = f"unknown field `{loc[-1]}`" + _allowed_fields(loc)
+            msg = f"unknown field `{loc[-1]}`" + _allowed_fields(loc, raw)
         elif e["type"] == "missing":
             msg = f"required field `{loc[-1]}` is missing"
         elif e["type"] == "literal_error":
@@ -174,19 +270,24 @@ def format_validation(exc: ValidationError, raw: dict, lines: _Lines, source: st
     return f"{source}: invalid spec ({len(bullets)} error{'s' if len(bullets) != 1 else ''})\n" + "\n".join(bullets)
 
 
-def _allowed_fields(loc: tuple) -> str:
-    """The known keys of the section that holds an unknown key, with a suggestion."""
+def _allowed_fields(loc: tuple, raw: Any = None) -> str:
+    """The known keys of the section that holds an unknown key, with a suggestion (of the union
+    member the section's `kind`/`structure` names)."""
     from e2eqp_cli.errors import did_you_mean
 
     model: Any = schema.current()
+    node = raw
     for p in loc[:-1]:
         if isinstance(p, int):
+            node = node[p] if isinstance(node, list) and p < len(node) else None
             continue
         fields = getattr(model, "model_fields", None)
         if not fields or p not in fields:
             return ""
+        node = node.get(p) if isinstance(node, dict) else None
         ann = fields[p].annotation
-        model = _model_of(ann)
+        tag = next((node[k] for k in ("kind", "structure") if isinstance(node, dict) and k in node), None)
+        model = _model_of(ann, tag)
         if model is None:
             return ""
     fields = list(getattr(model, "model_fields", {}))
@@ -195,16 +296,24 @@ def _allowed_fields(loc: tuple) -> str:
     return f"; allowed: {', '.join(fields)}.{did_you_mean(str(loc[-1]), fields)}"
 
 
-def _model_of(ann: Any) -> Any:
+def _model_of(ann: Any, tag: Any = None) -> Any:
+    import typing
+
+    models = _models_of(ann)
+    for m in models:
+        for key in ("kind", "structure"):
+            f = m.model_fields.get(key)
+            if tag is not None and f is not None and tag in typing.get_args(f.annotation):
+                return m
+    return models[0] if models else None
+
+
+def _models_of(ann: Any) -> list:
     import typing
 
     if isinstance(ann, type) and hasattr(ann, "model_fields"):
-        return ann
-    for a in typing.get_args(ann):
-        m = _model_of(a)
-        if m is not None:
-            return m
-    return None
+        return [ann]
+    return [m for a in typing.get_args(ann) for m in _models_of(a)]
 
 
 def load_spec(path: str | Path | None = None, overrides: list[str] | None = None, *, text: str | None = None) -> LoadedSpec:
@@ -219,7 +328,7 @@ def load_spec(path: str | Path | None = None, overrides: list[str] | None = None
             raise SpecError(f"{source}: is a directory, expected a YAML spec file")
         text = p.read_text()
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_load(text, source)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -235,7 +344,8 @@ def load_spec(path: str | Path | None = None, overrides: list[str] | None = None
         spec = schema.current().model_validate(merged)
     except ValidationError as exc:
         raise SpecError(format_validation(exc, merged, lines, source, touched)) from None
-    return LoadedSpec(spec=spec, path=Path(path) if path is not None else None, raw=merged, text=text, overrides=overrides)
+    return LoadedSpec(spec=spec, path=Path(path) if path is not None else None, raw=merged, text=text,
+                      overrides=overrides, touched=touched)
 
 
 class _Dumper(yaml.SafeDumper):

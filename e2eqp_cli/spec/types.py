@@ -20,9 +20,10 @@ class PathError(ValueError):
 
 
 class Strict(BaseModel):
-    """Base of every spec model: unknown keys are errors, never silently dropped."""
+    """Base of every spec model: unknown keys are errors, never silently dropped, and types are
+    strict (a string "5" or `true` is not a number; an integer is a float)."""
 
-    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=False, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=False, allow_inf_nan=False, strict=True)
 
 
 class Distribution(BaseModel):

@@ -149,7 +149,7 @@ def test_nan_guard_skips_the_step_and_keeps_parameters(tmp_path, monkeypatch):
     calls = {"n": 0}
 
     def flaky(self, traj):
-        calls["n"] += 1
+        calls["n"] += traj.u.requires_grad  # the training rollouts (not validate's trajectory of zeros)
         J = real(self, traj)
         return J * float("nan") if calls["n"] in (3, 4) else J
 
