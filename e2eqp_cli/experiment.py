@@ -10,6 +10,7 @@ import torch
 
 from e2eqp_cli.errors import SpecError
 
+
 @dataclass
 class Experiment:
     spec: object
