@@ -15,7 +15,6 @@ from e2eqp_cli.errors import SpecError
 from e2eqp_cli.spec import schema
 from e2eqp_cli.spec.types import PathError
 
-
 #: a YAML document that expands (through aliases) to more nodes than this is refused: a spec is
 #: a few hundred nodes, and the "billion laughs" alias bomb is 10⁹ from 1 KB.
 MAX_NODES = 100_000
