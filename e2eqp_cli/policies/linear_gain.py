@@ -53,10 +53,8 @@ def baseline_gain(kind: str, plant, loss=None, family=None) -> np.ndarray:
     nx, nu = plant.nx, plant.nu
     A, B, Bw = (np.asarray(t, dtype=float) for t in plant.linearize(torch.zeros(nx), torch.zeros(nu)))
     Q, R = _loss_weights(loss, nx, nu)
-    try:
-        from e2eqp_cli import baselines
-    except ImportError:
-        raise SpecError(f"policy.K: `{kind}` is not available yet (the baselines package is missing)") from None
+    from e2eqp_cli import baselines
+
     if kind == "lqr":
         if np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
             raise SpecError("policy.K: lqr needs a positive-definite input weight R in objective.loss (got a singular R)")

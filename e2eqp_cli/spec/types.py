@@ -35,10 +35,6 @@ class Distribution(BaseModel):
     args: tuple[float, ...]
 
     @property
-    def is_constant(self) -> bool:
-        return self.kind == "constant"
-
-    @property
     def support(self) -> tuple[float, float]:
         """Bounds of the values the distribution can take (normal: mean ± 4 std)."""
         a = self.args

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
 
@@ -94,12 +93,3 @@ def ref_solve(d):
     return torch.tensor(np.array(out), dtype=torch.float64)
 
 
-def has_solver() -> bool:
-    try:
-        from e2eqp_cli.qp import solve_qp  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-needs_solver = pytest.mark.skipif(not has_solver(), reason="e2eqp_cli.qp.solve_qp not merged yet")

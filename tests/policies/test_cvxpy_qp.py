@@ -8,7 +8,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 import torch
-from policy_helpers import LinPlant, needs_solver, ref_solve
+from policy_helpers import LinPlant, ref_solve
 from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
@@ -72,7 +72,6 @@ def test_policy_matches_to_cvxpy_with_active_constraints():
         assert np.allclose(form.solve(obs[i].numpy()), u[i].numpy(), atol=1e-6)
 
 
-@needs_solver
 def test_forward_and_gradcheck():
     p = pol()
     with torch.no_grad():

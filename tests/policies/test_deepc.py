@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_helpers import needs_solver, random_lti, ref_solve
+from policy_helpers import random_lti, ref_solve
 from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
@@ -43,7 +43,6 @@ def test_data_report_and_hankel_shapes():
 
 
 @pytest.mark.parametrize("bounds", [None, {"lo": [-0.3, -0.3], "hi": [0.3, 0.3]}])
-@needs_solver
 def test_reproduces_model_based_mpc(bounds):
     plant = random_lti(3, 2, seed=5)
     Q, R = [1.0, 2.0, 0.5], [0.3, 1.5]
@@ -78,7 +77,6 @@ def test_build_matches_cvxpy():
         assert np.allclose(form.solve(obs[i].numpy()), z[i].numpy(), atol=1e-6)
 
 
-@needs_solver
 def test_gradcheck():
     plant = random_lti(2, 1, seed=6)
     pol = deepc(plant, T_ini=2, horizon=3, data={"length": 30}, input_bounds={"lo": [-0.2], "hi": [0.2]}, lambda_g=0.1)

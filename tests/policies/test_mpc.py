@@ -6,7 +6,7 @@ import control
 import numpy as np
 import pytest
 import torch
-from policy_helpers import LinPlant, double_integrator, needs_solver, random_lti, ref_solve
+from policy_helpers import LinPlant, double_integrator, random_lti, ref_solve
 from torch.func import functional_call
 
 from e2eqp_cli.errors import SpecError
@@ -50,7 +50,6 @@ def test_dare_terminal_gives_lqr_gain():
     assert np.allclose(u.detach().numpy(), -x.numpy() @ np.asarray(K_lqr).T, atol=1e-8, rtol=0)
 
 
-@needs_solver
 def test_unconstrained_forward_equals_riccati():
     plant = random_lti(3, 2, seed=2)
     Q, R = np.diag([1.0, 2.0, 0.5]), np.diag([0.3, 1.5])
@@ -89,7 +88,6 @@ def test_constrained_build_matches_cvxpy():
     assert (z[:, -pol.nb:] > 1e-6).any()  # some state bound is violated: slack in use
 
 
-@needs_solver
 def test_constrained_forward_matches_cvxpy_and_gradcheck():
     plant, pol = constrained(learn=["Q", "R", "P", "B"])
     x = 1.5 * torch.randn(12, 3, dtype=torch.float64)

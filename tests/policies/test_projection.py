@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_helpers import LinPlant, double_integrator, needs_solver, ref_solve
+from policy_helpers import LinPlant, double_integrator, ref_solve
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies import make_policy
@@ -65,7 +65,6 @@ def test_cvxpy_form_rejects_trig_features():
         proj.to_cvxpy()
 
 
-@needs_solver
 def test_projection_equals_mlp_actions_and_gradients():
     _, proj, mlp = pair(features=FEATS)
     obs = 2 * torch.randn(64, 4, dtype=torch.float64)
@@ -81,7 +80,6 @@ def test_projection_equals_mlp_actions_and_gradients():
         assert torch.allclose(a, b, atol=1e-8, rtol=1e-8)
 
 
-@needs_solver
 def test_projection_gradcheck():
     _, proj, _ = pair(hidden=5)
     obs = torch.randn(3, 4, dtype=torch.float64)
