@@ -232,3 +232,31 @@ def check_sweep(loaded) -> list[str]:
             raise SpecError(f"{loaded.source}: sweep point {point}: {msg}") from None
         points.append(point)
     return points
+
+
+def load_checkpoint(path) -> dict:
+    """A run's checkpoint, loaded as data only (`weights_only=True`: a planted pickle cannot run
+    code); a foreign or truncated file is a SpecError that names it."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is bad input, said in one line
+        raise SpecError(f"{path}: not a readable e2eqp checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+
+
+def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None):
+    """(loaded spec, experiment with the run's trained θ) of a run directory: its own resolved
+    spec (or `loaded`, a spec already loaded for it) and the checkpoint's θ when there is one."""
+    from pathlib import Path
+
+    from e2eqp_cli.spec import load_spec
+
+    run_dir = Path(run_dir)
+    ls = loaded if loaded is not None else load_spec(run_dir / "resolved.yaml", list(overrides or []))
+    exp = build_experiment(ls)
+    ck = run_dir / "checkpoint.pt"
+    if ck.exists():
+        exp.load_state_dict(load_checkpoint(ck)["model"])
+    return ls, exp

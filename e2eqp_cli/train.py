@@ -169,7 +169,9 @@ def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches:
     metric rows written after it. Returns (start iteration, lr scale, consecutive skips)."""
     if not run.checkpoint.exists():
         raise SpecError(f"--resume {run.path}: no checkpoint.pt in that directory")
-    ck = torch.load(run.checkpoint, weights_only=False)
+    from e2eqp_cli.experiment import load_checkpoint
+
+    ck = load_checkpoint(run.checkpoint)
     if ck.get("resolved") != resolved:
         raise SpecError(f"--resume {run.path}: the run was made from a different spec (its resolved.yaml differs); resume with the same spec and --set options")
     exp.load_state_dict(ck["model"])

@@ -50,16 +50,9 @@ def policy_gain(policy, nx: int) -> np.ndarray:
 
 def load_run(run_dir: Path):
     """(loaded spec, experiment with the run's trained θ) of a run directory."""
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.experiment import load_trained
 
-    run_dir = Path(run_dir)
-    ls = load_spec(run_dir / "resolved.yaml")
-    exp = build_experiment(ls)
-    ck = run_dir / "checkpoint.pt"
-    if ck.exists():
-        exp.load_state_dict(torch.load(ck, weights_only=False)["model"])
-    return ls, exp
+    return load_trained(run_dir)
 
 
 def set_theta(exp, values: dict[str, list[float]]) -> None:

@@ -273,3 +273,22 @@ def test_resume_is_exact(tmp_path, resample):
     for k in a:
         assert torch.equal(a[k], b[k]), (k, a[k], b[k])
     assert [r["loss"] for r in metrics(straight.run_dir)] == [r["loss"] for r in metrics(resumed.run_dir)]
+
+
+class _Planted:
+    def __reduce__(self):
+        import pathlib
+
+        return (pathlib.Path.touch, (pathlib.Path(_Planted.target),))
+
+
+def test_resume_loads_a_checkpoint_as_data_only(tmp_path):
+    """A pickle planted in checkpoint.pt never runs: --resume refuses it as bad input."""
+    from e2eqp_cli.errors import SpecError
+
+    res = run_training(load_spec(SPEC, ["train.iterations=1", "log.rollouts=0"]), tmp_path)
+    _Planted.target = str(tmp_path / "pwned")
+    torch.save({"model": _Planted()}, res.run_dir / "checkpoint.pt")
+    with pytest.raises(SpecError, match="not a readable e2eqp checkpoint"):
+        run_training(load_spec(SPEC, ["train.iterations=1", "log.rollouts=0"]), tmp_path, resume=res.run_dir)
+    assert not (tmp_path / "pwned").exists()
