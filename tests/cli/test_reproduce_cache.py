@@ -6,7 +6,7 @@ import e2eqp_cli.reproduce as R
 def test_cached_stage_is_reused_only_for_the_same_spec_and_code(tmp_path, monkeypatch):
     logs = []
     ctx = R.Context(out_dir=tmp_path, quick=True, force=False, log=logs.append)
-    over = ["train.iterations=1", "train.rollouts=4", "objective.horizon=5"]
+    over = ["train.iterations=1", "train.rollouts=4", "objective.horizon=5", "objective.loss.discard=0"]  # discard < horizon (validated)
     first = ctx.train("di_h2.yaml", over)
     assert ctx.train("di_h2.yaml", over) == first
     assert any("reusing" in m for m in logs)
