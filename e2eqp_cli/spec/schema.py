@@ -312,10 +312,41 @@ def current() -> type:
     return _models["Spec"]
 
 
+#: the section models' names before they moved beside their implementations (module, new name)
+_MOVED = {
+    "ProjectionPolicy": ("e2eqp_cli.policies.projection", "ProjectionSpec"),
+    "MLPPolicy": ("e2eqp_cli.policies.mlp", "MLPSpec"),
+    "MPCPolicy": ("e2eqp_cli.policies.mpc", "MPCSpec"),
+    "ModelSpec": ("e2eqp_cli.policies.mpc", "ModelSpec"),
+    "CostSpec": ("e2eqp_cli.policies.mpc", "CostSpec"),
+    "SoftStateBounds": ("e2eqp_cli.policies.mpc", "SoftStateBoundsSpec"),
+    "BoundsSpec": ("e2eqp_cli.policies.context", "BoundsSpec"),
+    "DeePCPolicy": ("e2eqp_cli.policies.deepc", "DeePCSpec"),
+    "DeePCData": ("e2eqp_cli.policies.deepc", "DeePCDataSpec"),
+    "CvxpyPolicy": ("e2eqp_cli.policies.cvxpy_qp", "CvxpySpec"),
+    "LinearGainPolicy": ("e2eqp_cli.policies.linear_gain", "LinearGainSpec"),
+    "QuadraticLoss": ("e2eqp_cli.objective", "QuadraticLossSpec"),
+    "GainRatioLoss": ("e2eqp_cli.objective", "GainRatioLossSpec"),
+    "NoEstimator": ("e2eqp_cli.estimators", "NoEstimatorSpec"),
+    "LuenbergerEstimator": ("e2eqp_cli.estimators", "LuenbergerSpec"),
+    "HistoryEstimator": ("e2eqp_cli.estimators", "HistorySpec"),
+    "NoDisturbance": ("e2eqp_cli.disturbances", "NoDisturbanceSpec"),
+    "GaussianDisturbance": ("e2eqp_cli.disturbances", "GaussianDisturbanceSpec"),
+    "ConstantDisturbance": ("e2eqp_cli.disturbances", "ConstantDisturbanceSpec"),
+    "SinusoidBank": ("e2eqp_cli.disturbances", "SinusoidBankSpec"),
+    "WindDisturbance": ("e2eqp_cli.disturbances", "WindDisturbanceSpec"),
+}
+
+
 def __getattr__(name: str) -> Any:
     if name in ("Spec", "ObjectiveSpec", "EvalSpec"):
         current()
         return _models[name]
+    if name in _MOVED:  # the same class under its old name (code written before the move)
+        import importlib
+
+        mod, new = _MOVED[name]
+        return getattr(importlib.import_module(mod), new)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
