@@ -349,9 +349,9 @@ def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
         rep["family"] = {k: list(map(float, v.support)) for k, v in randomize.items()}
         if R_pd:
             try:
-                from e2eqp_cli.experiment import plant_family_vertices
+                from e2eqp_cli.policies.context import family_vertices
 
-                verts = plant_family_vertices(plant, randomize)
+                verts = family_vertices(plant, randomize)
                 Kl, gc = baselines.lmi_hinf_family(verts, Bw, Qe, Re)
                 ctrl["LMI"] = {"label": "K_LMI (common Lyapunov)", "gamma_cert": float(gc),
                                **gain_numbers(Kl, A, B, Bw, Qe, Re)}

@@ -62,7 +62,7 @@ class SPSAGradient(Strict):
 Gradient = Annotated[ESGradient | SPSAGradient | AnalyticGradient, Field(discriminator="kind")]
 
 
-class ReturnLoss(Strict):
+class ReturnLossSpec(Strict):
     """J = −scale · Σ_t γ^t r_t with the environment's rewards r_t (steps after the episode ended
     count zero). Needs a plant that reports rewards (`gymnasium`)."""
 
@@ -78,4 +78,4 @@ def gradient_tag(v: Any) -> Any:
     return _tag_or_raise(v, "kind", GRADIENTS, "gradient kind", "analytic")
 
 
-__all__ = ["GRADIENTS", "AnalyticGradient", "ESGradient", "SPSAGradient", "Gradient", "ReturnLoss", "gradient_tag"]
+__all__ = ["GRADIENTS", "AnalyticGradient", "ESGradient", "SPSAGradient", "Gradient", "ReturnLossSpec", "gradient_tag"]

@@ -28,6 +28,7 @@ from typing import Any
 import yaml
 
 from e2eqp_cli.errors import SpecError
+from e2eqp_cli.spec.loader import SpecLoader, safe_load
 
 DISCRIMINATORS = ("kind", "structure")
 
@@ -45,8 +46,8 @@ class _Delete:
 DELETE = _Delete()
 
 
-class _Loader(yaml.SafeLoader):
-    pass
+class _Loader(SpecLoader):
+    """The spec loader (floats, duplicate keys, alias bombs) with the two marker tags."""
 
 
 def _replace(loader, node):
@@ -103,7 +104,7 @@ def merge(parent: Any, child: Any) -> Any:
 
 def _parse(text: str, source: str):
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader with two marker tags
+        return safe_load(text, source, loader_cls=_Loader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

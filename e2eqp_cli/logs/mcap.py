@@ -242,7 +242,7 @@ def log_worst_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, k: 
 
     import torch
 
-    from e2eqp_cli.train import log_rollouts
+    from e2eqp_cli.logs.rollouts import log_rollouts
 
     Jn = J.detach().double().cpu().numpy().reshape(-1)
     key = np.where(np.isfinite(Jn), Jn, np.inf)

@@ -18,6 +18,16 @@ PLANTS: dict[str, type[Plant]] = {cls.name: cls for cls in (LTI, DoubleIntegrato
 PLANTS.update({cls.name: cls for cls in (Pendulum, GymnasiumPlant, MujocoPlant)})  # black boxes: differentiable = False
 
 
+def register_plant(cls: type[Plant]) -> type[Plant]:
+    """Register a plant class under its `name` (usable as a decorator); the schema's plant kinds,
+    "did you mean" and `validate --explain` read `PLANTS`."""
+    PLANTS[cls.name] = cls
+    from e2eqp_cli.spec import registry
+
+    registry.changed()
+    return cls
+
+
 def get_plant_class(name: str) -> type[Plant]:
     """The plant class registered as `name`; unknown names raise SpecError with a suggestion."""
     try:
@@ -38,4 +48,4 @@ def make_plant(name: str, params: dict | PlantParams | None = None, base_dir=Non
     return cls(params)
 
 
-__all__ = ["PLANTS", "Plant", "ContinuousPlant", "PlantParams", "get_plant_class", "make_plant"]
+__all__ = ["PLANTS", "register_plant", "Plant", "ContinuousPlant", "PlantParams", "get_plant_class", "make_plant"]

@@ -280,8 +280,8 @@ def lift_spec_fields(cls, v: Any) -> Any:
 class ReturnLoss:
     """J_i = −scale · Σ_t γ^t r_t (B,) from an `EnvTrajectory` (steps after the episode ended are zero)."""
 
-    def __init__(self, spec):
-        self.cfg = spec.objective.loss
+    def __init__(self, cfg, plant=None, dtype=None):
+        self.cfg = cfg  # the spec's objective.loss section
 
     def __call__(self, traj) -> Tensor:
         r = getattr(traj, "reward", None)

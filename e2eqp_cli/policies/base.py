@@ -26,6 +26,15 @@ from e2eqp_cli.errors import ShapeError, SpecError, did_you_mean
 Tensor = torch.Tensor
 
 
+from e2eqp_cli.policies.context import (  # noqa: E402,F401  (the construction side of the contract)
+    BoundsSpec,
+    BuildContext,
+    PolicySpecBase,
+    PredictionModel,
+    disturbance_input_matrix,
+)
+
+
 @dataclass
 class QPData:
     """One batch of QPs ``min ½zᵀHz + qᵀz s.t. Gz ≤ h, Ez = b``.
@@ -94,6 +103,10 @@ class Policy(torch.nn.Module):
     def learnable(self) -> dict[str, torch.nn.Parameter]:
         """The learned θ, name -> Parameter (everything else is a buffer)."""
         return {k: v for k, v in self.named_parameters() if v.requires_grad}
+
+    def prediction_model(self) -> PredictionModel | None:
+        """The linear model the policy predicts with, or None (a model-free structure)."""
+        return None
 
     def describe(self) -> str:  # pragma: no cover - overridden
         return f"{self.structure} policy: {self.n_obs} observations -> {self.nu} inputs"
@@ -344,22 +357,6 @@ class PDWeight(torch.nn.Module):
         W = self().detach().double().numpy()
         w, V = np.linalg.eigh(0.5 * (W + W.T))
         return (V * np.sqrt(np.clip(w, 0, None))).T
-
-    def parameters_dict(self, prefix: str) -> dict[str, torch.nn.Parameter]:
-        if not self.learned:
-            return {}
-        out = {f"{prefix}.log_diag": self.log_diag}
-        if self.parametrization == "cholesky":
-            out[f"{prefix}.lower"] = self.lower
-        return out
-
-
-def fmt_count(n: int, what: str) -> str:
-    return f"{n} {what}{'' if n == 1 else 's'}"
-
-
-def isfinite_bounds(lo, hi) -> bool:
-    return all(math.isfinite(v) for v in list(lo) + list(hi))
 
 
 def resolve_input_bounds(spec, plant, what: str, dtype=torch.float64) -> tuple[Tensor, Tensor]:

@@ -15,12 +15,16 @@ A saturated linear gain is the fair baseline beside a constrained MPC: it obeys 
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
+from pydantic import Field
 
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
     CvxpyForm,
+    PolicySpecBase,
     QPData,
     QPPolicy,
     as_matrix,
@@ -28,6 +32,18 @@ from e2eqp_cli.policies.base import (
     pick_learned,
     resolve_input_bounds,
 )
+from e2eqp_cli.policies.context import BoundsSpec
+from e2eqp_cli.spec.types import Matrix
+
+
+class LinearGainSpec(PolicySpecBase):
+    """u = −K x with K from a baseline (lqr, hinf, lmi) or given."""
+
+    structure: Literal["linear_gain"]
+    K: Matrix | Literal["lqr", "hinf", "lmi"] = "lqr"
+    input_bounds: BoundsSpec | None = Field(
+        None, description="saturate u to these bounds (u = clip(−K x); `from_plant: true` takes the actuator limits)"
+    )
 
 Tensor = torch.Tensor
 
@@ -45,10 +61,8 @@ def baseline_gain(kind: str, plant, loss=None, family=None) -> np.ndarray:
     nx, nu = plant.nx, plant.nu
     A, B, Bw = (np.asarray(t, dtype=float) for t in plant.linearize(torch.zeros(nx), torch.zeros(nu)))
     Q, R = _loss_weights(loss, nx, nu)
-    try:
-        from e2eqp_cli import baselines
-    except ImportError:
-        raise SpecError(f"policy.K: `{kind}` is not available yet (the baselines package is missing)") from None
+    from e2eqp_cli import baselines
+
     if kind == "lqr":
         if np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
             raise SpecError("policy.K: lqr needs a positive-definite input weight R in objective.loss (got a singular R)")
@@ -142,3 +156,14 @@ class LinearGainPolicy(QPPolicy):
                f"  as a QP: z* = argmin ½‖z + K x‖² ({self.nu} variables, no constraints; solved in closed form)\n")
             + f"  K = {np.array2string(self.K.detach().numpy(), precision=4)}"
         )
+
+
+def _register() -> None:
+    from e2eqp_cli.policies import register_structure
+
+    register_structure("linear_gain", LinearGainSpec, lambda spec, ctx: LinearGainPolicy(
+        spec, ctx.plant, obs_kind=ctx.obs_kind, dtype=ctx.dtype, loss=ctx.loss,
+        family=ctx.family() if spec.K == "lmi" else None))
+
+
+_register()

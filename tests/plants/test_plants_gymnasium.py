@@ -81,7 +81,7 @@ def test_episode_return_through_the_environment_equals_the_model_loss():
         mbatch = sample_batch(mls.spec, model, n_plants=1, n_rollouts=5, T=40, gen=torch.Generator().manual_seed(0))
         mbatch.x0 = x0
         mtraj = rollout(model, pol_model, NoEstimator(), mbatch, 40)
-        J = Loss(mls.spec, model)(mtraj)
+        J = Loss(mls.spec.objective.loss, model)(mtraj)
     # the environment's observation is float32: agreement to its precision over 40 steps
     assert torch.allclose(-ret, J, rtol=1e-4, atol=1e-4), (-ret, J)
     assert float(ret.std()) > 1.0  # five different episodes

@@ -1,0 +1,15 @@
+"""`return`: the episode return of an environment's rewards (black-box plants, plants/gym_env.py)."""
+
+from __future__ import annotations
+
+from e2eqp_cli.metrics import register_metric
+
+
+def return_metrics(exp, traj, spec):
+    """The undiscounted episode return Σ_t r_t per rollout, its spread, and the episode length."""
+    from e2eqp_cli.plants.gym_env import return_metrics as f
+
+    return f(exp, traj, spec)
+
+
+register_metric("return", return_metrics)
