@@ -1,0 +1,172 @@
+"""Write and read the exported policy as JSON or NPZ, and evaluate it in plain numpy.
+
+JSON: ``{"meta": {...}, "arrays": {name: {"shape": [...], "data": [row-major floats]}}}``, ±inf
+written as the strings "inf" / "-inf" (JSON has no infinity). NPZ: the same arrays, and `meta`
+as a JSON string. Both hold exactly the float64 values (JSON floats are written with repr, which
+round-trips).
+
+`NumpyPolicy` evaluates a loaded export with a dense dual active-set QP solver (Goldfarb–Idnani
+steps on exact KKT solves): the reference the C code and `examples/read_policy.py` are checked
+against, and what `check.json` reports for the json/npz targets.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+
+def _enc(a: np.ndarray) -> dict:
+    flat = [("inf" if v > 0 else "-inf") if math.isinf(v) else float(v) for v in np.asarray(a, float).reshape(-1)]
+    return {"shape": list(np.shape(a)), "data": flat}
+
+
+def write_json(export: dict, path: Path) -> Path:
+    doc = {"meta": export["meta"], "arrays": {k: _enc(v) for k, v in export["arrays"].items()}}
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+    return Path(path)
+
+
+def write_npz(export: dict, path: Path) -> Path:
+    np.savez(path, meta=np.array(json.dumps(export["meta"])), **export["arrays"])
+    return Path(path)
+
+
+def load(path: Path) -> dict:
+    """{"meta", "arrays"} from a policy.json or policy.npz."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        with np.load(path) as f:
+            return {"meta": json.loads(str(f["meta"])), "arrays": {k: f[k] for k in f.files if k != "meta"}}
+    doc = json.loads(path.read_text())
+    arrs = {k: np.asarray(v["data"], dtype=float).reshape(v["shape"]) for k, v in doc["arrays"].items()}
+    return {"meta": doc["meta"], "arrays": arrs}
+
+
+# ------------------------------------------------------------------------------ solver
+SOLVED, MAX_ITER, INFEASIBLE = 0, 1, 2
+
+
+def dual_active_set(H, q, G=None, h=None, E=None, b=None, *, Hinv=None, tol=1e-12, max_iter=None):
+    """min ½zᵀHz + qᵀz s.t. Gz ≤ h, Ez = b (H positive definite), exactly.
+
+    Goldfarb–Idnani: start at the equality-constrained minimizer, repeatedly take the most
+    violated inequality p and raise its multiplier λ_p along the KKT direction of the current
+    active set, dropping an active constraint whose multiplier reaches zero first (partial step),
+    until p is satisfied with equality. Every step is an exact KKT solve. Returns (z, status, iters)."""
+    n = q.shape[0]
+    G = np.zeros((0, n)) if G is None else G
+    h = np.zeros(0) if h is None else h
+    E = np.zeros((0, n)) if E is None else E
+    b = np.zeros(0) if b is None else b
+    p_eq, m = E.shape[0], G.shape[0]
+    Hinv = np.linalg.inv(H) if Hinv is None else Hinv
+    max_iter = max_iter or 4 * (n + m) + 10
+    act: list[int] = []
+
+    def kkt(rhs_top, rhs_bot):
+        N = np.vstack([E, G[act]]) if act else E
+        k = N.shape[0]
+        K = np.block([[H, N.T], [N, np.zeros((k, k))]])
+        s = np.linalg.solve(K, np.concatenate([rhs_top, rhs_bot]))
+        return s[:n], s[n:]
+
+    z, mu = kkt(-q, b)
+    scale = 1 + np.abs(h)
+    it = 0
+    while True:
+        viol = G @ z - h if m else np.zeros(0)
+        if act:
+            viol[act] = -np.inf
+        r = viol / scale[: viol.shape[0]]
+        if m == 0 or r.max() <= tol:
+            return z, SOLVED, it
+        p = int(np.argmax(r))
+        lam_p = 0.0
+        gHg = G[p] @ Hinv @ G[p]
+        while True:
+            it += 1
+            if it > max_iter:
+                return z, MAX_ITER, it
+            dz, dmu = kkt(-G[p], np.zeros(p_eq + len(act)))
+            gpd = G[p] @ dz
+            t2 = -(G[p] @ z - h[p]) / gpd if gpd < -1e-13 * gHg else math.inf
+            t1, k1 = math.inf, -1
+            for j in range(len(act)):
+                if dmu[p_eq + j] < 0 and -mu[p_eq + j] / dmu[p_eq + j] < t1:
+                    t1, k1 = -mu[p_eq + j] / dmu[p_eq + j], j
+            t = min(t1, t2)
+            if math.isinf(t):
+                return z, INFEASIBLE, it
+            z = z + t * dz
+            mu = mu + t * dmu
+            lam_p += t
+            if t2 <= t1:
+                act.append(p)
+                mu = np.concatenate([mu, [lam_p]])
+                break
+            del act[k1]
+            mu = np.delete(mu, p_eq + k1)
+
+
+class NumpyPolicy:
+    """An exported policy evaluated in numpy: `policy(obs)`, and `init(meas)` / `step(meas)` for the
+    controller with its estimator (measurement in, input out)."""
+
+    def __init__(self, export: dict):
+        self.meta, a = export["meta"], export["arrays"]
+        self.a = a
+        self.kind = np.array(self.meta["features"]["kind"])
+        self.idx = np.array(self.meta["features"]["index"], dtype=int)
+        self.Hinv = np.linalg.inv(a["H"])
+        self.est = self.meta["estimator"]
+        self.state = None
+
+    def features(self, obs):
+        v = obs[self.idx]
+        return np.where(self.kind == "sin", np.sin(v), np.where(self.kind == "cos", np.cos(v), v))
+
+    def solve(self, obs):
+        a = self.a
+        phi = self.features(np.asarray(obs, float))
+        q = a["q0"] + a["Fq"] @ phi
+        h = a["h0"] + a["Fh"] @ phi if "G" in a else None
+        b = a["b0"] + a["Fb"] @ phi if "E" in a else None
+        return dual_active_set(a["H"], q, a.get("G"), h, a.get("E"), b, Hinv=self.Hinv)
+
+    def policy(self, obs):
+        """(u, status): on a failed QP, u is the readout of z = 0 (as the torch rollout's fallback)."""
+        a = self.a
+        z, status, _ = self.solve(obs)
+        if status != SOLVED:
+            z = np.zeros_like(z)
+        return np.clip(a["C"] @ z + a["d"], a["lo"], a["hi"]), status
+
+    def init(self, meas):
+        a, e = self.a, self.est
+        meas = np.asarray(meas, float)
+        if e["kind"] == "luenberger":
+            self.state = a["est_K0"] @ (meas - a["est_y_op"])
+        elif e["kind"] == "history":
+            self.state = (np.tile(a["est_u_init"], (e["T_ini"], 1)), np.tile(meas, (e["T_ini"], 1)))
+
+    def step(self, meas):
+        """u_t from the measurement at t (the plant state when the run has no estimator, else y_t)."""
+        a, e = self.a, self.est
+        meas = np.asarray(meas, float)
+        if e["kind"] == "none":
+            return self.policy(meas)
+        if e["kind"] == "luenberger":
+            xi = self.state
+            u, st = self.policy(xi)
+            innov = meas - a["est_y_op"] - a["est_C"] @ xi
+            self.state = a["est_A"] @ xi + a["est_B"] @ (u - a["est_u_op"]) + a["est_L"] @ innov
+            return u, st
+        U, Y = self.state
+        Y = np.vstack([Y[1:], meas])
+        u, st = self.policy(np.concatenate([U.reshape(-1), Y.reshape(-1)]))
+        self.state = (np.vstack([U[1:], u]), Y)
+        return u, st
