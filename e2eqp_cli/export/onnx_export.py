@@ -12,7 +12,6 @@ extra); onnxruntime checks it.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -128,4 +127,4 @@ class OnnxController:
         return self.policy(meas)
 
 
-_ = math
+
