@@ -264,6 +264,32 @@ def reproduce(
     out.print(f"[green]report[/]: {path}", highlight=False)
 
 
+@app.command("export")
+@_guard
+def export_(
+    run: Annotated[Path, typer.Argument(help="A run directory (with checkpoint.pt).")],
+    to: Annotated[str, typer.Option("--to", help="Target: json, npz (the policy as data), c (C99 library), onnx (projection/mlp).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory to write the export and check.json into.")],
+    check_obs: Annotated[int, typer.Option("--check-obs", help="Seeded observations the export is checked on against torch.")] = 10000,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the check observations.")] = 0,
+    name: Annotated[str, typer.Option("--name", help="C: prefix of the files and functions (<name>_policy.h, <name>_step).")] = "e2eqp",
+    no_check: Annotated[bool, typer.Option("--no-check", help="Write the export only (check.json then lists the files).")] = False,
+) -> None:
+    """Export a trained policy (and its estimator) out of Python; writes check.json (max |Δu| vs torch)."""
+    from e2eqp_cli.export import export_run
+
+    _edge_defaults()
+    rep = export_run(run, to, out_dir, n_check=check_obs, seed=seed, prefix=name, check=not no_check)
+    out.print(f"[green]exported[/] {rep['spec']} ({rep['structure']}, estimator {rep['estimator']}) to {out_dir}: "
+              f"{', '.join(rep['files'])}", highlight=False)
+    for k, v in rep.items():
+        if isinstance(v, dict) and "max_abs_du" in v and "n" in v:
+            t = v.get("us_per_call")
+            extra = f", median {t['median']:.2f} µs, max {t['max']:.1f} µs per call" if t else ""
+            out.print(f"  {k}: max |Δu| {v['max_abs_du']:.3g} (relative {v['max_rel_du']:.3g}) on {v['n']} observations{extra}", highlight=False)
+    out.print(f"written: {Path(out_dir) / 'check.json'}", highlight=False)
+
+
 class _progress:
     """A rich progress bar fed by the trainer's `progress(step, metrics)` callback."""
 

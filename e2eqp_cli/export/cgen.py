@@ -143,7 +143,7 @@ def generate(export: dict, prefix: str = "e2eqp", max_iter: int | None = None) -
  *   {P}_step(state, meas, u)   u_t from the measurement at t, then the estimator update
  * The measurement ({n_meas} values) is {'the plant state' if est['kind'] == 'none' else "the plant output y"}; inputs: {', '.join(meta['names']['input'])}.
  * Return value: {U}_SOLVED (0), {U}_MAX_ITER (1), {U}_INFEASIBLE (2), {U}_BAD_INPUT (3, a non-finite
- * value); on any status but 0, u is the fallback input C·0 + d clipped (as the training rollout's).
+ * value); on any status but 0, u is the fallback input (the training rollout's: the readout of z = 0).
  */
 #ifndef {U}_POLICY_H
 #define {U}_POLICY_H
@@ -197,6 +197,8 @@ unsigned long {P}_state_size(void);
         src.append(_arr("hscale", 1.0 + np.abs(a["h0"])))
     src.append(_matvec("mv_C", a["C"], False))
     src.append(_arr("dvec", a["d"]))
+    src.append(_arr("ufall", a["u_fallback"]))
+    src.append(_matvec("mv_Fd", a["Fd"] if "Fd" in a else np.zeros((nu, nphi)), True))
     lo, hi = a["lo"], a["hi"]
     ilo = [i for i in range(nu) if math.isfinite(lo[i])]
     ihi = [i for i in range(nu) if math.isfinite(hi[i])]
@@ -370,10 +372,11 @@ static int qp_solve(int *iterations) {
 
 _READOUT = r"""
 /* ---------------------------------------------------------------- the policy */
-static void readout(const e2eqp_real *z, e2eqp_real *u) {
+static void readout(const e2eqp_real *z, const e2eqp_real *phi, e2eqp_real *u) {
   int i;
   mv_C(z, u);
   for (i = 0; i < NU; ++i) u[i] += dvec[i];
+  mv_Fd(phi, u);
   for (i = 0; i < NLO; ++i) if (u[lo_i[i]] < lo_v[i]) u[lo_i[i]] = lo_v[i];
   for (i = 0; i < NHI; ++i) if (u[hi_i[i]] > hi_v[i]) u[hi_i[i]] = hi_v[i];
 }
@@ -383,8 +386,7 @@ int PFX_policy(const e2eqp_real *obs, e2eqp_real *u, int *iterations) {
   int i, st, its = 0;
   for (i = 0; i < NOBS; ++i) {
     if (!(obs[i] - obs[i] == 0)) {  /* NaN or inf */
-      for (i = 0; i < NZ; ++i) W.z[i] = 0;
-      readout(W.z, u);
+      for (i = 0; i < NU; ++i) u[i] = ufall[i];
       if (iterations) *iterations = 0;
       return 3;
     }
@@ -400,8 +402,8 @@ int PFX_policy(const e2eqp_real *obs, e2eqp_real *u, int *iterations) {
   mv_Fh(phi, W.h);
 #endif
   st = qp_solve(&its);
-  if (st != 0) for (i = 0; i < NZ; ++i) W.z[i] = 0;
-  readout(W.z, u);
+  if (st != 0) for (i = 0; i < NU; ++i) u[i] = ufall[i];
+  else readout(W.z, phi, u);
   if (iterations) *iterations = its;
   return st;
 }

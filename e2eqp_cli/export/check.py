@@ -75,7 +75,7 @@ def closed_loop(exp, make_controller, *, members: int = 4, seed: int = 7, T: int
                          init=spec.eval.initial_state, randomize=spec.eval.randomize if spec.eval.randomize is not None else spec.plant.randomize,
                          plant_sampling="random", dtype=exp.dtype, disturbance=spec.eval.disturbance)
     with torch.no_grad():
-        ref = rollout(plant, exp.policy, est, batch, T)
+        ref = rollout(plant, exp.policy, est, batch, T, keep_obs=True)
     noise = float(getattr(est, "noise", 0.0))
     kind = getattr(est, "kind", "none")
     B = batch.x0.shape[0]
@@ -98,10 +98,16 @@ def closed_loop(exp, make_controller, *, members: int = 4, seed: int = 7, T: int
     X, Uc = torch.stack(xs).numpy(), torch.stack(us).numpy()
     Xr, Ur = ref.x.numpy(), ref.u.numpy()
     dx = np.abs(X - Xr)
+    # the exported policy at the torch rollout's own observations (no drift of the loop)
+    ob = ref.obs.reshape(-1, ref.obs.shape[-1]).double().numpy()
+    ua = np.stack([ctrls[0].policy(o)[0] for o in ob])
+    da = np.abs(ua - Ur.reshape(-1, Ur.shape[-1]))
     return {"members": B, "steps": T, "max_abs_dx": float(dx.max()),
             "max_rel_dx": float((dx / (1 + np.abs(Xr))).max()),
             "max_abs_du": float(np.abs(Uc - Ur).max()),
             "max_rel_du": float((np.abs(Uc - Ur) / (1 + np.abs(Ur))).max()),
+            "along_torch_trajectory": {"max_abs_du": float(da.max()),
+                                       "max_rel_du": float((da / (1 + np.abs(Ur.reshape(da.shape)))).max())},
             "torch_qp_failures": int(ref.qp_failures), "export_nonzero_status": bad,
             "final_state_torch": Xr[-1, 0].tolist(), "final_state_export": X[-1, 0].tolist()}
 

@@ -71,7 +71,9 @@ def dual_active_set(H, q, G=None, h=None, E=None, b=None, *, Hinv=None, tol=1e-1
         N = np.vstack([E, G[act]]) if act else E
         k = N.shape[0]
         K = np.block([[H, N.T], [N, np.zeros((k, k))]])
-        s = np.linalg.solve(K, np.concatenate([rhs_top, rhs_bot]))
+        r = np.concatenate([rhs_top, rhs_bot])
+        s = np.linalg.solve(K, r)
+        s += np.linalg.solve(K, r - K @ s)  # one step of iterative refinement
         return s[:n], s[n:]
 
     z, mu = kkt(-q, b)
@@ -135,15 +137,16 @@ class NumpyPolicy:
         q = a["q0"] + a["Fq"] @ phi
         h = a["h0"] + a["Fh"] @ phi if "G" in a else None
         b = a["b0"] + a["Fb"] @ phi if "E" in a else None
-        return dual_active_set(a["H"], q, a.get("G"), h, a.get("E"), b, Hinv=self.Hinv)
+        return (*dual_active_set(a["H"], q, a.get("G"), h, a.get("E"), b, Hinv=self.Hinv), phi)
 
     def policy(self, obs):
         """(u, status): on a failed QP, u is the readout of z = 0 (as the torch rollout's fallback)."""
         a = self.a
-        z, status, _ = self.solve(obs)
+        z, status, _, phi = self.solve(obs)
         if status != SOLVED:
-            z = np.zeros_like(z)
-        return np.clip(a["C"] @ z + a["d"], a["lo"], a["hi"]), status
+            return a["u_fallback"].copy(), status
+        d = a["d"] + a["Fd"] @ phi if "Fd" in a else a["d"]
+        return np.clip(a["C"] @ z + d, a["lo"], a["hi"]), status
 
     def init(self, meas):
         a, e = self.a, self.est

@@ -5,7 +5,8 @@ The exported controller, format `e2eqp-policy` version 1 (every array float64, r
     φ      = features(obs)               φ_i = obs[idx_i], sin(obs[idx_i]) or cos(obs[idx_i])
     q      = q0 + Fq φ,  h = h0 + Fh φ,  b = b0 + Fb φ
     z*     = argmin ½ zᵀ H z + qᵀ z   s.t.  G z ≤ h,  E z = b          (H, G, E fixed: θ folded in)
-    u      = clip(C z* + d, lo, hi)      (±inf: no bound)
+    u      = clip(C z* + d + Fd φ, lo, hi)   (±inf: no bound; Fd only where equalities were eliminated)
+    u_fallback: the input applied when the QP fails (the torch rollout's: the readout of z = 0)
 
 and, when the run has an estimator, the map from the measurement to `obs`:
 
@@ -209,6 +210,12 @@ def extract(exp, *, run_path: Path | None = None, checkpoint: dict | None = None
     qp = qp_maps(policy, exp.dtype)
     nz = qp["H"].shape[0]
     ro = readout_map(policy, nz, exp.dtype)
+    reduced = qp["E"] is not None and not _is_pd(qp["H"])
+    if reduced:
+        qp, ro = _eliminate_equalities(qp, ro)
+        nz = qp["H"].shape[0]
+    with torch.no_grad():
+        ro["u_fallback"] = _np(policy.fallback_input(1)[0]) if hasattr(policy, "fallback_input") else np.zeros(int(policy.nu))
     est = estimator_map(exp)
     op = {}
     for k in ("x_op", "u_op"):
@@ -234,6 +241,7 @@ def extract(exp, *, run_path: Path | None = None, checkpoint: dict | None = None
                 "e2eqp_version": __version__},
         "features": {"kind": feats["kind"], "index": feats["index"]},
         "estimator_kind": est["kind"],
+        "equalities_eliminated": bool(reduced),
     }
     arrays = {**{k: v for k, v in qp.items() if v is not None}, **ro}
     if op:
@@ -242,6 +250,44 @@ def extract(exp, *, run_path: Path | None = None, checkpoint: dict | None = None
     meta["estimator"] = {k: v for k, v in est.items() if not isinstance(v, np.ndarray)}
     arrays.update(est_arrays)
     return {"meta": meta, "arrays": arrays}
+
+
+def _is_pd(H: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(H)
+        return True
+    except np.linalg.LinAlgError:
+        return False
+
+
+def _eliminate_equalities(qp: dict, ro: dict) -> tuple[dict, dict]:
+    """H only semidefinite (e.g. cvxpy's canonical form, whose auxiliary variables carry no
+    curvature): substitute z = Z y + E⁺b (Z an orthonormal basis of null(E)), so that the exported
+    QP is in y with H_y = ZᵀHZ, which must be positive definite. b = b0 + Fb φ is affine in φ, so
+    q, h and the readout offset stay affine: the readout gains d(φ) = d + Fd φ."""
+    E, H = qp["E"], qp["H"]
+    U, s, Vt = np.linalg.svd(E)
+    rank = int(np.sum(s > s[0] * max(E.shape) * np.finfo(float).eps * 10)) if s.size else 0
+    if rank < E.shape[0]:
+        raise SpecError("export: H is only semidefinite and the equality constraints E are linearly dependent; cannot export")
+    Z = Vt[rank:].T
+    Ep = np.linalg.pinv(E)  # z_p = E⁺ b = E⁺ b0 + E⁺ Fb φ
+    zp0, Zp = Ep @ qp["b0"], Ep @ qp["Fb"]
+    Hy = Z.T @ H @ Z
+    Hy = 0.5 * (Hy + Hy.T)
+    if not _is_pd(Hy):
+        raise SpecError("export: the QP's H is not positive definite on the null space of E (the QP's solution is "
+                        "not unique); only strictly convex QPs can be exported")
+    out = {"H": Hy, "q0": Z.T @ (qp["q0"] + H @ zp0), "Fq": Z.T @ (qp["Fq"] + H @ Zp), "E": None, "b0": None, "Fb": None}
+    if qp["G"] is not None:
+        out.update({"G": qp["G"] @ Z, "h0": qp["h0"] - qp["G"] @ zp0, "Fh": qp["Fh"] - qp["G"] @ Zp})
+    else:
+        out.update({"G": None, "h0": None, "Fh": None})
+    ro = dict(ro)
+    ro["d"] = ro["d"] + ro["C"] @ zp0
+    ro["Fd"] = ro["C"] @ Zp
+    ro["C"] = ro["C"] @ Z
+    return out, ro
 
 
 def _obs_names(exp, est) -> list[str]:

@@ -29,7 +29,7 @@ def build_model(export: dict, float32: bool = False):
     if meta["structure"] not in ("projection", "mlp"):
         raise SpecError(
             f"export --to onnx: only the projection and mlp structures are explicit networks; "
-            f"`{meta['structure']}` solves a QP with constraints that change with the observation (use --to c or json)"
+            f"`{meta['structure']}` solves a QP whose active set changes with the observation, which no fixed network computes (use --to c or json)"
         )
     dt = np.float32 if float32 else np.float64
     et = TensorProto.FLOAT if float32 else TensorProto.DOUBLE
