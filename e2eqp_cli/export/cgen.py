@@ -181,7 +181,11 @@ unsigned long {P}_state_size(void);
            f"#if defined({U}_FLOAT32) || defined(E2EQP_FLOAT32)\n#define TOL 1e-5f\n#define DEP 1e-6f\n#define SIN sinf\n#define COS cosf\n#define SQRT sqrtf\n"
            f"#else\n#define TOL 1e-12\n#define DEP 1e-13\n#define SIN sin\n#define COS cos\n#define SQRT sqrt\n#endif\n"]
     # constants
-    if m:
+    # separable (diagonal H, every inequality a bound on one variable, no equality): a clamp
+    sep = bool(m) and not p and np.count_nonzero(H - np.diag(np.diag(H))) == 0 and bool(
+        (np.count_nonzero(G, axis=1) == 1).all())
+    src.append(f"#define SEPARABLE {int(sep)}\n")
+    if m and not sep:
         src.append(_arr("J0", JE.T))  # column-major: J0[j*NZ + i] = J_E[i][j]
         # R_E (the equalities' block), packed by columns
         src.append(_arr("R0", [R0[i, j] for j in range(p) for i in range(j + 1)]))
@@ -224,7 +228,7 @@ static struct {
 #endif
 } W;
 
-#if NM
+#if NM && !SEPARABLE
 /* d = Jᵀ G_c (row c of G, sparse) */
 static void row_Jt(int c) {
   int j, k;
@@ -315,7 +319,20 @@ static void drop_active(int k) {
    add the most violated inequality until none is (Goldfarb–Idnani); W.z is the solution */
 static int qp_solve(int *iterations) {
   int it = 0;
-#if NM
+#if SEPARABLE
+  /* min Σ ½H_kk z_k² + q_k z_k over a box: the clamp of the unconstrained minimizer in W.z */
+  int c, pass;
+  for (pass = 0; pass < 3; ++pass) {
+    for (c = 0; c < NM; ++c) {
+      int k = G_c[G_p[c]];
+      e2eqp_real g = G_v[G_p[c]], bnd = W.h[c] / g;
+      if (pass == 0 && g > 0 && W.z[k] > bnd) W.z[k] = bnd;       /* upper bounds */
+      if (pass == 1 && g < 0 && W.z[k] < bnd) W.z[k] = bnd;       /* lower bounds */
+      if (pass == 2 && (g * W.z[k] - W.h[c]) > TOL * hscale[c]) { *iterations = 1; return 2; }  /* lo > hi */
+    }
+  }
+  it = 1;
+#elif NM
   int i, j, k = 0;
   for (i = 0; i < NZ * NZ; ++i) W.J[i] = J0[i];
   for (j = 0; j < NP; ++j) {
