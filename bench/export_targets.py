@@ -2,6 +2,7 @@
 table to stdout and every check.json under OUT.
 
     /work/tools/bench-lock python bench/export_targets.py OUT RUN [RUN ...]
+    EXPORT_TARGETS=c /work/tools/bench-lock python bench/export_targets.py ...   # the C timing only
 
 For each run: `--to c` (float64 and float32 builds, 10,000 seeded observations, per-call time
 from the harness, 4 closed-loop rollouts of the evaluation horizon driven by the C library),
@@ -10,10 +11,14 @@ from the harness, 4 closed-loop rollouts of the evaluation horizon driven by the
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import torch
+
+
+TARGETS = tuple(os.environ.get("EXPORT_TARGETS", "c,json,onnx").split(","))
 
 
 def main(out: Path, runs: list[str]) -> None:
@@ -25,7 +30,7 @@ def main(out: Path, runs: list[str]) -> None:
     for run in runs:
         name = Path(run).parent.name
         structure = None
-        for to in ("c", "json", "onnx"):
+        for to in TARGETS:
             if to == "onnx" and structure not in ("projection", "mlp"):
                 continue
             rep = export_run(Path(run), to, out / f"{name}_{to}", n_check=10000, seed=0, closed_loop_members=4)
