@@ -121,10 +121,11 @@ def test_c_library_reports_bad_input_and_falls_back(trained, tmp_path):
     from e2eqp_cli.export import export_run
     from e2eqp_cli.export.check import CController, compile_c
 
-    export_run(trained("lander"), "c", tmp_path, check=False)
+    export_run(trained("lander"), "c", tmp_path, check=False, prefix="lander_ctl")  # a custom prefix
+    assert (tmp_path / "lander_ctl_policy.h").exists()
     exp, _, _ = load_run(trained("lander"))
-    b = compile_c(tmp_path, "e2eqp", False)
-    c = CController(b["so"], "e2eqp", exp.plant.nu, exp.plant.nx, exp.policy.n_obs, False)
+    b = compile_c(tmp_path, "lander_ctl", False)
+    c = CController(b["so"], "lander_ctl", exp.plant.nu, exp.plant.nx, exp.policy.n_obs, False)
     obs = np.zeros(exp.policy.n_obs)
     obs[1] = np.nan
     u, st = c.policy(obs)
