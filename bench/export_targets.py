@@ -1,8 +1,8 @@
 """The done-when measurements of `e2eqp export` (issue 17) on trained runs; writes a markdown
 table to stdout and every check.json under OUT.
 
-    /work/tools/bench-lock python bench/export_targets.py OUT RUN [RUN ...]
-    EXPORT_TARGETS=c /work/tools/bench-lock python bench/export_targets.py ...   # the C timing only
+    python bench/export_targets.py OUT RUN [RUN ...]      (alone on the machine: it times the C code)
+    EXPORT_TARGETS=c python bench/export_targets.py ...   # the C rows only
 
 For each run: `--to c` (float64 and float32 builds, 10,000 seeded observations, per-call time
 from the harness, 4 closed-loop rollouts of the evaluation horizon driven by the C library),
