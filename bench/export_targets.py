@@ -17,7 +17,6 @@ from pathlib import Path
 
 import torch
 
-
 TARGETS = tuple(os.environ.get("EXPORT_TARGETS", "c,json,onnx").split(","))
 
 
