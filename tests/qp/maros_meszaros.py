@@ -1,4 +1,5 @@
-"""Loader of the small Maros–Mészáros problems in /work/shared/testdata/maros_meszaros/."""
+"""Loader of the small Maros–Mészáros problems in tests/assets/maros_meszaros/ (data, licence and
+README travel with the repository)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 import scipy.io
 import torch
 
-DATA = Path("/work/shared/testdata/maros_meszaros")
+DATA = Path(__file__).resolve().parent.parent / "assets" / "maros_meszaros"
 
 
 def reference_objectives() -> dict[str, float]:

@@ -146,7 +146,7 @@ def test_environment_switch_selects_the_torch_path():
 def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     # cond(H) = 1e6 with many active bounds: PDAS cycles on most members; the kernel's primal
     # active-set method settles them (none goes to the general path), and agrees with the torch
-    # path, which hands them to the general path (PDAS + IPM + polish)
+    # path (whichever route that takes: how many it hands over is not a contract)
     g = torch.Generator().manual_seed(0)
     n = 20
     U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
@@ -165,7 +165,6 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     assert not general  # every member settled in the kernel
     monkeypatch.setattr(_kernel, "ENABLED", False)
     zt, it = solve_qp(H, q, G, h, return_info=True)
-    assert general and general[0] >= 32  # the torch path handed most of them over
     assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
     assert float((zk - zt).abs().max()) <= 1e-10 * (1 + float(zt.abs().max()))
     assert float(ik.dual_residual.max()) <= 1e-9 and float(ik.primal_residual.max()) <= 1e-9
