@@ -49,7 +49,6 @@ def training_curve(run: RunDir) -> Path:
 
 def trajectories(run: RunDir, n: int = 4) -> Path | None:
     """Sample closed-loop trajectories of the trained policy (fresh seeded batch)."""
-    import torch
 
     from e2eqp_cli.evaluate import evaluate_experiment
     from e2eqp_cli.experiment import build_experiment
@@ -59,7 +58,9 @@ def trajectories(run: RunDir, n: int = 4) -> Path | None:
     ls = load_spec(run.resolved)
     exp = build_experiment(ls)
     if run.checkpoint.exists():
-        exp.load_state_dict(torch.load(run.checkpoint, weights_only=False)["model"])
+        from e2eqp_cli.runs import load_checkpoint
+
+        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])  # weights_only: no pickle runs
     traj, _, _ = evaluate_experiment(exp, fleet=n, seed=ls.spec.eval.seed)
     x = traj.x.cpu().numpy()
     u = traj.u.cpu().numpy()

@@ -19,8 +19,17 @@ from pathlib import Path
 from e2eqp_cli.errors import SpecError, did_you_mean
 
 EXPERIMENTS = ["robust", "lander", "cartpole", "quadrotor", "deepc"]
-SPECS_DIR = Path(__file__).resolve().parent.parent / "specs"
 _PACKAGE = Path(__file__).resolve().parent
+
+
+def _specs_dir() -> Path:
+    """The shipped specs: package data of an installed package (`e2eqp_cli/specs/`, see setup.py),
+    else the checkout's top-level `specs/`."""
+    installed = _PACKAGE / "specs"
+    return installed if installed.is_dir() else _PACKAGE.parent / "specs"
+
+
+SPECS_DIR = _specs_dir()
 _FINGERPRINT: str | None = None
 
 
@@ -126,21 +135,44 @@ def run_reproduce(out_dir: Path, *, quick: bool = False, only: list[str] | None 
         except Exception as exc:  # noqa: BLE001 - one experiment's failure is reported, the others still run
             if not isinstance(exc, (SpecError,)) and __import__("os").environ.get("E2EQP_DEBUG"):
                 raise
-            res = {"figures": [], "claims": [{"claim": f"{n} ran to completion", "paper": "—", "measured": f"failed: {type(exc).__name__}: {exc}", "holds": False}], "notes": ""}
+            res = {"figures": [], "claims": [{"claim": f"{n} ran to completion", "paper": "—", "measured": f"failed: {type(exc).__name__}: {exc}", "holds": False, "crashed": True}], "notes": ""}
         res["wall_s"] = time.perf_counter() - t0
         sections.append((n, getattr(mod, "TITLE", n), res))
     summ = out_dir / "summaries"
     summ.mkdir(exist_ok=True)
     for key, data in ctx.summaries.items():  # eval summaries beside the report (runs/ holds the rest)
-        (summ / f"{key.replace('/', '_')}.json").write_text(json.dumps(data, indent=2, default=float))
+        from e2eqp_cli.runs import dumps_strict
+
+        (summ / f"{key.replace('/', '_')}.json").write_text(dumps_strict(data))
     claims = [{"experiment": n, **c} for n, _t, r in sections for c in r.get("claims", [])]
+    if quick:
+        for c in claims:
+            if _quick_na(c):
+                c["holds"] = None
+                c["judged"] = "n/a (quick)"
     (out_dir / "claims.json").write_text(json.dumps(claims, indent=2, default=str))
     path = out_dir / "REPORT.md"
     path.write_text(_report(sections, ctx, quick, time.perf_counter() - t_all))
     return path
 
 
-def _fmt_holds(h) -> str:
+def crashed_experiments(out_dir: Path) -> list[str]:
+    """The experiments of the last `reproduce` into out_dir that raised instead of finishing."""
+    p = Path(out_dir) / "claims.json"
+    if not p.exists():
+        return []
+    return [c["experiment"] for c in json.loads(p.read_text()) if c.get("crashed")]
+
+
+def _quick_na(c: dict) -> bool:
+    """A claim the quick budget cannot judge: the experiment left `holds` undecided, or marked the
+    claim `needs_full_budget` (a paper-scale number). A crash is never n/a."""
+    return not c.get("crashed") and (c.get("holds") is None or bool(c.get("needs_full_budget")))
+
+
+def _fmt_holds(h, quick: bool = False, claim: dict | None = None) -> str:
+    if quick and claim is not None and _quick_na(claim):
+        return "n/a (quick)"
     return {True: "yes", False: "**no**", None: "n/a"}[h]
 
 
@@ -152,7 +184,7 @@ def _report(sections, ctx: Context, quick: bool, wall: float) -> str:
     lines += ["", "## Claims", "", "| experiment | claim | paper | measured | holds |", "|---|---|---|---|---|"]
     for n, _title, res in sections:
         for c in res.get("claims", []):
-            lines.append(f"| {n} | {c['claim']} | {c['paper']} | {c['measured']} | {_fmt_holds(c.get('holds'))} |")
+            lines.append(f"| {n} | {c['claim']} | {c['paper']} | {c['measured']} | {_fmt_holds(c.get('holds'), quick, c)} |")
     for _n, title, res in sections:
         lines += ["", f"## {title}", "", f"Wall time: {res['wall_s']:.0f} s.", ""]
         if res.get("notes"):

@@ -52,7 +52,13 @@ def _rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool, warm_st
     warm = None
     for t in range(T):
         obs = estimator.observe(s, x)
+        diverged = ~torch.isfinite(obs.detach()).all(-1)
+        if bool(diverged.any()):  # a diverged member: the QP gets a zero observation, the member is failed
+            obs = torch.where(diverged[:, None], torch.zeros_like(obs), obs)
+            failed = failed | diverged
         u, info = policy(obs, warm_start=warm) if warm_start else policy(obs)
+        if bool(diverged.any()):
+            u = torch.where(diverged[:, None], _fallback_input(policy, u), u)
         if info is not None:
             bad = info.status != 0
             if bool(bad.any()):

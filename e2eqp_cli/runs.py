@@ -1,17 +1,25 @@
 """Run directories: runs/<spec name>/<UTC timestamp>/ with spec.yaml, resolved.yaml,
-metrics.jsonl, checkpoint.pt, rollouts.mcap, eval.json, figures/. Every file is written so that
-an interrupted run keeps what it had: metrics are appended and flushed per line, checkpoints and
-JSON files are replaced atomically."""
+metrics.jsonl, checkpoint.pt, rollouts.mcap, run.json (command line, versions, git commit, copied
+user code with its hash), eval-*.json, figures/. Every file is written so that an interrupted run
+keeps what it had: metrics are appended and flushed per line (a line cut by a kill is repaired on
+resume), checkpoints and JSON files are replaced atomically. JSON is strict (null for NaN or inf).
+One process writes a run directory at a time (`RunDir.lock`)."""
 
 from __future__ import annotations
 
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
+import stat
+import sys
 from pathlib import Path
 
-from e2eqp_cli.errors import SpecError
+from e2eqp_cli.errors import E2EQPError, SpecError
+
+#: a spec is a small text file; anything larger is refused before it is read (`/dev/zero`, a log)
+MAX_SPEC_BYTES = 4 << 20
 
 
 def spec_hash(resolved_text: str) -> str:
@@ -30,27 +38,85 @@ class RunDir:
     mcap = property(lambda self: self.path / "rollouts.mcap")
     eval_json = property(lambda self: self.path / "eval.json")
     figures = property(lambda self: self.path / "figures")
+    origin = property(lambda self: self.path / "run.json")
 
     @classmethod
-    def create(cls, root: Path, name: str, spec_text: str, resolved_text: str, overrides: list[str]) -> RunDir:
+    def create(cls, root: Path, name: str, spec_text: str, resolved_text: str, overrides: list[str],
+               loaded=None) -> RunDir:
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
-        base = Path(root) / name
+        base = runs_base(root, name, loaded)
         path = base / stamp
         i = 1
-        while path.exists():
-            path = base / f"{stamp}-{i}"
-            i += 1
-        path.mkdir(parents=True)
+        while True:
+            try:
+                _mkdir_out(base)
+                path.mkdir()
+                break
+            except FileExistsError:  # another process took this stamp
+                path = base / f"{stamp}-{i}"
+                i += 1
         run = cls(path)
+        run.lock()
         header = "".join(f"# --set {o}\n" for o in overrides)
         run.spec.write_text(header + spec_text)
         run.resolved.write_text(resolved_text)
         run.figures.mkdir(exist_ok=True)
+        run.write_json(run.origin, origin_record(loaded, overrides))
+        if loaded is not None:
+            copy_user_code(run, loaded)
         return run
+
+    # ------------------------------------------------------------------ one writer
+    def lock(self) -> None:
+        """Hold an exclusive lock on the run directory for the rest of this process (released when
+        it exits, even by a kill); a second writer is refused with the holder's pid."""
+        import fcntl
+
+        held = _LOCKS.get(self.path.resolve())
+        if held is not None:
+            return
+        fh = open(self.path / ".lock", "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            pid = fh.read().strip() or "?"
+            fh.close()
+            raise E2EQPError(f"{self.path}: another e2eqp process (pid {pid}) is writing this run directory; "
+                             "wait for it to finish (one writer per run)") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        _LOCKS[self.path.resolve()] = fh
+
+    def unlock(self) -> None:
+        fh = _LOCKS.pop(self.path.resolve(), None)
+        if fh is not None:
+            fh.close()
+
+    def repair_metrics(self) -> int:
+        """Cut metrics.jsonl after its last complete JSON line (a kill can leave half a line);
+        returns the number of bytes removed."""
+        if not self.metrics.exists():
+            return 0
+        data = self.metrics.read_bytes()
+        good = 0
+        for line in data.splitlines(keepends=True):
+            if not line.endswith(b"\n"):
+                break
+            try:
+                json.loads(line)
+            except ValueError:
+                break
+            good += len(line)
+        if good < len(data):
+            atomic_write_text(self.metrics, data[:good].decode())
+        return len(data) - good
 
     def append_metrics(self, row: dict) -> None:
         with open(self.metrics, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+            fh.write(json.dumps(strict_json(row), allow_nan=False) + "\n")
             fh.flush()
 
     def read_metrics(self) -> list[dict]:
@@ -65,12 +131,39 @@ class RunDir:
         return rows
 
     def write_json(self, path: Path, data: dict) -> None:
-        atomic_write_text(path, json.dumps(data, indent=2, default=float))
+        atomic_write_text(path, dumps_strict(data))
+
+
+_LOCKS: dict[Path, object] = {}
+
+
+def strict_json(obj):
+    """The same data with every non-finite float as None and numpy scalars as Python numbers, so
+    that the file is strict JSON (no NaN / Infinity tokens)."""
+    if isinstance(obj, dict):
+        return {str(k): strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, int):
+        return obj
+    try:
+        f = float(obj)
+    except (TypeError, ValueError):
+        return str(obj)
+    if hasattr(obj, "dtype") and getattr(obj.dtype, "kind", "f") in "iub" and f.is_integer():
+        return int(f)
+    return f if math.isfinite(f) else None
+
+
+def dumps_strict(data, indent: int | None = 2) -> str:
+    return json.dumps(strict_json(data), indent=indent, allow_nan=False)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "w") as fh:
+    tmp = Path(str(path) + f".{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
@@ -89,7 +182,7 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def runs_of(root: Path, name: str) -> list[Path]:
-    base = Path(root) / name
+    base = runs_base(root, name)
     if not base.is_dir():
         return []
     return sorted(p for p in base.iterdir() if p.is_dir() and (p / "resolved.yaml").exists())
@@ -104,4 +197,248 @@ def resolve_target(target: Path, root: Path) -> tuple[Path | None, Path | None]:
         return target, None
     if target.is_file():
         return None, target
+    if target.exists():
+        raise SpecError(f"{target}: not a regular file or a run directory (a FIFO, device or socket); give a run directory or a spec file")
     raise SpecError(f"{target}: no such run directory or spec file")
+
+
+# ---------------------------------------------------------------------- inputs and paths
+def _field_error(loaded, path: tuple, msg: str) -> SpecError:
+    """A SpecError worded like the schema's: file, field path, YAML line."""
+    from e2eqp_cli.spec.loader import _Lines
+
+    source = str(loaded.path) if loaded is not None and loaded.path is not None else "<spec>"
+    field = ".".join(str(p) for p in path)
+    at = "not in the file"
+    if loaded is not None:
+        if any(o.split("=", 1)[0].strip() == field for o in loaded.overrides):
+            at = "from --set"
+        else:
+            line = _Lines(loaded.text).find(path)
+            at = f"line {line}" if line else at
+    return SpecError(f"{source}: invalid spec (1 error)\n  • {field} ({at}): {msg}")
+
+
+def runs_base(root: Path, name: str, loaded=None) -> Path:
+    """root/name, refusing a name that would leave root (`.`, `..`, separators)."""
+    if name in ("", ".", "..") or "/" in name or "\\" in name or name.startswith("."):
+        raise _field_error(loaded, ("name",), f"{name!r} is not a usable run name: it must not start with `.` "
+                           "(runs go to --out/<name>/, and `.` / `..` would leave that folder)")
+    return Path(root) / name
+
+
+def _mkdir_out(base: Path) -> None:
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SpecError(f"--out {base.parent}: cannot create the run folder {base}: {exc.strerror or exc}") from None
+
+
+def read_spec_file(path: Path) -> str:
+    """The text of a spec file, refusing what is not a small UTF-8 regular file before reading it
+    (a FIFO would block forever, /dev/zero would never end)."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise SpecError(f"{p}: no such file (a spec is a YAML file, e.g. specs/di_h2.yaml)") from None
+    except OSError as exc:
+        raise SpecError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise SpecError(f"{p}: is a directory, expected a YAML spec file")
+    if not stat.S_ISREG(st.st_mode):
+        raise SpecError(f"{p}: not a regular file (a FIFO, device or socket); a spec is a YAML file")
+    if st.st_size > MAX_SPEC_BYTES:
+        raise SpecError(f"{p}: {st.st_size} bytes; a spec is a small YAML file (at most {MAX_SPEC_BYTES >> 20} MiB)")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise SpecError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise SpecError(f"{p}: not UTF-8 text (byte 0x{data[exc.start]:02x} at line {line}); save the spec as UTF-8") from None
+
+
+def load_checkpoint(path: Path) -> dict:
+    """torch.load with weights_only=True (a planted pickle cannot run code); a foreign or
+    truncated file is a one-line SpecError."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    path = Path(path)
+    try:
+        ck = torch.load(path, weights_only=True, map_location="cpu")
+    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError, KeyError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SpecError(f"{path}: not a usable e2eqp checkpoint (truncated, foreign, or holding objects other "
+                        f"than tensors and plain data: {first[:200]})") from None
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not isinstance(ck, dict) or "model" not in ck:
+        raise SpecError(f"{path}: not an e2eqp checkpoint (no `model` entry)")
+    return ck
+
+
+# ---------------------------------------------------------------------- user code
+def user_code_ref(spec) -> tuple[str, str] | None:
+    """(file, function) of the spec's user Python (a cvxpy policy's `problem:`), or None."""
+    ref = getattr(spec.policy, "problem", None)
+    if spec.policy.structure != "cvxpy" or not isinstance(ref, str) or ":" not in ref:
+        return None
+    f, fn = ref.rsplit(":", 1)
+    return f, fn
+
+
+def user_code_path(loaded) -> Path | None:
+    ref = user_code_ref(loaded.spec)
+    if ref is None:
+        return None
+    p = Path(ref[0])
+    return p if p.is_absolute() else loaded.base_dir / p
+
+
+def check_user_code(loaded, trust_code: bool) -> Path | None:
+    """User Python runs only from a file under the spec's own folder, unless --trust-code."""
+    p = user_code_path(loaded)
+    if p is None or trust_code:
+        return p
+    base = loaded.base_dir.resolve()
+    try:
+        p.resolve().relative_to(base)
+    except ValueError:
+        raise _field_error(loaded, ("policy", "problem"), f"`{p}` is outside the spec's folder {base}; e2eqp runs "
+                           "user Python only from under the spec's own folder (pass --trust-code to run it anyway)") from None
+    return p
+
+
+def sha256_file(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def copy_user_code(run: RunDir, loaded) -> None:
+    """Copy the spec's user Python into the run directory at the same relative path (so that the
+    run's resolved.yaml finds it there) and record its hash in run.json."""
+    src = user_code_path(loaded)
+    if src is None or not src.is_file():
+        return
+    ref = user_code_ref(loaded.spec)[0]
+    rel = Path(ref)
+    if rel.is_absolute() or ".." in rel.parts:
+        rel = Path("code") / src.name  # only with --trust-code; eval of the run reads this copy
+    dst = run.path / rel
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_bytes(src.read_bytes())
+    rec = json.loads(run.origin.read_text()) if run.origin.exists() else {}
+    rec["user_code"] = {"ref": ref, "source": str(src.resolve()), "copy": str(rel), "sha256": sha256_file(dst)}
+    run.write_json(run.origin, rec)
+
+
+def run_user_code(run: RunDir) -> Path | None:
+    """The copied user Python a run directory executes (hash checked), or None."""
+    if not run.origin.exists():
+        return None
+    try:
+        rec = json.loads(run.origin.read_text()).get("user_code")
+    except ValueError:
+        return None
+    if not rec:
+        return None
+    p = run.path / rec["copy"]
+    if not p.is_file() or sha256_file(p) != rec["sha256"]:
+        raise SpecError(f"{p}: the run's copy of its user code is missing or changed since training "
+                        f"(sha256 recorded in {run.origin}); refusing to execute it")
+    return p
+
+
+# ---------------------------------------------------------------------- provenance
+def git_commit() -> str | None:
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if r.returncode != 0:
+        return None
+    commit = r.stdout.strip()
+    try:
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        dirty = ""
+    return commit + ("-dirty" if dirty else "")
+
+
+def package_version() -> str:
+    from e2eqp_cli import __version__
+
+    try:
+        import importlib.metadata as md
+
+        return md.version("e2eqp-cli")
+    except Exception:  # noqa: BLE001 - not installed: the source tree's version
+        return __version__
+
+
+def origin_record(loaded=None, overrides: list[str] | None = None) -> dict:
+    """What made a run: the command line, package version, git commit, the spec's path."""
+    return {
+        "command": list(sys.argv), "cwd": os.getcwd(), "e2eqp_version": package_version(), "git_commit": git_commit(),
+        "python": sys.version.split()[0],
+        "spec_path": str(Path(loaded.path).resolve()) if loaded is not None and loaded.path is not None else None,
+        "overrides": list(overrides or []),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+    }
+
+
+def provenance_metadata() -> dict[str, str]:
+    """MCAP metadata for a log written now: command line, version, commit."""
+    return {"command": " ".join(sys.argv), "e2eqp_version": package_version(), "git_commit": git_commit() or "none"}
+
+
+# ---------------------------------------------------------------------- resume
+def _flatten(d, prefix=()):
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flatten(v, prefix + (k,)))
+        if not d:
+            out[prefix] = {}
+        return out
+    return {prefix: d}
+
+
+def resume_differences(old_resolved: str, new_resolved: str) -> tuple[list[str], dict | None]:
+    """Compare two resolved specs: (fields that differ other than an extension of
+    train.iterations, {"from": n, "to": m} when train.iterations grows)."""
+    import yaml
+
+    a = _flatten(yaml.safe_load(old_resolved) or {})
+    b = _flatten(yaml.safe_load(new_resolved) or {})
+    diffs, ext = [], None
+    for k in sorted(set(a) | set(b), key=str):
+        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        if va == vb:
+            continue
+        if k == ("train", "iterations") and isinstance(va, int) and isinstance(vb, int) and vb > va:
+            ext = {"from": va, "to": vb}
+            continue
+        diffs.append(f"{'.'.join(map(str, k))}: {va!r} in the run, {vb!r} now")
+    return diffs, ext
+
+
+def check_resume(old_resolved: str, new_resolved: str, run_path: Path) -> dict | None:
+    """Refuse a resume whose spec differs from the run's in anything but a larger train.iterations."""
+    diffs, ext = resume_differences(old_resolved, new_resolved)
+    if diffs:
+        raise SpecError(f"--resume {run_path}: the spec differs from the run's in {len(diffs)} field"
+                        f"{'s' if len(diffs) != 1 else ''} (only a larger train.iterations may change):\n"
+                        + "\n".join(f"  • {d}" for d in diffs))
+    return ext

@@ -139,9 +139,10 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         run = RunDir(Path(resume))
         if not run.checkpoint.exists():
             raise SpecError(f"--resume {resume}: no checkpoint.pt in that directory")
-        ck = torch.load(run.checkpoint, weights_only=False)
-        if ck.get("resolved") != resolved:
-            raise SpecError(f"--resume {resume}: the run was made from a different spec (its resolved.yaml differs); resume with the same spec and --set options")
+        from e2eqp_cli.runs import check_resume, load_checkpoint
+
+        ck = load_checkpoint(run.checkpoint)  # weights_only: a planted pickle cannot run
+        check_resume(ck.get("resolved", ""), resolved, resume)  # only a larger train.iterations may differ
         exp.load_state_dict(ck["model"])
         if opt is not None and ck.get("optimizer"):
             opt.load_state_dict(ck["optimizer"])
@@ -158,10 +159,12 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
             keep = [r for r in rows if r.get("iteration", -1) < start]
             atomic_write_text(run.metrics, "".join(json.dumps(r) + "\n" for r in keep))
     else:
-        run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides)
+        run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides, loaded=loaded)
     if exp.data_report:
         run.append_metrics({"event": "data", "report": exp.data_report})
-    metadata = {"spec": resolved, **{f"version.{k}": v for k, v in package_versions().items()}}
+    from e2eqp_cli.runs import provenance_metadata
+
+    metadata = {"spec": resolved, **{f"version.{k}": v for k, v in package_versions().items()}, **provenance_metadata()}
     n_roll = rollouts_per_plant(spec)
     its = spec.train.iterations
     last_loss = math.nan

@@ -156,7 +156,7 @@ def load_trained(ctx, spec: str, overrides, run: Path):
     from e2eqp_cli.experiment import build_experiment
 
     exp = build_experiment(ctx.load(spec, overrides))
-    ck = torch.load(Path(run) / "checkpoint.pt", weights_only=False)
+    ck = torch.load(Path(run) / "checkpoint.pt", weights_only=True)
     exp.load_state_dict(ck["model"])
     return exp
 

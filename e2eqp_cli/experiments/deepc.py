@@ -56,7 +56,7 @@ def build(spec: str, overrides: list[str] | None = None, checkpoint: Path | None
     ls = load_spec(SPECS_DIR / spec, list(overrides or []))
     exp = build_experiment(ls)
     if checkpoint is not None:
-        ck = torch.load(checkpoint, weights_only=False)
+        ck = torch.load(checkpoint, weights_only=True)
         exp.load_state_dict(ck["model"])
     return exp
 

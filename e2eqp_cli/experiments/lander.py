@@ -55,7 +55,7 @@ def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.
     ls = load_spec(rd.resolved)
     exp = build_experiment(ls)
     if rd.checkpoint.exists():
-        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=False)["model"])
+        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=True)["model"])
     spec = ls.spec
     traj, _, batch = evaluate_experiment(exp, fleet=fleet, seed=spec.eval.seed)
     nominal = {k: torch.full_like(v, float(getattr(exp.plant.params, k))) for k, v in batch.p.items()}

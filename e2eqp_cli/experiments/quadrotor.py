@@ -41,7 +41,7 @@ def position_errors(run: Path) -> tuple[np.ndarray, float, dict]:
     ls = load_spec(rd.resolved)
     exp = build_experiment(ls)
     if rd.checkpoint.exists():
-        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=False)["model"])
+        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=True)["model"])
     traj, _, _ = evaluate_experiment(exp, fleet=ls.spec.eval.fleet, seed=ls.spec.eval.seed)
     per, _ = tracking_metrics(exp, traj, ls.spec)
     ref = torch.as_tensor(ls.spec.objective.loss.reference[:3], dtype=traj.x.dtype)

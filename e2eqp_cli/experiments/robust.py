@@ -58,7 +58,7 @@ def load_run(run_dir: Path):
     exp = build_experiment(ls)
     ck = run_dir / "checkpoint.pt"
     if ck.exists():
-        exp.load_state_dict(torch.load(ck, weights_only=False)["model"])
+        exp.load_state_dict(torch.load(ck, weights_only=True)["model"])
     return ls, exp
 
 

@@ -104,6 +104,8 @@ class RolloutLog:
     def add(self, index: int, dt: float, signals: dict[str, tuple[list[str], np.ndarray]], *,
             loss: float | None = None, pose: np.ndarray | None = None, label: str = "") -> None:
         r = LoggedRollout(index=index, dt=float(dt), loss=loss, pose=pose, label=label)
+        # a resumed run logs again what it logged before the kill: replace, never duplicate channels
+        self.rollouts = [o for o in self.rollouts if (o.label, o.index) != (label, index)]
         for group, (names, arr) in signals.items():
             arr = np.asarray(arr, dtype=np.float64)
             if arr.ndim == 1:
