@@ -28,14 +28,11 @@ def test_train_eval_report(tmp_path):
     assert "version.torch" in back["metadata"]["e2eqp"]
     res = runner.invoke(app, ["eval", str(run), "--fleet", "50"])
     assert res.exit_code == 0, res.output
-    ev = json.loads((run / "eval.json").read_text())
+    ev = json.loads((run / "eval-trained-fleet50-seed12345.json").read_text())
     assert ev["fleet"] == 50 and ev["trained"] is True
     for k in ("mean", "median", "p95", "p99", "max"):
         assert k in ev["metrics"]["J"]
-    # a spec as the target evaluates its newest run
-    res = runner.invoke(app, ["eval", SPEC, "--out", out, "--fleet", "50"])
-    assert res.exit_code == 0, res.output
-    assert json.loads((run / "eval.json").read_text())["J" if False else "metrics"]["J"] == ev["metrics"]["J"]
+    # "a spec evaluates its newest run" is tested in test_eval.py on two runs with different numbers
     res = runner.invoke(app, ["report", str(run)])
     assert res.exit_code == 0, res.output
     assert (run / "figures" / "training_curve.png").stat().st_size > 1000
@@ -45,7 +42,7 @@ def test_train_eval_report(tmp_path):
 def test_untrained_eval_of_a_spec(tmp_path):
     res = runner.invoke(app, ["eval", SPEC, "--out", str(tmp_path), "--fleet", "20", "--untrained"])
     assert res.exit_code == 0, res.output
-    ev = json.loads((tmp_path / "di_projection" / "eval-untrained.json").read_text())
+    ev = json.loads((tmp_path / "di_projection" / "eval-untrained-fleet20-seed12345.json").read_text())
     assert ev["trained"] is False and ev["fleet"] == 20
 
 
