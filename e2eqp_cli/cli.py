@@ -50,6 +50,13 @@ def _root(
     """Train and evaluate end-to-end QP-based policies from YAML specs."""
 
 
+def _esc(x) -> str:
+    """A message as literal text: brackets in it (`[state, smell]`, `uniform[0]`) are not markup."""
+    from rich.markup import escape
+
+    return escape(str(x))
+
+
 def _guard(fn):
     """Run a command body; map our exceptions to one clear paragraph and an exit code."""
 
@@ -60,13 +67,13 @@ def _guard(fn):
         except typer.Exit:
             raise
         except SpecError as exc:
-            err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {_esc(exc)}", markup=True, highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
         except RunError as exc:
-            err.print(f"[bold red]run failed:[/] {exc}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]run failed:[/] {_esc(exc)}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except E2EQPError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {_esc(exc)}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/]: everything written so far is kept.")
@@ -75,13 +82,13 @@ def _guard(fn):
             if os.environ.get("E2EQP_DEBUG"):
                 raise
             where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-            err.print(f"[bold red]error:[/] {exc.strerror or exc}{where}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {_esc(exc.strerror or exc)}{_esc(where)}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except Exception as exc:  # noqa: BLE001 - the user sees one line, developers opt in to the trace
             if os.environ.get("E2EQP_DEBUG"):
                 raise
             err.print(
-                f"[bold red]internal error:[/] {type(exc).__name__}: {exc}\n"
+                f"[bold red]internal error:[/] {type(exc).__name__}: {_esc(exc)}\n"
                 "This is a bug in e2eqp; rerun with E2EQP_DEBUG=1 for the traceback.",
                 highlight=False,
                 soft_wrap=True,
@@ -179,9 +186,9 @@ def validate(
             ls = _load(path, set_, seed, trust_code)
         except SpecError as exc:
             bad += 1
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {_esc(exc)}", highlight=False, soft_wrap=True)
             continue
-        out.print(f"[green]ok[/] {path}: {_summary(ls)}", highlight=False, soft_wrap=True)
+        out.print(f"[green]ok[/] {_esc(path)}: {_esc(_summary(ls))}", highlight=False, soft_wrap=True)
     if bad:
         raise typer.Exit(2)
 
@@ -264,9 +271,9 @@ def train(
     with _progress(quiet, ls.spec.train.iterations, f"training {ls.spec.name}") as progress:
         result = run_training(ls, out_dir, resume=resume, progress=progress)
     _check_not_all_skipped(result)
-    out.print(f"[green]done[/]: {result.run_dir}  (final loss {result.final_loss:.6g}, {result.wall_s:.1f} s)", highlight=False, soft_wrap=True)
+    out.print(f"[green]done[/]: {_esc(result.run_dir)}  (final loss {result.final_loss:.6g}, {result.wall_s:.1f} s)", highlight=False, soft_wrap=True)
     for line in result.notes:
-        out.print(f"[yellow]note[/]: {line}", highlight=False, soft_wrap=True)
+        out.print(f"[yellow]note[/]: {_esc(line)}", highlight=False, soft_wrap=True)
 
 
 def _prepare_resume(run_path: Path, spec: Path | None, set_, seed, trust_code: bool):
@@ -346,8 +353,8 @@ def _print_eval(res) -> None:
     from rich.table import Table
 
     for note in res.notes or []:
-        out.print(f"[yellow]note[/]: {note}", highlight=False, soft_wrap=True)
-    t = Table(title=f"eval {res.name}: {res.policy}; fleet {res.summary['fleet']} (seed {res.summary['seed']})")
+        out.print(f"[yellow]note[/]: {_esc(note)}", highlight=False, soft_wrap=True)
+    t = Table(title=_esc(f"eval {res.name}: {res.policy}; fleet {res.summary['fleet']} (seed {res.summary['seed']})"))
     for col in ("metric", "mean", "median", "p95", "p99", "max"):
         t.add_column(col, justify="right" if col != "metric" else "left", no_wrap=True)
     for name, st in res.summary["metrics"].items():
@@ -355,8 +362,8 @@ def _print_eval(res) -> None:
             t.add_row(name, *(f"{st[k]:.4g}" for k in ("mean", "median", "p95", "p99", "max")))
     out.print(t)
     for k, v in res.summary.get("experiment", {}).items():
-        out.print(f"  {k}: {v}", highlight=False, soft_wrap=True)
-    out.print(f"written: {res.path}", highlight=False, soft_wrap=True)
+        out.print(f"  {_esc(k)}: {_esc(v)}", highlight=False, soft_wrap=True)
+    out.print(f"written: {_esc(res.path)}", highlight=False, soft_wrap=True)
 
 
 @app.command()
@@ -373,12 +380,12 @@ def report(
     if Path(target).is_dir():
         code = run_user_code(RunDir(Path(target)))
         if code is not None:
-            out.print(f"[yellow]note[/]: executes user code {code} (the run's copy, sha256 checked)", highlight=False, soft_wrap=True)
+            out.print(f"[yellow]note[/]: executes user code {_esc(code)} (the run's copy, sha256 checked)", highlight=False, soft_wrap=True)
     else:
         _load(target, None, None, False)
     files = make_report(target, out_dir)
     for f in files:
-        out.print(f"wrote {f}", highlight=False)
+        out.print(f"wrote {_esc(f)}", highlight=False)
 
 
 @app.command()
@@ -398,7 +405,7 @@ def sweep(
     _edge_defaults()
     ls = _load(spec, set_, seed, trust_code)
     for line in run_sweep(ls, out_dir, workers=workers, address=address):
-        out.print(line, highlight=False)
+        out.print(_esc(line), highlight=False)
 
 
 @app.command()
@@ -414,7 +421,7 @@ def reproduce(
 
     _edge_defaults()
     path = run_reproduce(out_dir, quick=quick, only=only, force=force, console=out)
-    out.print(f"[green]report[/]: {path}", highlight=False, soft_wrap=True)
+    out.print(f"[green]report[/]: {_esc(path)}", highlight=False, soft_wrap=True)
     from e2eqp_cli.reproduce import crashed_experiments
 
     crashed = crashed_experiments(out_dir)

@@ -255,10 +255,21 @@ def read_spec_file(path: Path) -> str:
     except OSError as exc:
         raise SpecError(f"{p}: cannot read ({exc.strerror or exc})") from None
     try:
-        return data.decode("utf-8")
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
         raise SpecError(f"{p}: not UTF-8 text (byte 0x{data[exc.start]:02x} at line {line}); save the spec as UTF-8") from None
+    bad = _CONTROL.search(text)
+    if bad:
+        line = text.count("\n", 0, bad.start()) + 1
+        col = bad.start() - (text.rfind("\n", 0, bad.start()) + 1) + 1
+        raise SpecError(f"{p}: invalid YAML at line {line}, column {col}: control character U+{ord(bad.group()):04X} "
+                        "(a spec is plain text)")
+    return text
+
+
+#: C0 controls other than tab, LF, CR, and DEL: YAML forbids them
+_CONTROL = __import__("re").compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 
 
 def load_checkpoint(path: Path) -> dict:
