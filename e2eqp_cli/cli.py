@@ -268,8 +268,13 @@ def train(
         raise SpecError("train: give a spec file (or --resume RUN to continue a run)")
     else:
         ls = _load(spec, set_, seed, trust_code)
-    with _progress(quiet, ls.spec.train.iterations, f"training {ls.spec.name}") as progress:
-        result = run_training(ls, out_dir, resume=resume, progress=progress)
+    from e2eqp_cli.runs import release_locks
+
+    try:
+        with _progress(quiet, ls.spec.train.iterations, f"training {ls.spec.name}") as progress:
+            result = run_training(ls, out_dir, resume=resume, progress=progress)
+    finally:
+        release_locks()
     _check_not_all_skipped(result)
     out.print(f"[green]done[/]: {_esc(result.run_dir)}  (final loss {result.final_loss:.6g}, {result.wall_s:.1f} s)", highlight=False, soft_wrap=True)
     for line in result.notes:
@@ -382,7 +387,7 @@ def report(
         if code is not None:
             out.print(f"[yellow]note[/]: executes user code {_esc(code)} (the run's copy, sha256 checked)", highlight=False, soft_wrap=True)
     else:
-        _load(target, None, None, False)
+        _load(target, None, None, trust_code=True)  # file checks; the user code that runs is the run's copy
     files = make_report(target, out_dir)
     for f in files:
         out.print(f"wrote {_esc(f)}", highlight=False)

@@ -137,6 +137,13 @@ class RunDir:
 _LOCKS: dict[Path, object] = {}
 
 
+def release_locks() -> None:
+    """Release every run-directory lock this process holds (the end of a command)."""
+    for fh in _LOCKS.values():
+        fh.close()
+    _LOCKS.clear()
+
+
 def strict_json(obj):
     """The same data with every non-finite float as None and numpy scalars as Python numbers, so
     that the file is strict JSON (no NaN / Infinity tokens)."""
