@@ -359,7 +359,10 @@ def _print_eval(res) -> None:
 
     for note in res.notes or []:
         out.print(f"[yellow]note[/]: {_esc(note)}", highlight=False, soft_wrap=True)
-    t = Table(title=_esc(f"eval {res.name}: {res.policy}; fleet {res.summary['fleet']} (seed {res.summary['seed']})"))
+    # the title is a line of its own: a table title is wrapped to the table's width (mid-path)
+    out.print(_esc(f"eval {res.name}: {res.policy}; fleet {res.summary['fleet']} (seed {res.summary['seed']})"),
+              highlight=False, soft_wrap=True)
+    t = Table()
     for col in ("metric", "mean", "median", "p95", "p99", "max"):
         t.add_column(col, justify="right" if col != "metric" else "left", no_wrap=True)
     for name, st in res.summary["metrics"].items():
