@@ -165,9 +165,10 @@ def crashed_experiments(out_dir: Path) -> list[str]:
 
 
 def _quick_na(c: dict) -> bool:
-    """A claim the quick budget cannot judge: the experiment left `holds` undecided, or marked the
-    claim `needs_full_budget` (a paper-scale number). A crash is never n/a."""
-    return not c.get("crashed") and (c.get("holds") is None or bool(c.get("needs_full_budget")))
+    """A claim the quick budget cannot judge: every claim, unless its experiment marks it
+    `judged_in_quick: True` (a structural fact that holds at any budget, e.g. an exact
+    equivalence). The measured value is still shown. A crash is never n/a."""
+    return not c.get("crashed") and not c.get("judged_in_quick")
 
 
 def _fmt_holds(h, quick: bool = False, claim: dict | None = None) -> str:

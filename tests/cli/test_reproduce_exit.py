@@ -23,9 +23,9 @@ def _experiment(monkeypatch, name, fn):
 
 def _ok(ctx):
     return {"figures": [], "notes": "", "claims": [
-        {"claim": "structural", "paper": "≡", "measured": "Δ = 0", "holds": True},
+        {"claim": "structural", "paper": "≡", "measured": "Δ = 0", "holds": True, "judged_in_quick": True},
         {"claim": "undecided at this budget", "paper": "x", "measured": "y", "holds": None},
-        {"claim": "paper-scale number", "paper": "< 1/3", "measured": "0.9", "holds": False, "needs_full_budget": True},
+        {"claim": "paper-scale number", "paper": "< 1/3", "measured": "0.9", "holds": False},
     ]}
 
 
