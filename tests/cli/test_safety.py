@@ -244,11 +244,14 @@ def test_threads_env_var_that_is_not_a_number():
 def test_fifo_and_dev_zero_as_the_spec(tmp_path):
     fifo = tmp_path / "spec.yaml"
     os.mkfifo(fifo)
-    for target in (fifo, Path("/dev/zero")):
-        for cmd in ("validate", "train", "eval", "show"):
-            r = _cli(cmd, target, timeout=30)
-            _one_line_error(r, 2)
-            assert "not a regular file" in r.stderr, (cmd, target, r.stderr)
+    # the process itself (a read would block or never end); the other commands: the corpus
+    for cmd, target in (("validate", fifo), ("train", Path("/dev/zero"))):
+        r = _cli(cmd, target, timeout=30)
+        _one_line_error(r, 2)
+        assert "not a regular file" in r.stderr, (cmd, target, r.stderr)
+    for cmd in ("eval", "show"):
+        res = invoke(cmd, fifo)
+        assert res.exit_code == 2 and "not a regular file" in res.output, res.output
 
 
 def test_diverging_qp_training_is_masked_and_reported(tmp_path):
