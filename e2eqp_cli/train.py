@@ -142,6 +142,7 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         from e2eqp_cli.runs import check_resume, load_checkpoint
 
         ck = load_checkpoint(run.checkpoint)  # weights_only: a planted pickle cannot run
+        run.repair_metrics()  # a line cut by the kill
         check_resume(ck.get("resolved", ""), resolved, resume)  # only a larger train.iterations may differ
         exp.load_state_dict(ck["model"])
         if opt is not None and ck.get("optimizer"):
