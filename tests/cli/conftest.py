@@ -1,4 +1,4 @@
-"""Shared fixtures of the CLI tests: tiny specs and one trained run reused read-only."""
+"""Shared fixtures of the CLI tests: one trained run reused read-only (copy it to write)."""
 
 from __future__ import annotations
 
@@ -6,18 +6,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
-
-ROOT = Path(__file__).resolve().parents[2]
-ASSETS = ROOT / "tests" / "assets"
-SPEC = ASSETS / "di_projection.yaml"
-MPC = ASSETS / "di_mpc.yaml"
-
-
-def invoke(*args, env=None):
-    from e2eqp_cli.cli import app
-
-    return CliRunner().invoke(app, [str(a) for a in args], env=env)
+from cli_helpers import SPEC, invoke
 
 
 @pytest.fixture(scope="module")

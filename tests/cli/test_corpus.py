@@ -1,4 +1,4 @@
-"""The corpus (tests/cli/corpus.py): every bad input exits 2 with the file, the field and the line
+"""The corpus (tests/cli/cli_corpus.py): every bad input exits 2 with the file, the field and the line
 (or "from --set"), never a traceback, an "internal error" or a hang; every valid one exits 0.
 In-process (the promise is about messages and codes; test_safety.py runs the CLI process itself
 for the input classes where the process matters)."""
@@ -10,8 +10,8 @@ import signal
 import time
 
 import pytest
-from conftest import invoke
-from corpus import all_cases
+from cli_corpus import all_cases
+from cli_helpers import invoke
 
 CASES = all_cases()
 LIMIT_S = 10

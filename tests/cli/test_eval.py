@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from conftest import MPC, SPEC, invoke
+from cli_helpers import MPC, SPEC, invoke
 
 
 def _evals(folder):
@@ -104,7 +104,7 @@ def test_eval_with_its_own_frequency_bank(tmp_path):
 
 
 def test_validate_summary_counts_the_rollouts_that_run():
-    from conftest import ROOT
+    from cli_helpers import ROOT
 
     res = invoke("validate", ROOT / "specs" / "di_h2.yaml")
     assert res.exit_code == 0, res.output

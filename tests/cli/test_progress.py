@@ -8,7 +8,7 @@ import re
 import subprocess
 import sys
 
-from conftest import ROOT, SPEC
+from cli_helpers import ROOT, SPEC
 
 
 def test_train_prints_plain_progress_lines_and_records_its_command_line(tmp_path):

@@ -8,7 +8,7 @@ import sys
 import types
 
 import pytest
-from conftest import invoke
+from cli_helpers import invoke
 
 import e2eqp_cli.reproduce as R
 

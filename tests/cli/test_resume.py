@@ -10,7 +10,7 @@ import sys
 import time
 
 import torch
-from conftest import ROOT, SPEC, invoke
+from cli_helpers import ROOT, SPEC, invoke
 
 from e2eqp_cli.runs import load_checkpoint
 

@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from conftest import MPC, ROOT, SPEC, invoke
+from cli_helpers import MPC, ROOT, SPEC, invoke
 
 from e2eqp_cli.logs.mcap import read_mcap
 

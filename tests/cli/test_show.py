@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import torch
 import yaml
-from conftest import MPC, ROOT, SPEC, invoke
+from cli_helpers import MPC, ROOT, SPEC, invoke
 
 from e2eqp_cli.runs import load_checkpoint
 
