@@ -34,6 +34,9 @@ class Case:
     xfail: str | None = None
     #: "fifo" | "dir" | None: make the spec path something other than a file
     special: str | None = None
+    #: run as a real process with a hard timeout (a case that may hang must not be interrupted
+    #: in-process: an alarm inside the CLI runner's stream swap breaks pytest's output)
+    process: bool = False
 
 
 def _leaves(node, path=()):
@@ -166,7 +169,7 @@ def hand_cases() -> list[Case]:
     bomb = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
         f"{chr(98 + i)}: &{chr(98 + i)} [*{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}]\n"
         for i in range(8))
-    C.append(Case(id="alias-bomb", text=b + bomb, expect=["{spec}"], xfail=ARCH))
+    C.append(Case(id="alias-bomb", text=b + bomb, expect=["{spec}"], xfail=ARCH, process=True))
     # encodings
     C.append(Case(id="enc-latin1", text=b.encode().replace(b"seed: 1", b"seed: 1\ndescription: caf\xe9"), expect=["{spec}", "not UTF-8", "line 3"]))
     C.append(Case(id="enc-utf16", text=b.encode("utf-16"), expect=["{spec}", "not UTF-8", "line 1"]))

@@ -54,19 +54,34 @@ def test_corpus_case(case, tmp_path):
     argv = [a.replace("{spec}", str(spec)).replace("{tmp}", str(tmp_path)) for a in case.argv]
     if case.argv[0] in ("train", "eval") and "--out" not in case.argv and "--resume" not in case.argv:
         argv += ["--out", str(tmp_path / "runs")]
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(LIMIT_S)
-    t0 = time.perf_counter()
-    try:
-        res = invoke(*argv, env={"COLUMNS": "200"})
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-    out = res.output
+    if case.process:
+        import subprocess
+        import sys
+
+        from cli_helpers import ROOT
+
+        t0 = time.perf_counter()
+        try:
+            r = subprocess.run([sys.executable, "-m", "e2eqp_cli", *argv], capture_output=True, text=True,
+                               timeout=LIMIT_S, cwd=ROOT, env={**os.environ, "COLUMNS": "200"})
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"no answer within {LIMIT_S} s")
+        out, code = r.stdout + r.stderr, r.returncode
+    else:
+        # a backstop only (a hang fails here instead of blocking the suite); the limit is asserted below
+        old = signal.signal(signal.SIGALRM, _alarm)
+        signal.alarm(6 * LIMIT_S)
+        t0 = time.perf_counter()
+        try:
+            res = invoke(*argv, env={"COLUMNS": "200"})
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+        out, code = res.output, res.exit_code
+        assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
     assert time.perf_counter() - t0 < LIMIT_S
     assert "Traceback" not in out and "internal error" not in out, out
-    assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
-    assert res.exit_code == case.exit, out
+    assert code == case.exit, out
     flat = " ".join(out.split())
     for e in case.expect:
         e = e.replace("{spec}", str(spec))
