@@ -47,11 +47,13 @@ class PolicyAgent:
         from e2eqp_cli.evaluate import _load_target
         from e2eqp_cli.experiment import build_experiment
 
-        ls, run = _load_target(Path(target), Path(out_root), [], False)
+        ls, run, _ = _load_target(Path(target), Path(out_root), [], False)
         if run is None or not run.checkpoint.exists():
             raise SpecError(f"{target}: no trained run with a checkpoint.pt (train it first: e2eqp train)")
         exp = build_experiment(ls)
-        exp.load_state_dict(torch.load(run.checkpoint, weights_only=False)["model"])
+        from e2eqp_cli.runs import load_checkpoint
+
+        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])  # weights_only: no pickle runs
         return cls(exp, **kw)
 
     def __call__(self, obs) -> np.ndarray:

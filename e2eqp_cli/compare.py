@@ -109,9 +109,11 @@ def load_evaluation(target: Path, label: str | None = None) -> Evaluation:
     """A run directory (its eval.json) or an eval JSON file, with its per-vehicle CSV."""
     target = Path(target)
     if target.is_dir():
-        path = target / "eval.json"
+        from e2eqp_cli.runs import RunDir
+
+        path = RunDir(target).eval_json  # its newest evaluation
         if not path.exists():
-            raise SpecError(f"{target}: no eval.json in this run directory; run `e2eqp eval {target}` first")
+            raise SpecError(f"{target}: no evaluation in this run directory; run `e2eqp eval {target}` first")
     elif target.is_file():
         path = target
     else:

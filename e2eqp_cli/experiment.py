@@ -240,15 +240,10 @@ def check_sweep(loaded) -> list[str]:
 
 
 def load_checkpoint(path) -> dict:
-    """A run's checkpoint, loaded as data only (`weights_only=True`: a planted pickle cannot run
-    code); a foreign or truncated file is a SpecError that names it."""
-    from pathlib import Path
+    """A run's checkpoint as data only (one home: `runs.load_checkpoint`, weights_only=True)."""
+    from e2eqp_cli.runs import load_checkpoint as load
 
-    path = Path(path)
-    try:
-        return torch.load(path, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is bad input, said in one line
-        raise SpecError(f"{path}: not a readable e2eqp checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+    return load(path)
 
 
 def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None):

@@ -37,7 +37,6 @@ def _label(name: str, unit: str) -> str:
 
 
 def _load_exp(run: RunDir):
-    import torch
 
     from e2eqp_cli.experiment import build_experiment
     from e2eqp_cli.spec import load_spec
@@ -45,7 +44,9 @@ def _load_exp(run: RunDir):
     ls = load_spec(run.resolved)
     exp = build_experiment(ls)
     if run.checkpoint.exists():
-        exp.load_state_dict(torch.load(run.checkpoint, weights_only=False)["model"])
+        from e2eqp_cli.runs import load_checkpoint
+
+        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])  # weights_only: no pickle runs
     return ls, exp
 
 

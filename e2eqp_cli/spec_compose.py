@@ -117,7 +117,16 @@ def _parents(raw: dict, source: str) -> list[str]:
         return [ext]
     if isinstance(ext, list) and ext and all(isinstance(e, str) for e in ext):
         return list(ext)
-    raise SpecError(f"{source}: field `extends`: expected a spec file path or a list of them, got {ext!r}")
+    where = ""
+    try:  # the line of the `extends:` key, as every other field error names its line
+        text = Path(source).read_text()
+        for i, ln in enumerate(text.splitlines(), 1):
+            if ln.startswith("extends:"):
+                where = f" (line {i})"
+                break
+    except (OSError, UnicodeDecodeError):
+        pass
+    raise SpecError(f"{source}: field `extends`{where}: expected a spec file path or a list of them, got {ext!r}")
 
 
 def _load_chain(path: Path, seen: tuple[Path, ...], chain: list[Path]) -> dict:

@@ -186,10 +186,11 @@ def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches:
     if not run.checkpoint.exists():
         raise SpecError(f"--resume {run.path}: no checkpoint.pt in that directory")
     from e2eqp_cli.experiment import load_checkpoint
+    from e2eqp_cli.runs import check_resume
 
-    ck = load_checkpoint(run.checkpoint)
-    if ck.get("resolved") != resolved:
-        raise SpecError(f"--resume {run.path}: the run was made from a different spec (its resolved.yaml differs); resume with the same spec and --set options")
+    ck = load_checkpoint(run.checkpoint)  # weights_only: a planted pickle cannot run
+    run.repair_metrics()  # a line cut by the kill
+    check_resume(ck.get("resolved", ""), resolved, run.path)  # only a larger train.iterations may differ
     exp.load_state_dict(ck["model"])
     if opt is not None and ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
@@ -225,10 +226,12 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         start, lr_scale, consecutive_bad = _resume(run, resolved, exp, opt, gen, batches)
         notes.append(f"resumed at iteration {start}")
     else:
-        run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides)
+        run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides, loaded=loaded)
     if exp.data_report:
         run.append_metrics({"event": "data", "report": exp.data_report})
-    metadata = {"spec": resolved, **{f"version.{k}": v for k, v in package_versions().items()}}
+    from e2eqp_cli.runs import provenance_metadata
+
+    metadata = {"spec": resolved, **{f"version.{k}": v for k, v in package_versions().items()}, **provenance_metadata()}
     its = spec.train.iterations
     last_loss = math.nan
     mlog = RolloutLog.resume(run.mcap, metadata) if resume is not None else None

@@ -54,7 +54,9 @@ def load_run(run: Path):
         raise SpecError(f"{run}: the run has no checkpoint.pt yet; export needs a trained policy")
     ls = load_spec(rd.resolved)
     exp = build_experiment(ls)
-    ck = torch.load(rd.checkpoint, weights_only=False)
+    from e2eqp_cli.runs import load_checkpoint
+
+    ck = load_checkpoint(rd.checkpoint)  # weights_only: a planted pickle cannot run
     exp.load_state_dict(ck["model"])
     return exp, ck, rd
 

@@ -162,6 +162,8 @@ class _Lines:
     def find(self, path: tuple) -> int | None:
         """Line of the deepest existing prefix of `path`."""
         path = tuple(path)
+        if path[:2] == ("plant", "params") and path not in self.lines and ("plant", *path[2:]) in self.lines:
+            path = ("plant", *path[2:])  # a plant parameter given next to `kind` (`{kind: gymnasium, id: ...}`)
         while path:
             if path in self.lines:
                 return self.lines[path]

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from e2eqp_cli.cli import app
 from e2eqp_cli.compare import compare, read_per_vehicle
+from e2eqp_cli.runs import RunDir
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEC = str(ROOT / "tests" / "assets" / "di_projection.yaml")
@@ -29,7 +30,7 @@ def evals(tmp_path_factory):
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["eval", SPEC, "--out", out, "--fleet", "40", "--untrained"])
     assert res.exit_code == 0, res.output
-    return tmp, run, tmp / "runs" / "di_projection" / "eval-untrained.json"
+    return tmp, run, RunDir(tmp / "runs" / "di_projection").eval_json  # the newest evaluation there
 
 
 def test_per_vehicle_csv_is_the_fleet_in_order(evals):
@@ -38,9 +39,10 @@ def test_per_vehicle_csv_is_the_fleet_in_order(evals):
     from e2eqp_cli.spec import load_spec
 
     _, run, _ = evals
-    ev = json.loads((run / "eval.json").read_text())
-    v = read_per_vehicle(run / "eval.csv")
-    assert ev["per_vehicle"].endswith("eval.csv")
+    ev_path = RunDir(run).eval_json
+    ev = json.loads(ev_path.read_text())
+    v = read_per_vehicle(ev_path.with_suffix(".csv"))
+    assert ev["per_vehicle"] == str(ev_path.with_suffix(".csv"))
     assert len(v["J"]) == 40 and list(v["vehicle"]) == list(range(40))
     # the summary's statistics are those of the CSV's column
     assert ev["metrics"]["J"]["p95"] == pytest.approx(np.percentile(v["J"], 95), rel=1e-12)
@@ -61,7 +63,7 @@ def test_compare_table_and_cdf(evals, tmp_path):
     cmp = compare([run, untrained])
     assert cmp["labels"] == ["di_projection", "di_projection (untrained)"]
     assert cmp["metric"] == "J"
-    vt = read_per_vehicle(run / "eval.csv")["J"]
+    vt = read_per_vehicle(RunDir(run).eval_json.with_suffix(".csv"))["J"]
     st = cmp["table"]["J"]["di_projection"]
     assert st["median"] == pytest.approx(np.median(vt)) and st["std"] == pytest.approx(vt.std())
     assert st["worst_vehicle"] == int(np.argmax(vt))
@@ -83,7 +85,7 @@ def test_compare_errors(evals, tmp_path):
     res = runner.invoke(app, ["compare", str(run), str(untrained), "--label", "one"])
     assert res.exit_code == 2 and "--label given 1 times for 2" in res.output
     res = runner.invoke(app, ["compare", str(tmp_path)])
-    assert res.exit_code == 2 and "no eval.json" in res.output
+    assert res.exit_code == 2 and "no evaluation in this run directory" in res.output
     bad = tmp_path / "x.json"
     bad.write_text("{}")
     res = runner.invoke(app, ["compare", str(bad)])
@@ -94,5 +96,5 @@ def test_compare_warns_on_different_fleets(evals, tmp_path):
     tmp, run, untrained = evals
     res = runner.invoke(app, ["eval", SPEC, "--out", str(tmp_path), "--fleet", "30", "--untrained"])
     assert res.exit_code == 0, res.output
-    cmp = compare([run, tmp_path / "di_projection" / "eval-untrained.json"])
+    cmp = compare([run, RunDir(tmp_path / "di_projection").eval_json])
     assert any("different fleets" in w for w in cmp["warnings"])

@@ -22,8 +22,11 @@ def test_diverged_rollouts_are_the_unstable_plants(tmp_path):
     res = runner.invoke(app, ["eval", str(spec), "--out", str(tmp_path), "--untrained"])
     assert res.exit_code == 0, res.output
     out = res.output + (res.stderr if hasattr(res, "stderr") and res.stderr_bytes is not None else "")
-    ev = json.loads((tmp_path / "di_gain_family" / "eval-untrained.json").read_text())
-    v = read_per_vehicle(tmp_path / "di_gain_family" / "eval-untrained.csv")
+    from e2eqp_cli.runs import RunDir
+
+    ev_path = RunDir(tmp_path / "di_gain_family").eval_json
+    ev = json.loads(ev_path.read_text())
+    v = read_per_vehicle(ev_path.with_suffix(".csv"))
     K = np.array([[20.0, 14.0]])
     rho = np.array([np.abs(np.linalg.eigvals(double_integrator(b, 0.0, 0.1)[0] - double_integrator(b, 0.0, 0.1)[1] @ K)).max()
                     for b in v["p.input_gain"]])

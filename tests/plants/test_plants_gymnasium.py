@@ -149,7 +149,9 @@ def test_cli_train_es_eval_return_and_mcap(tmp_path):
     assert any("state" in t for t in back["topics"])
     res = runner.invoke(app, ["eval", str(run)])
     assert res.exit_code == 0, res.output
-    ev = json.loads((run / "eval.json").read_text())
+    from e2eqp_cli.runs import RunDir
+
+    ev = json.loads(RunDir(run).eval_json.read_text())
     st = ev["metrics"]["return"]
     assert ev["fleet"] == 3 and set(st) >= {"mean", "median", "p95", "p99", "max"}
     assert np.isclose(st["mean"], -1000 * ev["metrics"]["J"]["mean"])  # J = −0.001·return

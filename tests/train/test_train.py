@@ -289,6 +289,6 @@ def test_resume_loads_a_checkpoint_as_data_only(tmp_path):
     res = run_training(load_spec(SPEC, ["train.iterations=1", "log.rollouts=0"]), tmp_path)
     _Planted.target = str(tmp_path / "pwned")
     torch.save({"model": _Planted()}, res.run_dir / "checkpoint.pt")
-    with pytest.raises(SpecError, match="not a readable e2eqp checkpoint"):
+    with pytest.raises(SpecError, match="not a usable e2eqp checkpoint"):
         run_training(load_spec(SPEC, ["train.iterations=1", "log.rollouts=0"]), tmp_path, resume=res.run_dir)
     assert not (tmp_path / "pwned").exists()
