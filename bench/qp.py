@@ -301,6 +301,8 @@ def warm_hit_floor(M=128, reps=200):
 
 # ----------------------------------------------------------------------------- main
 def main():
+    if "--peers" in sys.argv:  # the side-by-side comparison of the QP families (bench/qp_peers.py)
+        return peers_main(sys.argv[1:])
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 1024])
     ap.add_argument("--reps", type=int, default=5)
@@ -367,6 +369,25 @@ def main():
         to = statistics.median([training_step("ours") for _ in range(3)])
         tp = training_step("proxsuite")
         print(f"training step (M=128, T=100, (b)), {th} thread(s): e2eqp {to:.3f} s, proxsuite {tp:.3f} s, ratio {tp / to:.1f}x", flush=True)
+
+
+def peers_main(argv):
+    ap = argparse.ArgumentParser(description="e2eqp against moreau, qpax, proxsuite, qpth (bench/qp_peers.py)")
+    ap.add_argument("--peers", action="store_true")
+    ap.add_argument("--batches", type=int, nargs="+", default=[128, 1024])
+    ap.add_argument("--families", nargs="+", default=["projection", "di_mpc", "sparse_mpc", "chain_hard",
+                                                       "chain_soft", "random"])
+    ap.add_argument("--solvers", nargs="+", default=["e2eqp", "moreau", "qpax", "proxsuite", "qpth"])
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--check", type=int, default=8, help="members checked against the exact reference")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import qp_peers
+
+    qp_peers.run(args)
 
 
 if __name__ == "__main__":
