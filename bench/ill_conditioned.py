@@ -19,9 +19,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "qp"))
 from reference import batch_reference  # noqa: E402
 
-import e2eqp_cli.qp._kernel as _kernel  # noqa: E402
 import e2eqp_cli.qp.layer as layer  # noqa: E402
-from e2eqp_cli.qp import solve_qp  # noqa: E402
+from e2eqp_cli.qp import SolverOptions, solve_qp  # noqa: E402
 
 CASES = [(20, 1e2), (20, 1e6), (60, 1e4), (60, 1e8), (100, 1e6), (30, 1e10)]
 
@@ -50,17 +49,16 @@ def main():
         G, h = torch.cat([torch.eye(n), -torch.eye(n)]), torch.ones(2 * n)
         row = {}
         for enabled in (True, False):
-            _kernel.ENABLED = enabled
-            solve_qp(H, q[:2], G, h)  # warm-up (compile, memos)
+            opts = SolverOptions(kernel=enabled)
+            solve_qp(H, q[:2], G, h, options=opts)  # warm-up (compile, memos)
             t = time.perf_counter()
-            z = solve_qp(H, q, G, h)
+            z = solve_qp(H, q, G, h, options=opts)
             row[enabled] = (z, seen["general"], seen["iters"], (time.perf_counter() - t) * 1e3)
         zr, _ = batch_reference(H, q[:8], G, h)
         zk, zt = row[True][0], row[False][0]
         err = float(((zk[:8] - zr).norm(dim=1) / (1 + zr.norm(dim=1))).max())
         print(f"| {n} | {cond:.0e} | {row[True][1]} / {row[False][1]} | {row[True][2]:.1f} / {row[False][2]:.1f} "
               f"| {row[True][3]:.1f} / {row[False][3]:.1f} | {float((zk - zt).abs().max()):.1e} | {err:.1e} |", flush=True)
-    _kernel.ENABLED = True
 
 
 if __name__ == "__main__":

@@ -282,11 +282,7 @@ class BoundFactor:
         return u, v
 
 
-FISTA_STEPS = 20  # accelerated projected-gradient steps of the cold start (0: none)
-WARM_FISTA = True  # a warm start seeds those steps (its held variables on their bounds)
-
-
-def _cold_start(H, q, Hinv, W, Lmax, lo, hi, a_lo=None, a_hi=None):
+def _cold_start(H, q, Hinv, W, Lmax, lo, hi, steps, a_lo=None, a_hi=None):
     """A guess of the active set: FISTA (projected gradient with Nesterov momentum, step 1/λ_max(H))
     from the clamped unconstrained minimizer; a variable is held where the iterate sits on a
     bound and the gradient pushes outward. Only a guess: the active-set iteration verifies it.
@@ -296,7 +292,7 @@ def _cold_start(H, q, Hinv, W, Lmax, lo, hi, a_lo=None, a_hi=None):
         x = torch.where(a_lo, lo, torch.where(a_hi, hi, x))
     qs = q * (-1.0 / Lmax)
     y, t = x, 1.0
-    for _ in range(FISTA_STEPS):
+    for _ in range(steps):
         xn = torch.clamp(torch.addmm(qs, y, W), lo, hi)
         tn = 0.5 * (1.0 + (1.0 + 4.0 * t * t) ** 0.5)
         y = torch.lerp(x, xn, 1.0 + (t - 1.0) / tn)  # xn + β (xn − x)
@@ -328,12 +324,14 @@ def _step(H, Hinv, X2, al, ah, work, parts, noise):
 _NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
 
 
-def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
+def bound_pdas(d: QPData, bs: BoundStructure, warm, opts):
     """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
-    the residuals (pres, dres) of (z, lam)."""
-    if (_kernel.ENABLED and bs.Hinv is not None and d.q.device.type == "cpu"
+    the residuals (pres, dres) of (z, lam). `opts`: a SolverOptions (tol, active_set_iter,
+    kernel, kernel_steps, kernel_pdas_iter, fista_steps, warm_fista)."""
+    tol, max_iter = opts.tol, opts.active_set_iter
+    if (opts.kernel and _kernel.HAVE_NUMBA and bs.Hinv is not None and d.q.device.type == "cpu"
             and d.q.dtype in _NP_DTYPE and _kernel.ready(_NP_DTYPE[d.q.dtype])):
-        return _bound_kernel(d, bs, warm, tol, max_iter)
+        return _bound_kernel(d, bs, warm, opts)
     M, n = d.M, d.n
     H, q = d.H, d.q
     dt, dev = q.dtype, q.device
@@ -351,7 +349,7 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
         a_lo, a_hi = bs.vars_from_rows(warm, n)
         clash = a_lo & a_hi
         a_lo, a_hi = a_lo & ~clash, a_hi & ~clash
-        if Hinv is not None and WARM_FISTA:
+        if Hinv is not None and opts.warm_fista:
             # the warm guess first: where every (eligible) member's set repeats after one exact
             # solve on it, that step is the whole iteration and FISTA is skipped; otherwise the
             # guess seeds FISTA as before
@@ -362,9 +360,9 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
                 if not bool(first[4].all()):
                     first = None
             if first is None:
-                a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, a_lo, a_hi)
+                a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, opts.fista_steps, a_lo, a_hi)
     elif Hinv is not None:
-        a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi)
+        a_lo, a_hi = _cold_start(H, q, Hinv, bs.W, bs.Lmax, lo, hi, opts.fista_steps)
     else:
         a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
         a_hi = torch.zeros_like(a_lo)
@@ -469,14 +467,14 @@ class KernelFactor(BoundFactor):
             self.held = held
 
 
-KERNEL_PDAS_ITER = 10  # the kernel's PDAS iterations before its primal active-set method
-
-
-def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int):
+def _bound_kernel(d: QPData, bs: BoundStructure, warm, opts):
     """bound_pdas through the compiled kernel (CPU, shared positive-definite H): PDAS for
-    KERNEL_PDAS_ITER iterations, then the monotone primal active-set method (3n + 20 steps at
-    most) for members PDAS did not settle; members neither settles take the general path."""
+    opts.kernel_pdas_iter iterations, then the monotone primal active-set method
+    (opts.kernel_steps set solves at most, default 3n + 20) for members PDAS did not settle;
+    members neither settles take the general path."""
     M, n = d.M, d.n
+    tol = opts.tol
+    pas_iter = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
     dt = d.q.dtype
     k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
     cpu = torch.device("cpu")  # explicit: a default-device context must not move the buffers
@@ -497,7 +495,7 @@ def _bound_kernel(d: QPData, bs: BoundStructure, warm, tol: float, max_iter: int
     Hn, Hinvn, qn, eln = np_(d.H), np_(bs.Hinv), np_(d.q), np_(bs.eligible)
     _kernel.bound_forward(Hn, Hinvn, qn, np_(bs.lo), np_(bs.hi),
                           np_(bs.lo_s), np_(bs.hi_s), eln, wlo, whi, warm is not None,
-                          100 * torch.finfo(dt).eps, KERNEL_PDAS_ITER, 3 * n + 20, z.numpy(),
+                          100 * torch.finfo(dt).eps, opts.kernel_pdas_iter, pas_iter, z.numpy(),
                           a_lo.numpy(), a_hi.numpy(),
                           iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
     fac = KernelFactor(bs, d.H, Hn, Hinvn, a_lo | a_hi, useA, kk, idx, L, M)

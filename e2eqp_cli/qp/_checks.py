@@ -149,11 +149,12 @@ def validate(H, q, G, h, E, b, warm_start) -> QPData:
         raise ShapeError(f"q: expected a torch.Tensor of shape (M, n), got {type(q).__name__}")
     if q.dim() != 2:
         raise ShapeError(f"q: expected (M, n), got {_shape(q)}")
-    if not q.dtype.is_floating_point:
-        raise ShapeError(f"q: expected a float32 or float64 tensor, got {q.dtype}")
+    if q.dtype not in (torch.float32, torch.float64):
+        raise ShapeError(f"q: expected a float32 or float64 tensor, got {q.dtype} "
+                         "(float16 and bfloat16 are not supported: cast to float32)")
     M, n = q.shape
-    if M == 0 or n == 0:
-        raise ShapeError(f"q: expected (M, n) with M >= 1 and n >= 1, got {_shape(q)}")
+    if n == 0:
+        raise ShapeError(f"q: expected (M, n) with n >= 1, got {_shape(q)}")
     _check_tensor("H", H, q)
     if not ((H.dim() == 2 and H.shape == (n, n)) or (H.dim() == 3 and H.shape == (M, n, n))):
         raise ShapeError(f"H: expected (M, {n}, {n}) or ({n}, {n}) with M={M} (from q), got {_shape(H)}")

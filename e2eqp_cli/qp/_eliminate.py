@@ -35,7 +35,6 @@ import torch
 from e2eqp_cli.qp._checks import _Memo
 from e2eqp_cli.qp.solver import mv, rmv
 
-ELIMINATE = True  # a switch for A/B benchmarks and tests of the general path
 _COND_MAX = {torch.float64: 1e10, torch.float32: 1e4}  # cond(E_B) above which E is kept
 
 
@@ -116,7 +115,7 @@ _TOUCHED = _Memo(values_only=True)
 def plan_for(E, G):
     """The elimination plan of a shared E (None where it does not apply). Memoized on the values
     of E and on which variables G touches, unless E needs a gradient (then rebuilt each call)."""
-    if not ELIMINATE or E is None or E.dim() != 2 or E.shape[0] == 0 or E.shape[0] >= E.shape[1]:
+    if E is None or E.dim() != 2 or E.shape[0] == 0 or E.shape[0] >= E.shape[1]:
         return None
     if E.requires_grad and torch.is_grad_enabled():
         return _make_plan(E, G)

@@ -11,18 +11,17 @@ Per member and set (A held at a bound, F free): with |A| < |F| the |A|×|A| Schu
 ⌊n/2⌋×⌊n/2⌋ and is kept for the backward pass. The cold start is the clamped unconstrained
 minimizer (the torch path's FISTA steps are cheap in torch ops, here iterations are cheaper).
 PDAS is fast but not monotone and can cycle on an ill-conditioned H; a member it has not
-settled after KERNEL_PDAS_ITER iterations continues with the classical (monotone) primal
+settled after SolverOptions.kernel_pdas_iter iterations continues with the classical (monotone) primal
 active-set method, so it rarely needs the general path (measured: cond(H) = 1e6, n = 20, 0 of
 256 members handed over, against 148 of 256 on the torch path; bench/RESULTS.md).
 
 Only used on CPU for a shared positive-definite H (the rollout case); float64 and float32. The
 torch path stays the reference implementation (CUDA, batched H) and is what the tests compare
-this kernel against, member by member. `E2EQP_KERNEL=torch` switches the kernel off.
+this kernel against, member by member. `SolverOptions(kernel=False)` (or E2EQP_KERNEL=torch
+for a whole process) switches the kernel off.
 """
 
 from __future__ import annotations
-
-import os
 
 import numpy as np
 
@@ -34,7 +33,6 @@ except Exception:  # pragma: no cover - numba missing or incompatible with this 
     numba = None
     HAVE_NUMBA = False
 
-ENABLED = HAVE_NUMBA and os.environ.get("E2EQP_KERNEL", "numba").lower() != "torch"
 
 
 def _njit(f):

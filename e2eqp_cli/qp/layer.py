@@ -5,10 +5,11 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _eliminate
+from e2eqp_cli.qp import _dual, _eliminate
 from e2eqp_cli.qp._bounds import bound_pdas, bound_structure
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._ipm import ipm
+from e2eqp_cli.qp.options import SolverOptions
 from e2eqp_cli.qp.solver import (
     DUAL_INFEASIBLE,
     MAX_ITER,
@@ -27,30 +28,28 @@ from e2eqp_cli.qp.solver import (
     stack_constraints,
 )
 
-_PDAS_COLD = 25  # active-set iterations before falling back to the interior-point method
-_PDAS_POLISH = 8
-BOUNDS_FAST_PATH = True  # the bound-only fast path (a switch for A/B benchmarks)
-
 
 class _State:
     """What the backward pass needs from the forward pass."""
 
-    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep", "bfac", "rest")
+    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep", "bfac", "dfac", "rest",
+                 "threads")
 
 
 def _weakly_active(d: QPData, z, tol):
     return (mv(d.G, z) - d.h) >= -10 * tol * (1 + d.h.abs())
 
 
-def _general(d: QPData, tol: float, max_iter: int, warm):
+def _general(d: QPData, opts: SolverOptions, warm):
     """PDAS on the (m+p) Schur complement, IPM fallback and polish. Returns
     z, lam, nu, active, iters, status, kkt (None when the backward must rebuild it), rho."""
     M, m = d.M, d.m
     dev = d.q.device
+    tol, max_iter = opts.tol, opts.max_iter
     pd = h_is_pd(d.H)
     rho = 0.0 if bool(pd.all()) else 1.0
     a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
-    z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, _PDAS_COLD)
+    z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, opts.active_set_iter)
     status = torch.where(ok, SOLVED, MAX_ITER)
     fresh_kkt = kkt
     if not bool(ok.all()):
@@ -59,7 +58,7 @@ def _general(d: QPData, tol: float, max_iter: int, warm):
         z2, lam2, s2, nu2, st2, it2 = ipm(sub, tol, max_iter)
         if m:
             a2 = lam2 > s2
-            zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, _PDAS_POLISH)
+            zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, opts.polish_iter)
             okp = okp & (st2 != PRIMAL_INFEASIBLE) & (st2 != DUAL_INFEASIBLE)
         else:
             okp = torch.zeros_like(idx, dtype=torch.bool)
@@ -79,17 +78,19 @@ def _general(d: QPData, tol: float, max_iter: int, warm):
     return z, lam, nu, active, iters, status, fresh_kkt, rho
 
 
-def _forward(d: QPData, tol: float, max_iter: int, warm):
+def _forward(d: QPData, opts: SolverOptions, warm):
     M = d.M
     dev, dt = d.q.device, d.q.dtype
-    if dt != torch.float64:
-        tol = max(tol, 1e-5)
+    if dt != torch.float64 and opts.tol < 1e-5:
+        opts = opts.replace(tol=1e-5)
+    tol = opts.tol
     st = _State()
     st.d, st.sep, st.kkt, st.bfac, st.rest, st.rho = d, None, None, None, None, 0.0
+    st.dfac = None
     pres_dres = None
 
     sep = separable_structure(d)
-    bs = bound_structure(d) if sep is None and BOUNDS_FAST_PATH else None
+    bs = bound_structure(d) if sep is None and opts.bounds_fast_path else None
     if sep is not None:
         z, lam, active, status = separable_solve(d, sep, tol)
         nu = z.new_zeros(M, 0)
@@ -97,7 +98,7 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
         st.sep = sep
     elif bs is not None:
         # bounds on variables only: primal active set on the n×n masked system
-        z, lam, active, iters, ok, bfac, res = bound_pdas(d, bs, warm, tol, _PDAS_COLD)
+        z, lam, active, iters, ok, bfac, res = bound_pdas(d, bs, warm, opts)
         nu = z.new_zeros(M, 0)
         if not bfac.weak_included:
             active = active | _weakly_active(d, z, tol)
@@ -108,17 +109,38 @@ def _forward(d: QPData, tol: float, max_iter: int, warm):
         else:
             idx = torch.nonzero(~ok).squeeze(1)
             sub = d.subset(idx)
-            z2, lam2, _, act2, it2, st2, kkt2, rho2 = _general(sub, tol, max_iter,
-                                                               None if warm is None else warm[idx])
+            z2, lam2, _, act2, it2, st2, kkt2, rho2 = _general(sub, opts, None if warm is None else warm[idx])
             z[idx], lam[idx], active[idx], status[idx] = z2, lam2, act2, st2
             iters[idx] = iters[idx] + it2
             st.rest = (idx, sub, kkt2, rho2)
     else:
-        z, lam, nu, active, iters, status, st.kkt, st.rho = _general(d, tol, max_iter, warm)
+        dual = (_dual.dual_forward(d, warm, tol, _dual_steps(d, opts), opts.thread_count())
+                if _dual.applies(d, opts.kernel) else None)
+        if dual is not None:
+            z, lam, nu, active, iters, ok, _, st.dfac, res = dual
+            status = torch.where(ok, SOLVED, MAX_ITER)
+            if bool(ok.all()):
+                pres_dres = res
+            else:  # unverified, infeasible or degenerate members: the torch path decides
+                idx = torch.nonzero(~ok).squeeze(1)
+                sub = d.subset(idx)
+                z2, lam2, nu2, act2, it2, st2, kkt2, rho2 = _general(sub, opts, None if warm is None else warm[idx])
+                z[idx], lam[idx], nu[idx], active[idx], status[idx] = z2, lam2, nu2, act2, st2
+                iters[idx] = iters[idx] + it2
+                st.rest = (idx, sub, kkt2, rho2)
+        else:
+            z, lam, nu, active, iters, status, st.kkt, st.rho = _general(d, opts, warm)
     pres, dres = residuals(d, z, lam, nu) if pres_dres is None else pres_dres
     info = QPInfo(status, iters, pres, dres, lam, nu, active)
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
+    st.threads = opts.thread_count()
     return z, info, st
+
+
+def _dual_steps(d: QPData, opts: SolverOptions) -> int:
+    """Add and drop steps of the compiled dual active-set method before a member is handed to
+    the torch path (default: each row may enter about three times)."""
+    return opts.kernel_steps if opts.kernel_steps is not None else 3 * (d.m + d.p) + 20
 
 
 def _general_adjoint(d: QPData, kkt, active, rho, gz, lam):
@@ -153,8 +175,11 @@ def _adjoint(st: _State, gz):
         u = torch.where(cnt > 0, torch.zeros_like(gz), gz / Hd)
         v = own * gz[:, col] / coef
         return u, v, torch.ones_like(st.solved)
-    if st.bfac is not None:
-        u, v = st.bfac.adjoint(gz, st.active, st.lam)
+    if st.bfac is not None or st.dfac is not None:
+        if st.bfac is not None:
+            u, v = st.bfac.adjoint(gz, st.active, st.lam)
+        else:
+            u, v = st.dfac.adjoint(gz, st.active, st.threads)
         ok = torch.ones_like(st.solved)
         if st.rest is not None:
             idx, sub, kkt2, rho2 = st.rest
@@ -168,8 +193,8 @@ def _adjoint(st: _State, gz):
 class _QPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, box, H, q, G, h, E, b):
-        d, tol, max_iter, warm = box["args"]
-        z, info, st = _forward(d, tol, max_iter, warm)
+        d, opts, warm = box["args"]
+        z, info, st = _forward(d, opts, warm)
         box["info"] = info
         ctx.st = st
         ctx.shapes = tuple(None if x is None else x.shape for x in (H, q, G, h, E, b))
@@ -227,8 +252,8 @@ class _QPFunction(torch.autograd.Function):
         return None, gH, gq, gG, gh, gE, gb
 
 
-def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, warm_start=None,
-             return_info=False):
+def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, warm_start=None,
+             return_info=False, options: SolverOptions | None = None):
     r"""Solve a batch of convex QPs and differentiate through the solutions.
 
     For every batch member i = 1..M::
@@ -268,11 +293,15 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
         h: (M, m) or (m,) shared; required with G.
         E: (p, n) shared or (M, p, n), or None (no equalities).
         b: (M, p) or (p,) shared; required with E.
-        tol: relative tolerance on the KKT residuals (float32 uses at least 1e-5).
-        max_iter: iteration limit of the interior-point fallback.
+        tol: relative tolerance on the KKT residuals (float32 uses at least 1e-5); overrides
+            ``options.tol`` (default 1e-9).
+        max_iter: iteration limit of the interior-point fallback; overrides
+            ``options.max_iter`` (default 50).
         warm_start: (M, m) bool, a guessed active set (e.g. the previous call's
             ``info.active``); verified, never trusted.
         return_info: also return a :class:`QPInfo`.
+        options: a :class:`SolverOptions` (paths, limits, kernels, threads); default options
+            when None.
 
     Returns:
         z: (M, n) solutions, or (z, info) with ``return_info=True``. Members whose status is not
@@ -282,34 +311,49 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=1e-9, max_iter=50, war
         ShapeError: malformed shapes, dtypes or devices (the message names the argument, the
             expected and the received shape).
         ValueError: non-symmetric H, NaN or inf in any input, bad tol or max_iter.
+
+    An empty batch (q of shape (0, n)) returns an empty (0, n) z (and an empty info).
     """
-    if not (isinstance(tol, (int, float)) and tol > 0):
-        raise ValueError(f"tol: expected a positive number, got {tol!r}")
-    if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ValueError(f"max_iter: expected a positive int, got {max_iter!r}")
+    opts = options if options is not None else SolverOptions()
+    if not isinstance(opts, SolverOptions):
+        raise TypeError(f"options: expected a SolverOptions, got {type(opts).__name__}")
+    if tol is not None or max_iter is not None:
+        opts = opts.replace(**{k: v for k, v in (("tol", tol), ("max_iter", max_iter)) if v is not None})
     d = validate(H, q, G, h, E, b, warm_start)
+    if d.M == 0:
+        return _empty(d, return_info)
     if d.G is None:
         warm_start = None
-    plan = _eliminate.plan_for(d.E, d.G) if d.E is not None else None
+    plan = _eliminate.plan_for(d.E, d.G) if d.E is not None and opts.eliminate else None
     reduced = None if plan is None else _eliminate.reduce(plan, d.H, d.q, d.G, d.h, d.b)
     if reduced is not None:
-        return _solve_eliminated(plan, reduced, d, tol, max_iter, warm_start, return_info)
+        return _solve_eliminated(plan, reduced, d, opts, warm_start, return_info)
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
-        box = {"args": (d, float(tol), max_iter, warm_start)}
+        box = {"args": (d, opts, warm_start)}
         z = _QPFunction.apply(box, *tensors)
         info = box["info"]
     else:
         with torch.no_grad():
-            z, info, _ = _forward(d, float(tol), max_iter, warm_start)
+            z, info, _ = _forward(d, opts, warm_start)
     return (z, info) if return_info else z
 
 
-def _solve_eliminated(plan, reduced, d: QPData, tol, max_iter, warm_start, return_info):
+def _empty(d: QPData, return_info):
+    """M = 0: an empty z (on the autograd graph of q, so a backward gives empty gradients)."""
+    z = d.q * 0.0
+    if not return_info:
+        return z
+    e = lambda k, dt=d.q.dtype: torch.zeros(0, k, dtype=dt, device=d.q.device)
+    v = lambda dt: torch.zeros(0, dtype=dt, device=d.q.device)
+    return z, QPInfo(v(torch.long), v(torch.long), v(d.q.dtype), v(d.q.dtype), e(d.m), e(d.p),
+                     e(d.m, torch.bool))
+
+
+def _solve_eliminated(plan, reduced, d: QPData, opts: SolverOptions, warm_start, return_info):
     """The shared equalities eliminated (see `_eliminate`): solve the QP in y, map back."""
     Hy, qy, Gy, hy, v = reduced
-    y, iy = solve_qp(Hy, qy, Gy, hy, tol=tol, max_iter=max_iter, warm_start=warm_start,
-                     return_info=True)
+    y, iy = solve_qp(Hy, qy, Gy, hy, warm_start=warm_start, return_info=True, options=opts)
     z = y @ plan.Z.T + v
     solved = iy.status == SOLVED
     if z.requires_grad and not bool(solved.all()):
@@ -323,4 +367,4 @@ def _solve_eliminated(plan, reduced, d: QPData, tol, max_iter, warm_start, retur
     return z, QPInfo(iy.status, iy.iterations, pres, dres, iy.lam, nu, iy.active)
 
 
-__all__ = ["solve_qp", "QPInfo", "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE"]
+__all__ = ["solve_qp", "SolverOptions", "QPInfo", "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE"]

@@ -1,24 +1,31 @@
 """The bound-only fast path (lo ≤ z ≤ hi, dense H): exact reference, gradients, warm starts, fallback."""
 
+import functools
+import sys
+
 import pytest
 import torch
 from reference import batch_reference
 
 import e2eqp_cli.qp._bounds as _bounds
-import e2eqp_cli.qp._kernel as _kernel
-import e2eqp_cli.qp.layer as layer
-from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, solve_qp
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions
+from e2eqp_cli.qp import solve_qp as _solve_qp
 from e2eqp_cli.qp._bounds import bound_structure
 from e2eqp_cli.qp._checks import validate
 
 f64 = torch.float64
+OPTS = SolverOptions()  # bound per test by the `impl` fixture
+solve_qp = _solve_qp  # likewise (with options=OPTS)
 
 
 @pytest.fixture(params=["torch", "kernel"], autouse=True)
 def impl(request, monkeypatch):
     """Every test of this module runs on both implementations of the path: the batched torch
-    one (the reference, CUDA's) and the compiled CPU kernel (shared H only)."""
-    monkeypatch.setattr(_kernel, "ENABLED", request.param == "kernel")
+    one (the reference, CUDA's) and the compiled CPU kernel (shared H only): `solve_qp` and
+    `OPTS` of this module are bound to SolverOptions(kernel=...) for the test."""
+    opts = SolverOptions(kernel=request.param == "kernel")
+    monkeypatch.setattr(sys.modules[__name__], "OPTS", opts)
+    monkeypatch.setattr(sys.modules[__name__], "solve_qp", functools.partial(_solve_qp, options=opts))
     calls = []
     real = _bounds._bound_kernel
     monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
@@ -73,14 +80,10 @@ def test_agrees_with_the_general_path_including_gradients():
     w = torch.randn(q.shape, dtype=f64, generator=torch.Generator().manual_seed(1))
     out = {}
     for fast in (True, False):
-        layer.BOUNDS_FAST_PATH = fast
-        try:
-            args = [x.clone().requires_grad_() for x in (H, q, G, h)]
-            z, info = solve_qp(*args, return_info=True)
-            (z * w).sum().backward()
-            out[fast] = (z.detach(), info.lam, info.active) + tuple(a.grad for a in args)
-        finally:
-            layer.BOUNDS_FAST_PATH = True
+        args = [x.clone().requires_grad_() for x in (H, q, G, h)]
+        z, info = _solve_qp(*args, return_info=True, options=OPTS.replace(bounds_fast_path=fast))
+        (z * w).sum().backward()
+        out[fast] = (z.detach(), info.lam, info.active) + tuple(a.grad for a in args)
     for a, b in zip(out[True], out[False]):
         if a.dtype == torch.bool:
             assert torch.equal(a, b)
@@ -115,12 +118,8 @@ def test_gradcheck_batched_h_and_per_member_bounds():
 
 def test_warm_start_converges_in_one_iteration_and_bad_warm_start_is_verified(impl):
     H, q, G, h = _mpc(32, seed=5)
-    steps = _bounds.FISTA_STEPS
-    _bounds.FISTA_STEPS = 0  # the plain cold start (unconstrained violations), which iterates
-    try:
-        z0, info0 = solve_qp(H, q, G, h, return_info=True)
-    finally:
-        _bounds.FISTA_STEPS = steps
+    # the plain cold start (unconstrained violations, no FISTA steps), which iterates
+    z0, info0 = _solve_qp(H, q, G, h, return_info=True, options=OPTS.replace(fista_steps=0))
     z1, info1 = solve_qp(H, q + 1e-10, G, h, warm_start=info0.active, return_info=True)
     assert (info1.iterations == 1).all() and (info0.iterations > 1).any()
     assert (z1 - z0).abs().max() <= 1e-9

@@ -7,7 +7,7 @@ from reference import batch_reference, kkt_residual
 
 import e2eqp_cli.qp._eliminate as _eliminate
 import e2eqp_cli.qp.layer as layer
-from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, solve_qp
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, solve_qp
 
 f64 = torch.float64
 
@@ -90,11 +90,10 @@ def test_random_qps_with_untouched_variables_match_the_exact_reference():
         assert float(kkt_residual(H, q, G, h, E, b, z, info.lam, info.nu).max()) <= 1e-10
 
 
-def test_same_answer_with_and_without_elimination(monkeypatch):
+def test_same_answer_with_and_without_elimination():
     H, q, G, h, E, b, _ = random_qp(6, 9, 10, 2, 3, seed=3, shared=True, untouched=3)
     z1, i1 = solve_qp(H, q, G, h, E, b, return_info=True)
-    monkeypatch.setattr(_eliminate, "ELIMINATE", False)
-    z2, i2 = solve_qp(H, q, G, h, E, b, return_info=True)
+    z2, i2 = solve_qp(H, q, G, h, E, b, return_info=True, options=SolverOptions(eliminate=False))
     assert float((z1 - z2).abs().max()) <= 1e-10
     assert float((i1.nu - i2.nu).abs().max()) <= 1e-8 * (1 + float(i2.nu.abs().max()))
     assert torch.equal(i1.active, i2.active)

@@ -46,3 +46,31 @@ def test_malformed_call_raises(kwargs, exc, match):
 
 def test_shape_error_is_a_value_error():
     assert issubclass(ShapeError, ValueError)
+
+
+@pytest.mark.parametrize("dt", [torch.float16, torch.bfloat16])
+def test_half_precision_raises_the_documented_shape_error(dt):
+    with pytest.raises(ShapeError, match=rf"q: expected a float32 or float64 tensor, got {dt}.*cast to float32"):
+        solve_qp(H.to(dt), q.to(dt), G.to(dt), h.to(dt))
+
+
+@pytest.mark.parametrize("with_e", [False, True])
+def test_empty_batch_returns_empty_results(with_e):
+    E, b = (torch.ones(1, 5, dtype=f64), torch.ones(0, 1, dtype=f64)) if with_e else (None, None)
+    q0 = torch.zeros(0, 5, dtype=f64, requires_grad=True)
+    z, info = solve_qp(H, q0, G, torch.ones(0, 2, dtype=f64), E, b, return_info=True)
+    assert z.shape == (0, 5) and info.status.shape == (0,) and info.lam.shape == (0, 2)
+    assert info.active.shape == (0, 2) and info.nu.shape == (0, 1 if with_e else 0)
+    z.sum().backward()
+    assert q0.grad.shape == (0, 5)
+
+
+def test_solver_options_are_validated():
+    from e2eqp_cli.qp import SolverOptions
+
+    with pytest.raises(ValueError, match=r"max_iter: expected a positive int, got 0"):
+        SolverOptions(max_iter=0)
+    with pytest.raises(TypeError, match=r"unknown option\(s\) fast; known: .*kernel"):
+        SolverOptions().replace(fast=True)
+    with pytest.raises(TypeError, match=r"options: expected a SolverOptions, got dict"):
+        solve_qp(H, q, G, h, options={"tol": 1e-3})

@@ -1,12 +1,24 @@
 """The compiled bound-path kernel against the torch path (member by member) and the exact reference."""
 
+import functools
+import sys
+
 import pytest
 import torch
 from reference import batch_reference
 
 import e2eqp_cli.qp._bounds as _bounds
 import e2eqp_cli.qp._kernel as _kernel
-from e2eqp_cli.qp import SOLVED, solve_qp
+from e2eqp_cli.qp import SOLVED, SolverOptions
+from e2eqp_cli.qp import solve_qp as _solve_qp
+
+solve_qp = _solve_qp  # rebound per test to SolverOptions(kernel=...) by `_use_kernel`
+
+
+def _use_kernel(monkeypatch, on: bool):
+    """This module's `solve_qp` with SolverOptions(kernel=on) (kernel vs torch bound path)."""
+    monkeypatch.setattr(sys.modules[__name__], "solve_qp",
+                        functools.partial(_solve_qp, options=SolverOptions(kernel=on)))
 
 f64 = torch.float64
 
@@ -31,12 +43,12 @@ def _both(monkeypatch, *args, **kw):
     calls = []
     real = _bounds._bound_kernel
     monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     zk, ik = solve_qp(*args, return_info=True, **kw)
     assert calls, "the kernel must have run"
-    monkeypatch.setattr(_kernel, "ENABLED", False)
+    _use_kernel(monkeypatch, False)
     zt, it = solve_qp(*args, return_info=True, **kw)
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     return (zk, ik), (zt, it)
 
 
@@ -63,13 +75,13 @@ def test_kernel_gradients_equal_torch_path_and_finite_differences(monkeypatch):
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(9), dtype=f64)
     grads = {}
     for enabled in (True, False):
-        monkeypatch.setattr(_kernel, "ENABLED", enabled)
+        _use_kernel(monkeypatch, enabled)
         Hp, qp, hp = (x.clone().requires_grad_() for x in (H, q, h))
         ((solve_qp(0.5 * (Hp + Hp.T), qp, G, hp) * w).sum()).backward()
         grads[enabled] = (Hp.grad, qp.grad, hp.grad)
     for a, b in zip(grads[True], grads[False]):
         assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     D = torch.randn(q.shape, generator=torch.Generator().manual_seed(10), dtype=f64)
     eps = 1e-6
     f = lambda x: float((solve_qp(H, x, G, h) * w).sum())
@@ -78,7 +90,7 @@ def test_kernel_gradients_equal_torch_path_and_finite_differences(monkeypatch):
 
 
 def test_kernel_gradcheck(monkeypatch):
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     H, q, G, h = _box_qp(3, 6, seed=5)
     _, info = solve_qp(H, q, G, h, return_info=True)
     assert info.active.any(1).all() and (~info.active).any(1).all()
@@ -94,7 +106,7 @@ def test_kernel_gradcheck(monkeypatch):
 
 
 def test_kernel_warm_start_and_weakly_active_refactor(monkeypatch):
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     H, q, G, h = _box_qp(32, 10, seed=8)
     z0, i0 = solve_qp(H, q, G, h, return_info=True)
     z1, i1 = solve_qp(H, q, G, h, warm_start=i0.active, return_info=True)
@@ -122,7 +134,7 @@ def test_kernel_float32(monkeypatch):
 
 
 def test_kernel_member_with_empty_box_goes_to_the_general_path(monkeypatch):
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     H, q, G, h = _box_qp(4, 5, seed=2, inf_frac=0.0)
     h = h.clone()
     h[2, 0], h[2, 5] = -1.0, -1.0  # z_0 ≤ −1 and −z_0 ≤ −1... i.e. z_0 ≥ 1: empty
@@ -136,7 +148,7 @@ def test_environment_switch_selects_the_torch_path():
     import subprocess
     import sys
 
-    code = "import e2eqp_cli.qp._kernel as k; print(k.HAVE_NUMBA, k.ENABLED)"
+    code = "import e2eqp_cli.qp._kernel as k, e2eqp_cli.qp as q; print(k.HAVE_NUMBA, q.SolverOptions().kernel)"
     out = {v: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                              env={**__import__("os").environ, "E2EQP_KERNEL": v}).stdout.split()
            for v in ("torch", "numba")}
@@ -160,10 +172,10 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     general = []
     real = layer._general
     monkeypatch.setattr(layer, "_general", lambda d, *a: general.append(d.M) or real(d, *a))
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     zk, ik = solve_qp(H, q, G, h, return_info=True)
     assert not general  # every member settled in the kernel
-    monkeypatch.setattr(_kernel, "ENABLED", False)
+    _use_kernel(monkeypatch, False)
     zt, it = solve_qp(H, q, G, h, return_info=True)
     assert general and general[0] >= 32  # the torch path handed most of them over
     assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
@@ -175,7 +187,7 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
 def test_box_narrower_than_the_tolerance_gives_the_gradient_to_the_bound_it_rests_on(monkeypatch, enabled):
     # 0 ≤ z_0 ≤ 1e-10: both rows weakly active, the lower one carries λ > 0; dz/dh must be that
     # of the lower bound (finite differences: ∂z_0/∂h_hi = 0, ∂z_0/∂h_lo = −1)
-    monkeypatch.setattr(_kernel, "ENABLED", enabled)
+    _use_kernel(monkeypatch, enabled)
     for Hm in ([[2.0, 0.5], [0.5, 1.0]], [[2.0, 0.0], [0.0, 1.0]]):  # bound path, clamp path
         H = torch.tensor(Hm, dtype=f64)
         q = torch.tensor([[5.0, 0.3]], dtype=f64)
@@ -188,7 +200,7 @@ def test_box_narrower_than_the_tolerance_gives_the_gradient_to_the_bound_it_rest
 
 
 def test_kernel_buffers_stay_on_the_cpu_under_a_default_device(monkeypatch):
-    monkeypatch.setattr(_kernel, "ENABLED", True)
+    _use_kernel(monkeypatch, True)
     H, q, G, h = _box_qp(4, 6, seed=4)
     z0 = solve_qp(H, q, G, h)
     with torch.device("meta"):

@@ -1,0 +1,164 @@
+"""The compiled dual active-set path (shared H, general G and E) against Clarabel, the torch path,
+finite differences and gradcheck; infeasible and degenerate members; warm starts; threads."""
+
+import numpy as np
+import pytest
+import torch
+from reference import batch_reference, exact_reference
+
+import e2eqp_cli.qp._dual as _dual
+import e2eqp_cli.qp.layer as layer
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, solve_qp
+
+f64 = torch.float64
+KERNEL, TORCH = SolverOptions(kernel=True), SolverOptions(kernel=False)
+
+
+def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64):
+    """Shared PD H, dense G and E; per-member q, h, b, feasible by construction (z0 on ~20 % of
+    the rows, so that no optimum is an over-determined vertex): active and inactive rows."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, n, generator=g, dtype=f64)
+    H = X @ X.T / n + 0.1 * torch.eye(n, dtype=f64)
+    G = torch.randn(m, n, generator=g, dtype=f64)
+    E = torch.randn(p, n, generator=g, dtype=f64)
+    z0 = torch.randn(M, n, generator=g, dtype=f64)
+    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g, dtype=f64) > 0.2)
+    q = 3 * torch.randn(M, n, generator=g, dtype=f64)
+    return tuple(x.to(dtype) for x in (H, q, G, h, E, z0 @ E.T))
+
+
+def _spy(monkeypatch):
+    calls = []
+    real = _dual.dual_forward
+    monkeypatch.setattr(layer._dual, "dual_forward", lambda *a: calls.append(a[0].M) or real(*a))
+    return calls
+
+
+def _exact_grad(H, q, G, h, E, b, w):
+    """∂(wᵀz)/∂q, ∂/∂h, ∂/∂b of one member on the reference active set (implicit function)."""
+    z, act, _ = exact_reference(H, q, G, h, E, b)
+    C = np.vstack([G[act]] + ([E] if E is not None else []))
+    k, n = C.shape[0], H.shape[0]
+    K = np.block([[H, C.T], [C, np.zeros((k, k))]])
+    s = np.linalg.solve(K, np.concatenate([w, np.zeros(k)]))
+    gh = np.zeros(G.shape[0])
+    gh[act] = s[n:n + int(act.sum())]
+    return -s[:n], gh, s[n + int(act.sum()):]
+
+
+def test_exact_solution_and_gradients_against_clarabel(monkeypatch):
+    calls = _spy(monkeypatch)
+    H, q, G, h, E, b = _qp(12, seed=1)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
+    qx, hx, bx = (x.clone().requires_grad_() for x in (q, h, b))
+    z, info = solve_qp(H, qx, G, hx, E, bx, return_info=True, options=KERNEL)
+    assert calls == [12] and (info.status == SOLVED).all()
+    assert info.active.any(1).all() and (~info.active).any(1).all()  # both branches exercised
+    zr, _ = batch_reference(H, q, G, h, E, b)
+    assert float(((z - zr).abs().amax(1) / (1 + zr.abs().amax(1))).max()) <= 1e-10
+    (z * w).sum().backward()
+    for i in range(12):
+        gq, gh, gb = _exact_grad(*(x.numpy() for x in (H, q[i], G, h[i], E, b[i])), w[i].numpy())
+        for got, ref in ((qx.grad[i], gq), (hx.grad[i], gh), (bx.grad[i], gb)):
+            assert float((got - torch.as_tensor(ref)).abs().max()) <= 1e-8 * (1 + float(np.abs(ref).max()))
+
+
+def test_same_answers_as_the_torch_path_including_gradients_of_shared_matrices():
+    H, q, G, h, E, b = _qp(10, seed=3)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(4), dtype=f64)
+    out = {}
+    for name, opts in (("kernel", KERNEL), ("torch", TORCH)):
+        args = [x.clone().requires_grad_() for x in (H, q, G, h, E, b)]
+        z, info = solve_qp(*args, return_info=True, options=opts)
+        (z * w).sum().backward()
+        out[name] = [z.detach(), info.lam, info.nu] + [a.grad for a in args]
+        assert torch.equal(info.active, out.setdefault("active", info.active))
+    for a, c in zip(out["kernel"], out["torch"]):
+        assert float((a - c).abs().max()) <= 1e-9 * (1 + float(c.abs().max()))
+
+
+@pytest.mark.parametrize("wrt", ["H", "q", "G", "h", "E", "b"])
+def test_gradcheck(monkeypatch, wrt):
+    calls = _spy(monkeypatch)
+    H, q, G, h, E, b = _qp(3, n=5, m=7, p=1, seed=5)
+    args = dict(H=H, q=q, G=G, h=h, E=E, b=b)
+    x0 = args[wrt].clone().requires_grad_()
+
+    def f(x):
+        a = dict(args)
+        a[wrt] = 0.5 * (x + x.T) if wrt == "H" else x
+        return solve_qp(*a.values(), options=KERNEL)
+
+    assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert calls  # the kernel path ran (H, G, E stay shared under gradcheck)
+
+
+def test_infeasible_member_is_flagged_and_the_others_solve(monkeypatch):
+    H, q, G, h, E, b = _qp(5, seed=6)
+    G = torch.cat([G, -G[:1]])
+    h = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)  # −g₀ᵀz ≤ 1000: inactive
+    h[3, -1] = -h[3, 0] - 1.0  # member 3: g₀ᵀz ≥ h₀ + 1 and g₀ᵀz ≤ h₀: empty
+    qx = q.clone().requires_grad_()
+    z, info = solve_qp(H, qx, G, h, E, b, return_info=True, options=KERNEL)
+    assert int(info.status[3]) == PRIMAL_INFEASIBLE
+    ok = [0, 1, 2, 4]
+    assert (info.status[ok] == SOLVED).all()
+    zr, _ = batch_reference(H, q[ok], G, h[ok], E, b[ok])
+    assert float((z[ok] - zr).abs().max()) <= 1e-9
+    z.sum().backward()
+    assert float(qx.grad[3].abs().max()) == 0.0 and bool(torch.isfinite(qx.grad).all())
+
+
+def test_degenerate_rows_and_dependent_equalities():
+    # a duplicated inequality (both copies active at the solution) and a repeated equality: the
+    # kernel skips the dependent copies; the answer and the gradient stay the reference's
+    H, q, G, h, E, b = _qp(6, seed=7)
+    zr, acts = batch_reference(H, q, G, h, E, b)
+    Gd, hd = torch.cat([G, G[:3]]), torch.cat([h, h[:, :3]], 1)
+    Ed, bd = torch.cat([E, E[:1]]), torch.cat([b, b[:, :1]], 1)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(8), dtype=f64)
+    for GG, hh, EE, bb in ((Gd, hd, E, b), (G, h, Ed, bd)):
+        qx = q.clone().requires_grad_()
+        z, info = solve_qp(H, qx, GG, hh, EE, bb, return_info=True, options=KERNEL)
+        assert (info.status == SOLVED).all()
+        assert float((z - zr).abs().max()) <= 1e-9
+        (z * w).sum().backward()
+        for i in range(6):
+            gq, _, _ = _exact_grad(*(x.numpy() for x in (H, q[i], G, h[i], E, b[i])), w[i].numpy())
+            assert float((qx.grad[i] - torch.as_tensor(gq)).abs().max()) <= 1e-8 * (1 + float(np.abs(gq).max()))
+
+
+def test_warm_start_exact_and_wrong_give_the_same_answer(monkeypatch):
+    H, q, G, h, E, b = _qp(16, seed=9)
+    z0, i0 = solve_qp(H, q, G, h, E, b, return_info=True, options=KERNEL)
+    z1, i1 = solve_qp(H, q, G, h, E, b, warm_start=i0.active, return_info=True, options=KERNEL)
+    assert (i1.iterations < i0.iterations).all() and float((z1 - z0).abs().max()) <= 1e-12
+    bad = torch.rand(i0.active.shape, generator=torch.Generator().manual_seed(1)) < 0.5
+    z2, i2 = solve_qp(H, q, G, h, E, b, warm_start=bad, return_info=True, options=KERNEL)
+    assert (i2.status == SOLVED).all() and float((z2 - z0).abs().max()) <= 1e-10
+
+
+def test_two_threads_give_the_same_bits():
+    H, q, G, h, E, b = _qp(64, seed=10)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(3), dtype=f64)
+    out = []
+    for t in (1, 2):
+        qx = q.clone().requires_grad_()
+        z = solve_qp(H, qx, G, h, E, b, options=KERNEL.replace(threads=t))
+        (z * w).sum().backward()
+        out.append((z.detach(), qx.grad))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+
+
+def test_float32(monkeypatch):
+    calls = _spy(monkeypatch)
+    H, q, G, h, E, b = _qp(16, seed=11)
+    z32, info = solve_qp(*(x.float() for x in (H, q, G, h, E, b)), return_info=True, options=KERNEL)
+    assert calls and z32.dtype == torch.float32 and (info.status == SOLVED).all()
+    zr, _ = batch_reference(H, q, G, h, E, b)
+    assert float(((z32.double() - zr).abs().amax(1) / (1 + zr.abs().amax(1))).max()) <= 1e-4
+
+
+def test_self_check_passes():
+    assert _dual.ready(np.float64) and _dual.ready(np.float32)
