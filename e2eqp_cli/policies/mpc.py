@@ -209,7 +209,7 @@ class MPCPolicy(QPPolicy):
         self.iu_lo = [i for i in range(nu) if math.isfinite(lo[i])]
 
         # soft state bounds
-        self.nb = 0
+        self.nb = self.ns = 0  # bounded states; slacks (nb when soft, 0 when hard)
         self.ix_hi, self.ix_lo, self.bound_idx = [], [], []
         sb = spec.state_bounds
         if sb is not None:
@@ -220,12 +220,13 @@ class MPCPolicy(QPPolicy):
                     f"got {len(sb.lo)} and {len(sb.hi)}"
                 )
             self.bound_idx, self.nb, self.rho = bidx, len(bidx), float(sb.slack_weight)
+            self.ns = 0 if sb.kind == "hard" else self.nb
             xlo = torch.tensor(sb.lo, dtype=dtype) - x_op[bidx]
             xhi = torch.tensor(sb.hi, dtype=dtype) - x_op[bidx]
             self.ix_hi = [j for j in range(self.nb) if math.isfinite(xhi[j])]
             self.ix_lo = [j for j in range(self.nb) if math.isfinite(xlo[j])]
             self.x_lo_dev, self.x_hi_dev = xlo, xhi
-        self.nz = N * nu + self.nb
+        self.nz = N * nu + self.ns
         self._build_constant_blocks(dtype)
         if not self.model_learned:
             Phi, Gam, Psi = condense(A, B, E, N)
@@ -277,7 +278,7 @@ class MPCPolicy(QPPolicy):
                 if ii:
                     self.blocks.append((off, len(ii)))
                     off += N * len(ii)
-            off += self.nb  # s ≥ 0
+            off += self.ns  # s ≥ 0
         self.m = off
 
     # ------------------------------------------------------------------ QP
@@ -309,15 +310,17 @@ class MPCPolicy(QPPolicy):
         if nb == 0:
             t["H"] = 0.5 * (Huu + Huu.T)
             return t
-        t["H"] = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * self.rho * torch.eye(nb, dtype=Huu.dtype))
+        ns = self.ns
+        t["H"] = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * self.rho * torch.eye(ns, dtype=Huu.dtype))
         Gb = Gam[:, self.bound_idx]  # (N, nb, N·nu)
-        eye_s = torch.eye(nb, dtype=Huu.dtype)
+        eye_s = torch.eye(nb, dtype=Huu.dtype)[:, :ns]  # hard bounds: no slack columns
         rows = [self.G_u]
         for sign, ii in ((1.0, self.ix_hi), (-1.0, self.ix_lo)):
             if ii:
                 Gx = sign * Gb[:, ii].reshape(N * len(ii), N * nu)
                 rows.append(torch.cat([Gx, -eye_s[ii].repeat(N, 1)], dim=1))
-        rows.append(torch.cat([torch.zeros(nb, N * nu, dtype=Huu.dtype), -eye_s], dim=1))
+        if ns:
+            rows.append(torch.cat([torch.zeros(ns, N * nu, dtype=Huu.dtype), -torch.eye(ns, dtype=Huu.dtype)], dim=1))
         t["G"] = torch.cat(rows)
         return t
 
@@ -334,7 +337,7 @@ class MPCPolicy(QPPolicy):
             h = self.h_u if self.m else None
             return QPData(t["H"], q_u, G, h)
         H = t["H"]
-        q = torch.cat([q_u, torch.full((M, nb), self.rho, dtype=q_u.dtype)], dim=1)
+        q = torch.cat([q_u, torch.full((M, self.ns), self.rho, dtype=q_u.dtype)], dim=1)
         # predicted bounded states: Xb = Phi_b x0 + Gam_b U + Psi_b c, (N, nb) per member
         bi = self.bound_idx
         free = (t["Phi"][:, bi] @ x0.T).permute(2, 0, 1)  # (M, N, nb)
@@ -344,7 +347,7 @@ class MPCPolicy(QPPolicy):
         for sign, ii, bound in ((1.0, self.ix_hi, self.x_hi_dev), (-1.0, self.ix_lo, self.x_lo_dev)):
             if ii:
                 hs.append((sign * (bound[ii] - free[:, :, ii])).reshape(M, -1))
-        hs.append(torch.zeros(M, nb, dtype=H.dtype))
+        hs.append(torch.zeros(M, self.ns, dtype=H.dtype))
         return QPData(H, q, t["G"], torch.cat(hs, dim=1))
 
     def _target(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -415,14 +418,16 @@ class MPCPolicy(QPPolicy):
         for i in self.iu_lo:
             cons += [U[k][i] >= float(self.u_lo[i] - self.u_op[i]) for k in range(N)]
         if nb:
-            s = z[N * nu:]
             bi = self.bound_idx
-            cost += self.rho * (cp.sum(s) + cp.sum_squares(s))
+            if self.ns:
+                s = z[N * nu:]
+                cost += self.rho * (cp.sum(s) + cp.sum_squares(s))
+                cons.append(s >= 0)
+            sl = (lambda j: s[j]) if self.ns else (lambda j: 0.0)
             for j in self.ix_hi:
-                cons += [X[k][bi[j]] <= float(self.x_hi_dev[j]) + s[j] for k in range(1, N + 1)]
+                cons += [X[k][bi[j]] <= float(self.x_hi_dev[j]) + sl(j) for k in range(1, N + 1)]
             for j in self.ix_lo:
-                cons += [X[k][bi[j]] >= float(self.x_lo_dev[j]) - s[j] for k in range(1, N + 1)]
-            cons.append(s >= 0)
+                cons += [X[k][bi[j]] >= float(self.x_lo_dev[j]) - sl(j) for k in range(1, N + 1)]
         return CvxpyForm(cp.Problem(cp.Minimize(cost), cons), obs, z, theta)
 
     def describe(self) -> str:
@@ -430,7 +435,7 @@ class MPCPolicy(QPPolicy):
         learned = ", ".join(self.learn_names) or "(none)"
         dep_H = "θ (" + ", ".join(k for k in ("Q", "R", "P", "A", "B") if k in self.learn_names) + ")"
         lines = [
-            f"mpc (condensed): {self.nz} variables (N·nu = {N}·{nu} inputs + {nb} slacks), "
+            f"mpc (condensed): {self.nz} variables (N·nu = {N}·{nu} inputs + {self.ns} slacks), "
             f"{self.m} inequalities, 0 equalities; horizon N = {N}",
             f"  model: {n} states [{', '.join(self.state_names)}], {nu} inputs, "
             f"x_op = {self.x_op.tolist()}, u_op = {self.u_op.tolist()}"
@@ -438,10 +443,11 @@ class MPCPolicy(QPPolicy):
                f"x_s[{', '.join(self.state_names[: n - self.nc])}] = r" if self.disturbance_input else ""),
             ("  min Σ_{k=1}^{N-1} ‖x_k − x_s‖²_Q + ‖x_N − x_s‖²_P + Σ_{k=0}^{N-1} ‖u_k − u_s‖²_R"
              if self.disturbance_input else "  min Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R")
-            + (" + ρ(1ᵀs + sᵀs)" if nb else "")
+            + (" + ρ(1ᵀs + sᵀs)" if self.ns else "")
             + f"   (P: {self.P_source})",
             f"  s.t. input bounds lo ≤ u_k + u_op ≤ hi ({len(self.iu_lo) + len(self.iu_hi)} per step)"
-            + (f"; soft state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] with slack s ≥ 0, ρ = {self.rho:g}" if nb else ""),
+            + (f"; soft state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] with slack s ≥ 0, ρ = {self.rho:g}" if self.ns else "")
+            + (f"; hard state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] on every predicted step" if nb and not self.ns else ""),
             f"  H = 2(ΓᵀQ̄Γ + R̄) depends on {dep_H if dep_H != 'θ ()' else 'nothing learned'}, not on the observation (unbatched)",
             "  q = 2ΓᵀQ̄(Φx₀ + Ψĉ − x̄_s) − 2R̄ū_s depends on θ and the observation; G "
             + ("and h depend on the observation (predicted bounded states)" if nb else "and h are constant"),

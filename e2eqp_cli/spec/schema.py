@@ -206,6 +206,9 @@ class SoftStateBounds(Strict):
     lo: list[float]
     hi: list[float]
     slack_weight: Annotated[float, Field(gt=0)] = 1e3
+    kind: Literal["soft", "hard"] = Field(
+        "soft", description="soft: lo − s ≤ x_k ≤ hi + s with a penalized slack s ≥ 0 (always feasible); "
+        "hard: lo ≤ x_k ≤ hi on every predicted step (a member whose QP is infeasible is flagged)")
 
 
 class _PolicyBase(Strict):

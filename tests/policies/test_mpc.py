@@ -208,3 +208,30 @@ def test_errors():
         mpc(LinPlant([[2.0, 0.0], [0.0, 1.0]], [[0.0], [1.0]]), cost={"Q": 1.0, "P": "dare"})
     with pytest.raises(SpecError, match="unknown operating point"):
         mpc(plant, model={"operating_point": "hover"})
+
+
+def test_hard_state_bounds_match_cvxpy_and_hold_on_every_predicted_step():
+    plant = double_integrator()
+    pol = mpc(plant, horizon=20, cost={"Q": [1.0, 1.0], "R": 0.1, "P": [1.0, 1.0]},
+              input_bounds={"lo": [-1.0], "hi": [1.0]},
+              state_bounds={"states": ["pos"], "lo": [-1.0], "hi": [1.0], "kind": "hard"},
+              reference=[1.5, 0.0])  # a set-point beyond the bound: the bound binds
+    assert pol.nz == 20 and pol.ns == 0  # no slack variables
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.rand(16, 1, generator=g, dtype=torch.float64) - 0.5,
+                   1.6 * torch.rand(16, 1, generator=g, dtype=torch.float64) - 0.8], 1)
+    x[0] = torch.tensor([0.7, 0.6], dtype=torch.float64)  # heads for the bound: brakes on it
+    x[1] = torch.tensor([0.9, 1.0], dtype=torch.float64)  # cannot stop before p = 1 with |u| ≤ 1
+    d = pol.build(x)
+    z, info = pol.solve(x)
+    z = z.detach()
+    assert int(info.status[1]) == 2 and (info.status[[0] + list(range(2, 16))] == 0).all()  # flagged
+    x, z, d.G, d.h = x[[0] + list(range(2, 16))], z[[0] + list(range(2, 16))], d.G, d.h[[0] + list(range(2, 16))]
+    form = pol.to_cvxpy()
+    for i in range(15):
+        # the cvxpy statement (its solver's default tolerance: measured 9e-5 off the exact
+        # active-set solution, to which z agrees to 1e-13)
+        assert np.allclose(form.solve(x[i].numpy()), z[i].numpy(), atol=5e-4)
+    assert float(info.dual_residual[[0] + list(range(2, 16))].max()) <= 1e-12
+    pos = (d.G[pol.m_input:] @ z.T).T - d.h[:, pol.m_input:]  # position rows: ≤ 0
+    assert float(pos.max()) <= 1e-9 and bool((pos > -1e-7).any())  # held, and active somewhere
