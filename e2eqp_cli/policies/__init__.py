@@ -76,7 +76,13 @@ def make_policy(
         kw["history"] = history
     elif s == "cvxpy":
         kw["base_dir"] = Path(base_dir)
-    return cls(policy_spec, plant, **kw)
+    pol = cls(policy_spec, plant, **kw)
+    solver = getattr(policy_spec, "solver", None)
+    if solver is not None:  # policy.solver → the SolverOptions of every solve_qp call
+        from e2eqp_cli.qp import SolverOptions
+
+        pol.solver_options = {"options": SolverOptions(**solver.model_dump(exclude_none=True))}
+    return pol
 
 
 __all__ = ["STRUCTURES", "Policy", "QPPolicy", "QPData", "CvxpyForm", "make_policy", "get_structure"]

@@ -211,7 +211,19 @@ class SoftStateBounds(Strict):
         "hard: lo ≤ x_k ≤ hi on every predicted step (a member whose QP is infeasible is flagged)")
 
 
+class SolverSpec(Strict):
+    """The QP solver's options (e2eqp_cli.qp.SolverOptions) for this policy's QPs."""
+
+    tol: Annotated[float, Field(gt=0)] | None = Field(None, description="relative KKT tolerance (default 1e-9)")
+    max_iter: PositiveInt | None = Field(None, description="interior-point fallback iterations (default 50)")
+    active_set_iter: PositiveInt | None = Field(None, description="torch active-set iterations before the fallback (default 25)")
+    kernel: bool | None = Field(None, description="use the compiled CPU kernels (default: on unless E2EQP_KERNEL=torch)")
+    kernel_steps: PositiveInt | None = Field(None, description="the kernels' steps per member before the torch path")
+    threads: PositiveInt | None = Field(None, description="threads the compiled kernels split the batch over (default: torch's)")
+
+
 class _PolicyBase(Strict):
+    solver: SolverSpec | None = Field(None, description="QP solver options (tolerance, limits, kernels, threads)")
     learn: list[str] | None = Field(None, description="names of learned parameters (default: the structure's usual set)")
     features: list[str] | None = Field(
         None, description="observation features: state names, or sin(name)/cos(name) for angles"

@@ -235,3 +235,17 @@ def test_hard_state_bounds_match_cvxpy_and_hold_on_every_predicted_step():
     assert float(info.dual_residual[[0] + list(range(2, 16))].max()) <= 1e-12
     pos = (d.G[pol.m_input:] @ z.T).T - d.h[:, pol.m_input:]  # position rows: ≤ 0
     assert float(pos.max()) <= 1e-9 and bool((pos > -1e-7).any())  # held, and active somewhere
+
+
+def test_policy_solver_options_reach_the_qp():
+    from e2eqp_cli.qp import SolverOptions
+
+    plant = double_integrator()
+    pol = mpc(plant, horizon=6, input_bounds={"lo": [-0.2], "hi": [0.2]},
+              solver={"tol": 1e-6, "kernel": False, "threads": 1})
+    assert pol.solver_options["options"] == SolverOptions(tol=1e-6, kernel=False, threads=1)
+    x = torch.tensor([[1.0, 0.5], [-0.3, 0.1]], dtype=torch.float64)
+    z, info = pol.solve(x)
+    assert (info.status == 0).all() and float(info.dual_residual.max()) <= 1e-6
+    with pytest.raises(Exception, match="max_iter"):
+        mpc(plant, horizon=6, solver={"max_iter": 0})
