@@ -266,7 +266,10 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     touches (z = Z y + Y b; the sparse MPC form becomes the condensed one, see `_eliminate`).
     Separable problems (diagonal H, bound-only G, no E) are a clamp; bound-only G with a
     positive-definite H takes a primal active-set fast path (on CPU with a shared H, a compiled
-    kernel: `_kernel`, ``E2EQP_KERNEL=torch`` to switch it off); otherwise a primal–dual
+    kernel: `_kernel`); general constraints with H, G and E all shared and H positive definite
+    take, on CPU, a compiled dual active-set method (Goldfarb–Idnani, `_dual`), whose
+    unverified members continue below (``SolverOptions(kernel=False)`` or ``E2EQP_KERNEL=torch``
+    switches both kernels off); otherwise a primal–dual
     active-set iteration (exact KKT solves on a guessed active set, first guess ``warm_start``
     or the empty set, Schur complement over the active rows only) whose answer is verified,
     with a batched Mehrotra interior-point method as fallback for unverified members, polished
