@@ -1,8 +1,8 @@
 # A hard state bound: the double-integrator MPC keeps |position| ≤ 1 on every predicted step
 # (policy.state_bounds.kind: hard, no slack) with |u| ≤ 1, learning Q, R, P from random initial
-# states. The initial set (|p| ≤ 0.5, |v| ≤ 0.8) is inside the set from which |u| ≤ 1 can stop
-# the mass before |p| = 1 (stopping distance v²/2 ≤ 0.32), so every QP along a rollout stays
-# feasible; `bench/state_bounds.py` checks the bound on every rollout of the eval fleet and
+# states. The initial set (|p| ≤ 0.8, |v| ≤ 0.5) is inside the set from which |u| ≤ 1 can stop
+# the mass before |p| = 1 (discrete stopping distance v²/2 + v·dt/2 ≤ 0.15), so every QP along a
+# rollout stays feasible; `bench/state_bounds.py` checks the bound on every rollout of the eval fleet and
 # reports any violation. The QPs have 10 variables and 40 general rows (G dense in the
 # position rows): they take the compiled dual active-set path.
 name: di_state_bounds
@@ -13,8 +13,8 @@ plant:
   params: {dt: 0.1}
 initial_state:
   states:
-    position: {uniform: [-0.5, 0.5]}
-    velocity: {uniform: [-0.8, 0.8]}
+    position: {uniform: [-0.8, 0.8]}
+    velocity: {uniform: [-0.5, 0.5]}
 disturbance: {kind: none}
 policy:
   structure: mpc
