@@ -226,85 +226,102 @@ def _member(Ct, cn, m, p, Linv, q, hh, warm, use_warm, max_steps, eps, Q, R, act
         for a in range(k):
             if act[a] < m and lam[a] < 0.0:
                 lam[a] = 0.0
-    ynorm = 0.0
-    while True:
-        # the most violated inequality (scaled by |c_i|)
+    # the dual iteration; then the exact solve on the final set, and, where that solve (rounding
+    # accumulated over many steps, float32 above all) leaves a row violated, the iteration again
+    for _round in range(4):
+        ynorm = 0.0
+        while True:
+            # the most violated inequality (scaled by |c_i|)
+            ynorm = 0.0
+            for i in range(n):
+                ynorm = max(ynorm, abs(y[i]))
+            p_ = -1
+            best = 0.0
+            for i in range(m):
+                if inact[i]:
+                    continue
+                s = -hh[i]
+                ci = Ct[i]
+                for j in range(n):
+                    s += ci[j] * y[j]
+                if s > 100.0 * eps * (1.0 + abs(hh[i]) + cn[i] * ynorm):
+                    v = s / cn[i]
+                    if v > best:
+                        best, p_ = v, i
+            if p_ < 0:
+                break
+            lam_p = 0.0
+            added = False
+            while not added:
+                if steps >= max_steps:
+                    return ITER, k, steps
+                steps += 1
+                _qt(Q, Ct[p_], 1.0, d)
+                s2 = 0.0
+                for j in range(k, n):
+                    s2 += d[j] * d[j]
+                for a in range(k):
+                    r[a] = d[a]
+                _rsolve(R, k, r)
+                t1 = np.inf
+                jdrop = -1
+                for a in range(k):
+                    if act[a] < m and r[a] > 0.0:
+                        t = lam[a] / r[a]
+                        if t < t1:
+                            t1, jdrop = t, a
+                sp = -hh[p_]
+                for j in range(n):
+                    sp += Ct[p_, j] * y[j]
+                t2 = np.inf
+                if s2 > dep * cn[p_] * cn[p_]:
+                    t2 = sp / s2
+                    for i in range(n):
+                        dz[i] = 0.0
+                    for j in range(k, n):
+                        dj = d[j]
+                        for i in range(n):
+                            dz[i] += Q[j, i] * dj
+                if t2 == np.inf and t1 == np.inf:
+                    return INFEASIBLE, k, steps
+                if t2 <= t1:
+                    for i in range(n):
+                        y[i] -= t2 * dz[i]
+                    for a in range(k):
+                        lam[a] -= t2 * r[a]
+                    lam_p += t2
+                    _add_col(Q, R, k, d)
+                    act[k], sgn[k], lam[k] = p_, 1.0, lam_p
+                    inact[p_] = True
+                    k += 1
+                    added = True
+                else:
+                    if t2 < np.inf:
+                        for i in range(n):
+                            y[i] -= t1 * dz[i]
+                    for a in range(k):
+                        lam[a] -= t1 * r[a]
+                    lam_p += t1
+                    inact[act[jdrop]] = False
+                    _drop_col(Q, R, k, jdrop, act, sgn, lam)
+                    k -= 1
+        if k:
+            _eqp(Q, R, k, act, sgn, y0, hh, y, lam, w)
         ynorm = 0.0
         for i in range(n):
             ynorm = max(ynorm, abs(y[i]))
-        p_ = -1
-        best = 0.0
+        again = False
         for i in range(m):
             if inact[i]:
                 continue
             s = -hh[i]
-            ci = Ct[i]
             for j in range(n):
-                s += ci[j] * y[j]
+                s += Ct[i, j] * y[j]
             if s > 100.0 * eps * (1.0 + abs(hh[i]) + cn[i] * ynorm):
-                v = s / cn[i]
-                if v > best:
-                    best, p_ = v, i
-        if p_ < 0:
+                again = True
+                break
+        if not again:
             break
-        lam_p = 0.0
-        added = False
-        while not added:
-            if steps >= max_steps:
-                return ITER, k, steps
-            steps += 1
-            _qt(Q, Ct[p_], 1.0, d)
-            s2 = 0.0
-            for j in range(k, n):
-                s2 += d[j] * d[j]
-            for a in range(k):
-                r[a] = d[a]
-            _rsolve(R, k, r)
-            t1 = np.inf
-            jdrop = -1
-            for a in range(k):
-                if act[a] < m and r[a] > 0.0:
-                    t = lam[a] / r[a]
-                    if t < t1:
-                        t1, jdrop = t, a
-            sp = -hh[p_]
-            for j in range(n):
-                sp += Ct[p_, j] * y[j]
-            t2 = np.inf
-            if s2 > dep * cn[p_] * cn[p_]:
-                t2 = sp / s2
-                for i in range(n):
-                    dz[i] = 0.0
-                for j in range(k, n):
-                    dj = d[j]
-                    for i in range(n):
-                        dz[i] += Q[j, i] * dj
-            if t2 == np.inf and t1 == np.inf:
-                return INFEASIBLE, k, steps
-            if t2 <= t1:
-                for i in range(n):
-                    y[i] -= t2 * dz[i]
-                for a in range(k):
-                    lam[a] -= t2 * r[a]
-                lam_p += t2
-                _add_col(Q, R, k, d)
-                act[k], sgn[k], lam[k] = p_, 1.0, lam_p
-                inact[p_] = True
-                k += 1
-                added = True
-            else:
-                if t2 < np.inf:
-                    for i in range(n):
-                        y[i] -= t1 * dz[i]
-                for a in range(k):
-                    lam[a] -= t1 * r[a]
-                lam_p += t1
-                inact[act[jdrop]] = False
-                _drop_col(Q, R, k, jdrop, act, sgn, lam)
-                k -= 1
-    # the exact optimum on the final set
-    if k:
-        _eqp(Q, R, k, act, sgn, y0, hh, y, lam, w)
     return status, k, steps
 
 
