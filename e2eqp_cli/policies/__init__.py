@@ -103,7 +103,13 @@ def build_policy(policy_spec, ctx: BuildContext) -> Policy:
     """The policy of a spec's `policy` section in a construction context."""
     if ctx.obs_kind not in ("state", "estimate", "history"):
         raise SpecError(f"obs_kind must be one of state, estimate, history; got `{ctx.obs_kind}`")
-    return _known(policy_spec.structure).build(policy_spec, ctx)
+    pol = _known(policy_spec.structure).build(policy_spec, ctx)
+    solver = getattr(policy_spec, "solver", None)
+    if solver is not None:  # policy.solver → the SolverOptions of every solve_qp call
+        from e2eqp_cli.qp import SolverOptions
+
+        pol.solver_options = {"options": SolverOptions(**solver.model_dump(exclude_none=True))}
+    return pol
 
 
 for _m in BUILTIN:

@@ -56,7 +56,7 @@ def test_errors(tmp_path):
     with pytest.raises(SpecError, match="field `extends`: no such spec file"):
         load_spec(tmp_path / "c.yaml")
     (tmp_path / "d.yaml").write_text("extends: 3\n")
-    with pytest.raises(SpecError, match="field `extends`: expected a spec file path"):
+    with pytest.raises(SpecError, match=r"field `extends` \(line 1\): expected a spec file path"):
         load_spec(tmp_path / "d.yaml")
     (tmp_path / "e.yaml").write_text("name: e\nplant: {kind: double_integrator, randomize: !replace {}}\n")
     with pytest.raises(SpecError, match="only mean something in a spec that `extends`"):

@@ -43,7 +43,9 @@ def test_reader_reproduces_the_torch_policy(trained, tmp_path, name, fmt):
     assert (st == 0).all()
     P = reader().Policy(path)
     U = np.stack([P(o) for o in obs])
-    assert rel(U, u_ref) <= 1e-10, rel(U, u_ref)
+    # DeePC's H (Hankel data, λ_g-regularized) has cond ≈ 1e6: both solvers are then good to ~1e-10
+    # relative, so the comparison of two exact solutions is held to 1e-9 there (measured 1.6e-10)
+    assert rel(U, u_ref) <= (1e-9 if name == "deepc" else 1e-10), rel(U, u_ref)
     # the observations exercise the inequalities: some QPs with active ones, some without
     if name in ("lander", "quadrotor", "projection", "deepc", "cvxpy"):
         with torch.no_grad():
