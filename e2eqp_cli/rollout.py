@@ -29,6 +29,7 @@ class Trajectory:
     qp_status: torch.Tensor
     failed: torch.Tensor
     obs: torch.Tensor | None = None
+    p: dict | None = None  # the batch's per-rollout plant parameters (event reconstruction, e.g. touchdown time)
 
     @property
     def qp_failures(self) -> int:
@@ -79,7 +80,7 @@ def _rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool, warm_st
     return Trajectory(
         x=xs_t, u=torch.stack(us), w=batch.w[:T], y=torch.stack(ys),
         qp_iters=torch.stack(iters), qp_status=torch.stack(stats), failed=failed,
-        obs=torch.stack(obs_l) if keep_obs else None,
+        obs=torch.stack(obs_l) if keep_obs else None, p=batch.p,
     )
 
 
@@ -124,6 +125,11 @@ class Loss:
         self.kind = self.cfg.kind
         nx, nu = plant.nx, plant.nu
         c = self.cfg
+        if self.kind == "touchdown":
+            from e2eqp_cli.plants.touchdown import TouchdownLoss
+
+            self.touchdown = TouchdownLoss(c, plant, dtype)
+            return
         if self.kind == "gain_ratio":
             self.Qh = _sqrtm_psd(_mat(c.Q_e, nx, dtype))
             self.Rh = _sqrtm_psd(_mat(c.R_e, nu, dtype))
@@ -174,6 +180,8 @@ class Loss:
     def __call__(self, traj) -> torch.Tensor:
         c = self.cfg
         x, u = traj.x, traj.u
+        if self.kind == "touchdown":
+            return self.touchdown(traj)
         if self.kind == "gain_ratio":
             e = torch.cat([x[:-1] @ self.Qh.to(x).T, u @ self.Rh.to(x).T], dim=-1)
             from e2eqp_cli.risk import gain_ratio

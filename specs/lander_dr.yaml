@@ -27,6 +27,10 @@ plant:
     gimbal_max: 0.17453292519943295   # rad (10°)
     dt: 0.1                     # s, control period
     substeps: 2                 # RK4 sub-steps per control period (50 ms; ω·h ≤ 0.17 for l3 ≥ 0.15 m)
+    ground_contact: true        # the pad: touchdown (lowest footpad at z = 0) ends the flight, engine cut
+    leg_height: 2.0             # m, footpads below the CoM (CoM altitude 2 m when standing upright)
+    leg_span: 1.5               # m, footpads either side of the body axis
+    fixed_total_mass: true      # total 2000 kg known (gauged); the slosh draw moves mass between m1 and m_f
   randomize:                    # DR: per plant instance (the evaluation fleet's dispersion is wider)
     slosh_mass: {uniform: [700.0, 1300.0]}         # kg (propellant fraction 0.41–0.57)
     slosh_length: {uniform: [0.25, 1.0]}           # m (ω_n 2.55–1.27 rad/s)
@@ -51,14 +55,19 @@ policy:
   input_bounds: {from_plant: true}   # 800 ≤ F ≤ 8000 N, |δ| ≤ 10°: hard constraints in the QP
   learn: [Q, R, P]
 objective:
-  horizon: 200                  # T: 20 s, touchdown at the final time
-  loss:                         # landing loss over the full 8-state plant [y, z, φ, ψ, ẏ, ż, φ̇, ψ̇]
-    kind: quadratic
-    Q: [1.0e-4, 1.0e-5, 0.01, 0.0, 1.0e-3, 1.0e-4, 0.01, 0.0]     # small running cost
-    R: [1.0e-9, 0.01]            # control effort (fuel) about hover
+  horizon: 200                  # T: 20 s; a vehicle still flying at T is counted (landed = 0)
+  loss:                         # the same for both controllers: precision and a soft touchdown
+    kind: touchdown             # terms at the touchdown state (masked event form, plants/touchdown.py)
+    target: 0.0                 # m, landing target y
+    position: 1.0               # 1/m²: (1 m)⁻²
+    vertical_speed: 1.0         # s²/m²: (1 m/s)⁻²
+    horizontal_speed: 4.0       # s²/m²: (0.5 m/s)⁻²
+    tilt: 100.0                 # 1/rad²: (0.1 rad)⁻²
+    tilt_rate: 25.0             # s²/rad²: (0.2 rad/s)⁻²
+    not_landed: 1.0             # 1/m²: footpad altitude at T of a vehicle that has not touched down
+    Q: [0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]   # running tilt cost while airborne (per step)
+    R: [1.0e-9, 0.01]            # control effort (fuel, gimbal activity) about hover, per step
     input_reference: operating_point
-    terminal_operating_point: hover
-    terminal: [100.0, 1.0, 100.0, 0.0, 10.0, 1.0, 10.0, 0.0]      # touchdown: miss distance, altitude, tilt, velocities
   over_disturbances: mean
   over_plants: mean
 train:

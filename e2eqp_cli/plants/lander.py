@@ -35,6 +35,28 @@ acceleration, which at hover equals g (F/m = g). c follows ζ, m_f and l₃ per 
 is solved in closed form (Schur complement on the (y, z) block, no LAPACK call); RK4 at
 ``substeps`` sub-steps.
 
+Ground (``ground_contact: true``, the default): the pad is the plane z_c = 0, where z_c is the
+altitude of the lowest landing-leg footpad, the legs' contact points sitting ``leg_height`` below
+the CoM along the body axis and ``leg_span`` to either side of it:
+    z_c(x) = z − h_leg cos φ − s_leg |sin φ|                (`contact_height`).
+Touchdown is the first control step whose free-flight end state has z_c ≤ 0: within that step the
+positions (y, z, φ, ψ) are interpolated by the cubic Hermite polynomial through both ends (their
+rates as slopes; exact for constant accelerations), the velocities linearly, and the touchdown
+fraction τ ∈ (0, 1] is the root of z_c along that path (bisection, then one Newton step that carries
+the gradient: dτ/dθ = −∂z_c/∂θ / ż_c, the implicit-function derivative of the event). The step
+returns the state AT touchdown (z_c = 0, the impact velocities); from the next step on the engine is
+cut (contact probes) and the vehicle rests there: positions frozen, velocities zero. So no sample
+ever has z_c < 0, and a sample with z_c ≤ 1e-9 m is on the ground. A dip below the pad and back
+within one step is not detected (at 0.1 s steps and landing speeds this is a graze of < 1 cm).
+`linearize` and the operating points are those of the free-flight dynamics (the hover point, with
+the CoM at z = 0, lies 2 m below the standing height: it is a linearization point and the MPC's
+aim point, below the pad, so that no descent stalls above it).
+
+Total mass (``fixed_total_mass``): false keeps m₁ = ``dry_mass`` whatever m_f is drawn, so a slosh-
+mass dispersion is also a total-mass dispersion the rigid MPC (built at m₁ + m_f nominal) does not
+know about; true holds the total m₁ + m_f at its nominal value (a gauged propellant load: what is
+uncertain is only how much of it sloshes), m₁ = (dry_mass + slosh_mass nominal) − m_f per rollout.
+
 The MPC's model (`rigid_step`, `rigid_model`) is the rigid body with the fuel lumped at its CoM:
 mass m = m₁ + m_f, inertia J, lever arm l₁, no slosh coordinate:
     m ÿ = F sin(φ+δ) + w_y,   m z̈ = F cos(φ+δ) + w_z − m g,   J φ̈ = −F l₁ sin δ.
@@ -65,6 +87,10 @@ class LanderParams(ContinuousParams):
     thrust_max: float = Field(8000.0, gt=0, description="maximum thrust in N (> thrust_min), 8000 nominal (thrust-to-weight 2.5)")
     gimbal_max: float = Field(math.radians(10.0), gt=0, lt=math.pi / 2, description="gimbal limit |delta| <= gimbal_max in rad (0 < . < pi/2), 0.1745 (10 deg) nominal")
     dt: float = Field(0.1, gt=0, description="control period in s (> 0), 0.1 nominal")
+    ground_contact: bool = Field(True, description="the pad z_c = 0 stops the vehicle: touchdown freezes it (false: free flight through z = 0, as before)")
+    leg_height: float = Field(2.0, gt=0, description="footpads' distance below the CoM along the body axis in m (> 0), 2.0 nominal (the CoM altitude when standing upright)")
+    leg_span: float = Field(1.5, ge=0, description="footpads' distance to either side of the body axis in m (>= 0), 1.5 nominal: a tilted vehicle touches with its lower foot")
+    fixed_total_mass: bool = Field(False, description="true: m1 = (dry_mass + slosh_mass) - m_f per rollout, the total mass stays nominal when slosh_mass is randomized; false: m1 = dry_mass")
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -100,6 +126,30 @@ class Lander(ContinuousPlant):
     )
     _RIGID = (0, 1, 2, 4, 5, 6)  # indices of the rigid-body states in x
 
+    _ON_GROUND = 1e-9  # m: a sample with z_c at or below this rests on the pad
+
+    def _masses(self, P: ParamValues) -> tuple[Tensor, Tensor]:
+        """(m₁, m_f) per batch member; with `fixed_total_mass` m₁ = m_total nominal − m_f."""
+        mf = P["slosh_mass"]
+        if not self.params.fixed_total_mass:
+            return P["dry_mass"], mf
+        total = self.params.dry_mass + self.params.slosh_mass
+        m1 = total - mf
+        if bool((m1 <= 0).any()):
+            raise SpecError(
+                f"plant lander: fixed_total_mass keeps m1 + m_f = {total:g} kg, so slosh_mass must stay below "
+                f"{total:g} kg; got up to {float(mf.max()):g} kg"
+            )
+        return m1, mf
+
+    def _resolve(self, p, x):
+        if self.params.fixed_total_mass and p and "dry_mass" in p:
+            raise SpecError(
+                "plant lander: `dry_mass` cannot be randomized with fixed_total_mass: true (the dry mass is then "
+                "the nominal total minus the drawn slosh_mass); randomize slosh_mass, or set fixed_total_mass: false"
+            )
+        return super()._resolve(p, x)
+
     def hinge_damping(self, P: ParamValues) -> Tensor:
         """c = 2 ζ m_f l₃² √(g / l₃) in N·m·s/rad, per batch member."""
         l3 = P["slosh_length"]
@@ -107,7 +157,7 @@ class Lander(ContinuousPlant):
 
     def _xdot(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
         g = self.params.gravity
-        m1, J, mf = P["dry_mass"], P["inertia"], P["slosh_mass"]
+        (m1, mf), J = self._masses(P), P["inertia"]
         l1, l2, l3 = P["thrust_arm"], P["slosh_hinge"], P["slosh_length"]
         m = m1 + mf
         phi, psi = x[:, 2], x[:, 3]
@@ -143,12 +193,95 @@ class Lander(ContinuousPlant):
         self._check_x(x)
         return x[:, self._RIGID]
 
+    # ------------------------------------------------------------ ground contact
+    def contact_height(self, x: Tensor) -> Tensor:
+        """Altitude of the lowest footpad z_c = z − h_leg cos φ − s_leg |sin φ| in m: x (..., 8) -> (...)."""
+        P = self.params
+        phi = x[..., 2]
+        return x[..., 1] - P.leg_height * torch.cos(phi) - P.leg_span * torch.sin(phi).abs()
+
+    def _path_slope(self, x0: Tensor, x1: Tensor, tau: Tensor) -> Tensor:
+        """dz_c/dτ along the Hermite path of `_hermite` at τ (M,)."""
+        t, dt = tau[:, None], self.dt
+        d00, d10, d01, d11 = 6 * t**2 - 6 * t, 3 * t**2 - 4 * t + 1, -6 * t**2 + 6 * t, 3 * t**2 - 2 * t
+        dq = d00 * x0[:, 1:3] + d10 * dt * x0[:, 5:7] + d01 * x1[:, 1:3] + d11 * dt * x1[:, 5:7]  # d(z, φ)/dτ
+        phi = self._hermite(x0, x1, tau)[:, 2]
+        P = self.params
+        return dq[:, 0] + (P.leg_height * torch.sin(phi) - P.leg_span * torch.sign(torch.sin(phi)) * torch.cos(phi)) * dq[:, 1]
+
+    def on_ground(self, x: Tensor) -> Tensor:
+        """(...,) bool: the sample rests on (or touches) the pad."""
+        return self.contact_height(x) <= self._ON_GROUND
+
+    def free_step(self, x: Tensor, u: Tensor, w: Tensor | None = None, p=None) -> Tensor:
+        """One control period of free flight (no ground): x (M, 8) -> (M, 8)."""
+        x, u, w = self._check_xuw(x, u, w)
+        return super()._step(x, u, w, self._resolve(p, x))
+
+    def _hermite(self, x0: Tensor, x1: Tensor, tau: Tensor) -> Tensor:
+        """State at fraction τ (M,) of the step from x0 to x1 (M, 8): positions by the cubic Hermite
+        polynomial (rates as slopes), velocities linearly."""
+        t = tau[:, None]
+        h00, h10, h01, h11 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t, -2 * t**3 + 3 * t**2, t**3 - t**2
+        dt = self.dt
+        q = h00 * x0[:, :4] + h10 * dt * x0[:, 4:] + h01 * x1[:, :4] + h11 * dt * x1[:, 4:]
+        v = x0[:, 4:] + t * (x1[:, 4:] - x0[:, 4:])
+        return torch.cat((q, v), dim=1)
+
+    def touchdown_fraction(self, x0: Tensor, x1: Tensor) -> Tensor:
+        """τ (M,) in (0, 1]: where z_c crosses 0 on the interpolated path from x0 (z_c > 0) to the
+        free-flight end x1 (z_c ≤ 0). Bisection (no graph) brackets the root to 1e-13; one Newton
+        step from there carries the event's implicit derivative."""
+        with torch.no_grad():
+            a = torch.zeros(x0.shape[0], dtype=x0.dtype, device=x0.device)
+            b = torch.ones_like(a)
+            x0d, x1d = x0.detach(), x1.detach()
+            for _ in range(45):
+                mid = 0.5 * (a + b)
+                below = self.contact_height(self._hermite(x0d, x1d, mid)) <= 0
+                a, b = torch.where(below, a, mid), torch.where(below, mid, b)
+            tau_b = b
+        xb = self._hermite(x0, x1, tau_b)
+        slope_d = self._path_slope(x0.detach(), x1.detach(), tau_b)  # < 0 at a descending crossing
+        safe = torch.where(slope_d < 0, slope_d, torch.full_like(slope_d, -1.0))
+        return tau_b - (self.contact_height(xb) - self.contact_height(xb).detach()) / safe
+
+    def _touchdown_state(self, x0: Tensor, x1: Tensor, tau: Tensor) -> Tensor:
+        xt = self._hermite(x0, x1, tau)
+        # the foot on the pad (the interpolated z_c is 0 to the root's tolerance, ~1e-13 m): z = h_leg cos φ
+        # + s_leg |sin φ| (the event's exact dependence of z on φ) plus 1e-12 m, so that roundoff never
+        # puts z_c below 0
+        z = xt[:, 1] - self.contact_height(xt) + 1e-12
+        return torch.cat((xt[:, :1], z[:, None], xt[:, 2:]), dim=1)
+
+    def _step(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
+        x1 = super()._step(x, u, w, P)
+        if not self.params.ground_contact:
+            return x1
+        resting = self.on_ground(x)
+        crossing = ~resting & (self.contact_height(x1) <= 0)
+        out = x1
+        if bool(crossing.any()):
+            idx = crossing.nonzero().squeeze(1)
+            xt = self._touchdown_state(x[idx], x1[idx], self.touchdown_fraction(x[idx], x1[idx]))
+            out = out.index_put((idx,), xt)
+        if bool(resting.any()):
+            rest = torch.cat((x[:, :4], torch.zeros_like(x[:, 4:])), dim=1)
+            out = torch.where(resting[:, None], rest, out)
+        return out
+
+    def linearize(self, x0: Tensor, u0: Tensor, p=None):
+        """Jacobians of the free-flight step (the ground is an event, not part of the linearization)."""
+        if not self.params.ground_contact:
+            return super().linearize(x0, u0, p)
+        return Lander(self.params.model_copy(update={"ground_contact": False})).linearize(x0, u0, p)
+
     def energy(self, x: Tensor, p=None) -> Tensor:
         """Kinetic plus gravitational energy in J (zero potential at z = 0)."""
         self._check_x(x)
         P = self._resolve(p, x)
         g = self.params.gravity
-        m1, J, mf = P["dry_mass"], P["inertia"], P["slosh_mass"]
+        (m1, mf), J = self._masses(P), P["inertia"]
         l2, l3 = P["slosh_hinge"], P["slosh_length"]
         z, phi, psi, yd, zd, phid, psid = x[:, 1], x[:, 2], x[:, 3], x[:, 4], x[:, 5], x[:, 6], x[:, 7]
         vfy = yd - l2 * torch.cos(phi) * phid - l3 * torch.cos(psi) * psid
@@ -212,7 +345,8 @@ class Lander(ContinuousPlant):
         return self._rigid_xdot(xr, u, w, P)
 
     def _rigid_xdot(self, xr: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
-        m = P["dry_mass"] + P["slosh_mass"]
+        m1, mf = self._masses(P)
+        m = m1 + mf
         F, delta = u[:, 0], u[:, 1]
         a = xr[:, 2] + delta
         return torch.stack(
@@ -241,7 +375,8 @@ class Lander(ContinuousPlant):
         discretization of the continuous linearization. Returns A (6, 6), B (6, 2), float64.
         """
         p1 = {k: torch.as_tensor(v, dtype=torch.float64).detach().reshape(1) for k, v in (p or {}).items()}
-        m = float(p1.get("dry_mass", self.params.dry_mass)) + float(p1.get("slosh_mass", self.params.slosh_mass))
+        m1, mf = self._masses(self._resolve(p1, torch.zeros(1, 8, dtype=torch.float64)))
+        m = float(m1 + mf)
         u0 = torch.tensor([m * self.params.gravity, 0.0], dtype=torch.float64)
         x0 = torch.zeros(6, dtype=torch.float64)
         w0 = torch.zeros(1, 2, dtype=torch.float64)

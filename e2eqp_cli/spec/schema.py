@@ -18,7 +18,7 @@ from e2eqp_cli.spec.types import Dist, Matrix, NonNegInt, PathError, PositiveInt
 STRUCTURES = ("projection", "mlp", "mpc", "deepc", "cvxpy", "linear_gain")
 ESTIMATORS = ("none", "luenberger", "history")
 DISTURBANCES = ("none", "gaussian", "constant", "sinusoid_bank", "wind")
-LOSSES = ("quadratic", "gain_ratio")
+LOSSES = ("quadratic", "gain_ratio", "touchdown")
 
 
 def _check_tag(v: Any, key: str, allowed: tuple[str, ...], what: str, default: str | None = None) -> Any:
@@ -352,7 +352,26 @@ class GainRatioLoss(Strict):
     discard: NonNegInt = Field(0, description="transient steps left out of both sums")
 
 
-Loss = Annotated[QuadraticLoss | GainRatioLoss, Field(discriminator="kind")]
+class TouchdownLoss(Strict):
+    """Landing at touchdown (plants with ground contact; e2eqp_cli/plants/touchdown.py): running cost
+    while airborne + weighted squares of the touchdown state + w_alt z_c(x_T)² if still flying at T."""
+
+    kind: Literal["touchdown"]
+    target: float = Field(0.0, description="horizontal position y of the landing target in m")
+    position: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on (y_td − target)², 1/m²")
+    vertical_speed: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on ż_td², s²/m²")
+    horizontal_speed: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on ẏ_td², s²/m²")
+    tilt: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on φ_td², 1/rad²")
+    tilt_rate: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on φ̇_td², s²/rad²")
+    not_landed: Annotated[float, Field(ge=0)] = Field(1.0, description="weight on the footpad altitude² at T of a vehicle that has not touched down, 1/m²")
+    Q: Matrix = Field(0.0, description="running state weight (airborne steps), state error to [target, 0, ...]")
+    R: Matrix = Field(0.0, description="running input weight (airborne steps)")
+    input_reference: list[float] | Literal["operating_point"] | None = None
+    operating_point: str = Field("hover", description="operating point of `input_reference: operating_point`")
+    scale: Annotated[float, Field(gt=0)] = 1.0
+
+
+Loss = Annotated[QuadraticLoss | GainRatioLoss | TouchdownLoss, Field(discriminator="kind")]
 
 
 class ObjectiveSpec(Strict):

@@ -68,7 +68,7 @@ def test_equations_match_sympy_lagrangian():
 
 @pytest.mark.parametrize("gravity", [0.0, 1.62])
 def test_energy_conserved_without_thrust_and_damping(gravity):
-    plant = make_plant("lander", {"gravity": gravity, "slosh_damping_ratio": 0.0, "dt": 0.05, "substeps": 5})
+    plant = make_plant("lander", {"gravity": gravity, "slosh_damping_ratio": 0.0, "dt": 0.05, "substeps": 5, "ground_contact": False})
     x, _, _ = _random_states(3, seed=1)
     E0 = plant.energy(x)
     u = torch.zeros(3, 2, dtype=F64)
@@ -81,7 +81,7 @@ def test_energy_conserved_without_thrust_and_damping(gravity):
 def test_hinge_damping_dissipates():
     """Unpowered fall: the hinge damper is the only non-conservative force, so E decreases."""
     x = torch.tensor([[0.0, 0.0, 0.1, 0.5, 0.3, 0.0, 0.0, -0.4]], dtype=F64)
-    plant = make_plant("lander", {"slosh_damping_ratio": 0.2})
+    plant = make_plant("lander", {"slosh_damping_ratio": 0.2, "ground_contact": False})
     u = torch.zeros(1, 2, dtype=F64)
     E = [float(plant.energy(x))]
     for _ in range(30):
@@ -95,7 +95,7 @@ def test_damping_ratio_formula_on_a_fixed_body():
     zeta, l3, g = 0.1, 0.5, 1.62
     big = 1e12
     params = {"dry_mass": big, "inertia": big, "slosh_length": l3, "slosh_damping_ratio": zeta,
-              "thrust_max": 1e14, "thrust_min": 1.0, "dt": 0.05, "substeps": 4}
+              "thrust_max": 1e14, "thrust_min": 1.0, "dt": 0.05, "substeps": 4, "ground_contact": False}
     plant = make_plant("lander", params)
     x0, u0 = plant.operating_point("hover")
     psi0 = 1e-3
@@ -111,7 +111,7 @@ def test_damping_ratio_formula_on_a_fixed_body():
 
 
 def test_vanishing_slosh_mass_reduces_to_rigid_body():
-    plant = make_plant("lander", {"slosh_mass": 1e-9, "thrust_min": 100.0})
+    plant = make_plant("lander", {"slosh_mass": 1e-9, "thrust_min": 100.0, "ground_contact": False})
     g = torch.Generator().manual_seed(3)
     M = 4
     x = torch.zeros(M, 8, dtype=F64)
