@@ -23,6 +23,8 @@ SPECS = {"nominal": "lander_nominal.yaml", "dr": "lander_dr.yaml"}
 QUICK_TRAIN = ["train.iterations=2", "train.plants=8", "train.rollouts=1", "log.every=1"]
 QUICK_FLEET = 200
 PAPER_RATIO = 1.0 / 3.0
+EXTRA_FLEET_SEEDS = (1, 2, 3)  # besides eval.seed: the worst case over 1000 vehicles moves by ±30 % between fleets
+TOTAL_MASS_VARIANT = ["plant.params.fixed_total_mass=false"]
 
 
 def fraction_within(errors: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -36,11 +38,12 @@ def worst_ratio(err_dr: np.ndarray, err_nom: np.ndarray) -> float:
     return float(np.max(err_dr) / np.max(err_nom))
 
 
-def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.ndarray]:
-    """Landing errors of a trained run on its evaluation fleet, and on the SAME fleet (same initial
-    states, seed `eval.seed`) with every randomized plant parameter reset to its nominal value:
-    (F,), (F,). Their gap is the part of the landing error that the slosh dispersion causes; the
-    counterfactual alone is the initial-condition (transient) floor of that controller."""
+def fleet_metrics(run: Path, fleet: int, seed: int, overrides: list[str] | None = None,
+                  slosh_nominal: bool = False) -> dict[str, np.ndarray]:
+    """Per-vehicle landing metrics of a trained run on the fleet of `seed` (the spec's `eval`
+    dispersion), without writing eval.json: name -> (F,). `overrides` change the resolved spec
+    (e.g. the plant's mass model); `slosh_nominal` flies the SAME fleet (same initial states) with
+    every randomized plant parameter at its nominal value (the counterfactual)."""
     import dataclasses
 
     import torch
@@ -52,18 +55,52 @@ def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.
     from e2eqp_cli.spec import load_spec
 
     rd = RunDir(Path(run))
-    ls = load_spec(rd.resolved)
+    ls = load_spec(rd.resolved, list(overrides or []))
     exp = build_experiment(ls)
     if rd.checkpoint.exists():
         exp.load_state_dict(torch.load(rd.checkpoint, weights_only=False)["model"])
-    spec = ls.spec
-    traj, _, batch = evaluate_experiment(exp, fleet=fleet, seed=spec.eval.seed)
-    nominal = {k: torch.full_like(v, float(getattr(exp.plant.params, k))) for k, v in batch.p.items()}
-    with torch.no_grad():
-        traj0 = rollout(exp.plant, exp.policy, exp.estimator, dataclasses.replace(batch, p=nominal), traj.u.shape[0])
-    err = landing_metrics(exp, traj, spec)[0]["landing_error"]
-    err0 = landing_metrics(exp, traj0, spec)[0]["landing_error"]
-    return np.asarray(err, dtype=np.float64), np.asarray(err0, dtype=np.float64)
+    traj, _, batch = evaluate_experiment(exp, fleet=fleet, seed=seed)
+    if slosh_nominal:
+        nominal = {k: torch.full_like(v, float(getattr(exp.plant.params, k))) for k, v in batch.p.items()}
+        with torch.no_grad():
+            traj = rollout(exp.plant, exp.policy, exp.estimator, dataclasses.replace(batch, p=nominal), traj.u.shape[0])
+    per = landing_metrics(exp, traj, ls.spec)[0]
+    per.update({f"p_{k}": v.detach().cpu().numpy() for k, v in batch.p.items()})
+    return per
+
+
+def free_flight_miss(run: Path, fleet: int, seed: int) -> dict[str, np.ndarray]:
+    """The metric this experiment reported before the plant had a ground: |y(T)| at the fixed final
+    time on the free-flight plant (ground_contact: false), with the CoM altitude at T beside it."""
+    import torch
+
+    from e2eqp_cli.evaluate import evaluate_experiment
+    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.runs import RunDir
+    from e2eqp_cli.spec import load_spec
+
+    rd = RunDir(Path(run))
+    ls = load_spec(rd.resolved, ["plant.params.ground_contact=false", "objective.loss={kind: quadratic}"])
+    exp = build_experiment(ls)
+    if rd.checkpoint.exists():
+        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=False)["model"])
+    traj, _, _ = evaluate_experiment(exp, fleet=fleet, seed=seed)
+    xT = traj.x[-1].cpu().numpy()
+    return {"miss_at_T": np.abs(xT[:, 0]), "z_T": xT[:, 1], "contact_height_T": exp.plant.contact_height(traj.x[-1]).cpu().numpy()}
+
+
+def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.ndarray]:
+    """Landing errors (at touchdown) of a trained run on its evaluation fleet, and on the SAME fleet
+    (same initial states, seed `eval.seed`) with every randomized plant parameter reset to its
+    nominal value: (F,), (F,). Their gap is the part of the landing error that the slosh dispersion
+    causes; the counterfactual alone is the initial-condition (transient) floor of that controller."""
+    from e2eqp_cli.runs import RunDir
+    from e2eqp_cli.spec import load_spec
+
+    seed = load_spec(RunDir(Path(run)).resolved).spec.eval.seed
+    e = fleet_metrics(run, fleet, seed)["landing_error"]
+    e0 = fleet_metrics(run, fleet, seed, slosh_nominal=True)["landing_error"]
+    return np.asarray(e, dtype=np.float64), np.asarray(e0, dtype=np.float64)
 
 
 def plot_landing(errors: dict[str, np.ndarray], path: Path, title: str = "") -> Path:
@@ -108,45 +145,174 @@ def plot_landing(errors: dict[str, np.ndarray], path: Path, title: str = "") -> 
     return path
 
 
+def plot_touchdown_speed(per: dict[str, dict[str, np.ndarray]], path: Path, title: str = "") -> Path:
+    """Distribution (histogram) of the touchdown speed and of its vertical part, one colour per controller."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"nominal": "tab:red", "dr": "tab:blue"}
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
+    for ax, key, lab in ((axes[0], "touchdown_speed", "touchdown speed |v| (m/s)"),
+                         (axes[1], "touchdown_vertical_speed", "descent rate at touchdown (m/s)")):
+        allv = np.concatenate([m[key] for m in per.values()])
+        bins = np.linspace(min(0.0, float(allv.min())), float(allv.max()) * 1.02 + 1e-9, 40)
+        for k, m in per.items():
+            ax.hist(m[key], bins=bins, histtype="step", lw=1.5, color=colors.get(k),
+                    label=f"{k} (median {np.median(m[key]):.2f}, max {np.max(m[key]):.2f})")
+        ax.set_xlabel(lab)
+        ax.set_ylabel("vehicles")
+        ax.legend(fontsize=7)
+        ax.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_training(curves: dict[str, list[dict]], path: Path, window: int = 10) -> Path:
+    """Training loss per iteration (thin) and its running mean over `window` iterations (thick)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    colors = ["tab:red", "tab:blue", "tab:green", "tab:purple"]
+    for c, (k, rows) in zip(colors, curves.items()):
+        rows = [r for r in rows if "loss" in r and r.get("skipped") is None]
+        it = np.array([r["iteration"] for r in rows])
+        L = np.array([r["loss"] for r in rows])
+        ax.plot(it, L, color=c, alpha=0.3, lw=0.8)
+        if L.size >= window:
+            ax.plot(it[window - 1:], np.convolve(L, np.ones(window) / window, "valid"), color=c, lw=2, label=k)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("training loss (mean over the batch)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plateau(rows: list[dict], window: int = 20) -> dict:
+    """Relative change of the mean training loss between the last two windows of `window` iterations."""
+    L = np.array([r["loss"] for r in rows if "loss" in r and r.get("skipped") is None])
+    if L.size < 2 * window:
+        return {"iterations": int(L.size), "last": float(L[-window:].mean()) if L.size else float("nan"), "change": float("nan")}
+    a, b = L[-2 * window:-window].mean(), L[-window:].mean()
+    return {"iterations": int(L.size), "last": float(b), "change": float((b - a) / a)}
+
+
 def _evaluate(ctx, run: Path, fleet: int, label: str):
     from e2eqp_cli.evaluate import run_evaluation
 
     t0 = time.perf_counter()
     res = run_evaluation(run, ctx.runs, fleet=fleet)
     ctx.stages[f"eval {label}"] = time.perf_counter() - t0
+    ctx.summaries[label] = res.summary
     return res
 
 
+def _timed(ctx, label, fn, *a, **k):
+    t0 = time.perf_counter()
+    out = fn(*a, **k)
+    ctx.stages[label] = ctx.stages.get(label, 0.0) + time.perf_counter() - t0
+    return out
+
+
+def _g(x: float) -> str:
+    return f"{x:.3g}"
+
+
 def reproduce(ctx) -> dict:
+    from e2eqp_cli.runs import RunDir
+
     train_over = QUICK_TRAIN if ctx.quick else []
     fleet = QUICK_FLEET if ctx.quick else 1000
-    res, runs = {}, {}
-    for key, spec in SPECS.items():
-        runs[key] = ctx.train(spec, train_over, label=f"lander_{key}")
-        res[key] = _evaluate(ctx, runs[key], fleet, f"lander_{key}")
-    err = {k: r.per_rollout["landing_error"] for k, r in res.items()}
-    fig = plot_landing(err, Path(ctx.out_dir) / "figures" / "lander_landing_radius.png",
-                       f"lunar lander with slosh, same fleet of {fleet} (seed {res['nominal'].summary['seed']})")
+    extra_seeds = EXTRA_FLEET_SEEDS[:1] if ctx.quick else EXTRA_FLEET_SEEDS
+    out = Path(ctx.out_dir) / "figures"
+    runs = {k: ctx.train(spec, train_over, label=f"lander_{k}") for k, spec in SPECS.items()}
+    # the total-mass variant: only DR's training sees it (the nominal controller trains at the nominal
+    # slosh mass, where both mass models are the same plant, bit for bit), so its run is reused
+    runs["dr_total"] = ctx.train(SPECS["dr"], train_over + TOTAL_MASS_VARIANT, label="lander_dr_total_mass")
+    res = {k: _evaluate(ctx, runs[k], fleet, f"lander_{k}") for k in SPECS}
+    per = {k: r.per_rollout for k, r in res.items()}
+    seed0 = res["nominal"].summary["seed"]
+    err = {k: per[k]["landing_error"] for k in SPECS}
     ratio = worst_ratio(err["dr"], err["nominal"])
-    # Why the ratio is what it is: the same fleet flown with the slosh parameters at nominal.
-    t0 = time.perf_counter()
-    cf = {k: nominal_slosh_counterfactual(runs[k], fleet) for k in SPECS}
-    ctx.stages["lander slosh counterfactual"] = time.perf_counter() - t0
-    floor = {k: float(np.max(cf[k][1])) for k in cf}
-    worst = {k: int(np.argmax(cf[k][0])) for k in cf}
-    why = (f"same fleet with slosh at nominal: max nominal {floor['nominal']:.3g} m, DR {floor['dr']:.3g} m "
-           f"(slosh dispersion multiplies the worst error by {np.max(err['nominal']) / floor['nominal']:.3g} "
-           f"vs {np.max(err['dr']) / floor['dr']:.3g}); worst vehicle with slosh at nominal: nominal "
-           f"{cf['nominal'][0][worst['nominal']]:.3g} -> {cf['nominal'][1][worst['nominal']]:.3g} m, "
-           f"DR {cf['dr'][0][worst['dr']]:.3g} -> {cf['dr'][1][worst['dr']]:.3g} m")
+    figs = [plot_landing(err, out / "lander_landing_radius.png",
+                         f"lunar lander with slosh: landing error at touchdown, same fleet of {fleet} (seed {seed0})")]
+    figs.append(plot_touchdown_speed({k: per[k] for k in SPECS}, out / "lander_touchdown_speed.png",
+                                     f"touchdown speed, same fleet of {fleet} (seed {seed0})"))
+    curves = {k: RunDir(runs[k]).read_metrics() for k in runs}
+    figs.append(plot_training({"nominal": curves["nominal"], "DR": curves["dr"], "DR, total mass dispersed": curves["dr_total"]},
+                              out / "lander_training.png"))
+    # more fleets: the worst case over 1000 vehicles is decided by a handful of them
+    seeds = [seed0, *extra_seeds]
+    by_seed = {seed0: err}
+    for sd in extra_seeds:
+        by_seed[sd] = {k: _timed(ctx, "lander extra fleet seeds", fleet_metrics, runs[k], fleet, sd)["landing_error"] for k in SPECS}
+    seed_ratios = {sd: worst_ratio(e["dr"], e["nominal"]) for sd, e in by_seed.items()}
+    pooled = {k: np.concatenate([by_seed[sd][k] for sd in seeds]) for k in SPECS}
+    pooled_ratio = worst_ratio(pooled["dr"], pooled["nominal"])
+    # the other mass model on the same fleet: total mass dispersed with the slosh mass
+    var = {"nominal": _timed(ctx, "lander total-mass variant", fleet_metrics, runs["nominal"], fleet, seed0, TOTAL_MASS_VARIANT),
+           "dr": _timed(ctx, "lander total-mass variant", fleet_metrics, runs["dr_total"], fleet, seed0, TOTAL_MASS_VARIANT)}
+    var_err = {k: v["landing_error"] for k, v in var.items()}
+    var_ratio = worst_ratio(var_err["dr"], var_err["nominal"])
+    figs.append(plot_landing(var_err, out / "lander_landing_radius_total_mass.png",
+                             f"variant: total mass dispersed with the slosh mass (±25 %), fleet {fleet} (seed {seed0})"))
+    # where each tail comes from: the same fleet with the slosh parameters at nominal
+    cf = {k: _timed(ctx, "lander slosh counterfactual", fleet_metrics, runs[k], fleet, seed0, slosh_nominal=True) for k in SPECS}
+    # the metric reported before the plant had a ground, and why it was replaced
+    old = {k: _timed(ctx, "lander old fixed-time metric", free_flight_miss, runs[k], fleet, seed0) for k in SPECS}
+    old_ratio = worst_ratio(old["dr"]["miss_at_T"], old["nominal"]["miss_at_T"])
+
     s = {k: r.summary for k, r in res.items()}
-    held = {k: s[k]["experiment"].get("constraints_held_fraction") for k in s}
+    held = {k: s[k]["experiment"].get("constraints_held_fraction") for k in SPECS}
+    landed = {k: float(np.mean(per[k]["landed"])) for k in SPECS}
+
+    def worst_txt(k):
+        i = int(np.argmax(err[k]))
+        pk = {n[2:]: float(v[i]) for n, v in cf[k].items() if n.startswith("p_")}  # the fleet's draw of vehicle i
+        return (f"{err[k][i]:.3g} m → {cf[k]['landing_error'][i]:.3g} m with slosh at nominal "
+                f"(m_f {pk.get('slosh_mass', float('nan')):.0f} kg, l₃ {pk.get('slosh_length', float('nan')):.2f} m, "
+                f"ζ {pk.get('slosh_damping_ratio', float('nan')):.3f})")
+
+    why = (f"same fleet with slosh at nominal: max nominal {_g(cf['nominal']['landing_error'].max())} m, DR "
+           f"{_g(cf['dr']['landing_error'].max())} m (the slosh dispersion multiplies the worst error by "
+           f"{_g(err['nominal'].max() / cf['nominal']['landing_error'].max())} vs {_g(err['dr'].max() / cf['dr']['landing_error'].max())}); "
+           f"worst vehicle: nominal {worst_txt('nominal')}, DR {worst_txt('dr')}")
     claims = [
         {
-            "claim": "DR controller's worst landing error is under a third of the nominal controller's",
+            "claim": "DR controller's worst landing error (at touchdown) is under a third of the nominal controller's",
             "paper": "max_DR / max_nominal < 1/3",
-            "measured": f"max_DR / max_nominal = {ratio:.3g} ({np.max(err['dr']):.3g} m vs {np.max(err['nominal']):.3g} m, fleet {fleet}); {why}",
-            "holds": bool(ratio < PAPER_RATIO),
+            "measured": (f"max_DR / max_nominal = {ratio:.3g} ({_g(err['dr'].max())} m vs {_g(err['nominal'].max())} m, fleet {fleet}, "
+                         f"seed {seed0}); pooled over fleet seeds {', '.join(map(str, seeds))} ({len(seeds) * fleet} vehicles): "
+                         f"{pooled_ratio:.3g} ({_g(pooled['dr'].max())} m vs {_g(pooled['nominal'].max())} m); per seed "
+                         + ", ".join(f"{r:.3g}" for r in seed_ratios.values()) + f"; {why}"),
+            "holds": bool(ratio < PAPER_RATIO and pooled_ratio < PAPER_RATIO),
+        },
+        {
+            "claim": "the same, with the total mass dispersed by the slosh-mass draw (dry mass fixed; the MPC assumes 2000 kg)",
+            "paper": "max_DR / max_nominal < 1/3",
+            "measured": (f"max_DR / max_nominal = {var_ratio:.3g} ({_g(var_err['dr'].max())} m vs {_g(var_err['nominal'].max())} m, "
+                         f"fleet {fleet}, seed {seed0}; DR retrained on this mass model)"),
+            "holds": bool(var_ratio < PAPER_RATIO),
+        },
+        {
+            "claim": "every vehicle touches down within T = 20 s",
+            "paper": "—",
+            "measured": f"landed fraction: nominal {landed['nominal']:.4g}, DR {landed['dr']:.4g} (a vehicle still flying counts with its distance at T)",
+            "holds": bool(landed["nominal"] == 1.0 and landed["dr"] == 1.0),
         },
         {
             "claim": "thrust and gimbal bounds hold in every rollout (hard QP constraints)",
@@ -161,18 +327,45 @@ def reproduce(ctx) -> dict:
             "holds": bool(max(s["nominal"]["wall_s"], s["dr"]["wall_s"]) < 60.0),
         },
     ]
-    rows = ["| controller | median | p95 | p99 | max | touchdown speed max (m/s) | tilt max (rad) | QP status |", "|---|---|---|---|---|---|---|---|"]
-    for k in ("nominal", "dr"):
-        m = s[k]["metrics"]
-        le = m["landing_error"]
-        rows.append(f"| {k} | {le['median']:.3g} | {le['p95']:.3g} | {le['p99']:.3g} | {le['max']:.3g} | "
-                    f"{m['touchdown_speed']['max']:.3g} | {m['tilt']['max']:.3g} | {s[k]['qp_status_counts']} |")
+    cols = ("landing_error", "touchdown_speed", "touchdown_vertical_speed", "touchdown_horizontal_speed",
+            "touchdown_tilt", "touchdown_tilt_rate", "touchdown_time", "peak_tilt")
+    rows = ["| controller | metric | mean | median | p95 | p99 | max |", "|---|---|---|---|---|---|---|"]
+    for k in SPECS:
+        for c in cols:
+            m = s[k]["metrics"][c]
+            rows.append(f"| {k} | {c} | {_g(m['mean'])} | {_g(m['median'])} | {_g(m['p95'])} | {_g(m['p99'])} | {_g(m['max'])} |")
+    oldrows = ["| controller | max miss at T (free flight) | CoM altitude at T: min … max (m) | below the pad at T | footpad > 1 m off the pad at T |",
+               "|---|---|---|---|---|"]
+    for k in SPECS:
+        o = old[k]
+        oldrows.append(f"| {k} | {_g(o['miss_at_T'].max())} m | {_g(o['z_T'].min())} … {_g(o['z_T'].max())} | "
+                       f"{np.mean(o['contact_height_T'] < 0):.1%} | {np.mean(np.abs(o['contact_height_T']) > 1):.1%} |")
+    budget = {k: plateau(curves[k]) for k in runs}
+    btxt = "; ".join(f"{k}: {b['iterations']} iterations, last-20 mean loss {b['last']:.4g}, change vs the 20 before {b['change']:+.1%}"
+                     for k, b in budget.items())
+    ls = ctx.load(SPECS["dr"], train_over).spec
     notes = (
-        "Scenario: terminal descent of a reusable lunar lander (dry 1000 kg + 1000 kg sloshing propellant) "
-        "from 30–50 m altitude, ±20 m off target, ±2 m/s lateral and 1–3 m/s descent speed, ±0.05 rad tilt, "
-        "landing at the final time T = 20 s. Fleet: slosh mass U[500, 1500] kg, pendulum length "
-        "U[0.15, 1.2] m, damping ratio U[0, 0.25] (DR training: U[700, 1300], U[0.25, 1.0], U[0.01, 0.15]). "
-        "Landing errors (m) on the same seeded fleet:\n\n" + "\n".join(rows)
+        "Scenario: terminal descent of a reusable lunar lander (2000 kg at touchdown, of which 1000 kg sloshing "
+        "propellant nominally) from 30–50 m CoM altitude, ±20 m off target, ±2 m/s lateral and 1–3 m/s descent speed, "
+        "±0.05 rad tilt. **The plant has a ground**: touchdown is the first instant the lower footpad (2 m below the CoM "
+        "along the body axis, 1.5 m to either side) reaches z = 0, interpolated within the 0.1 s step; the engine is "
+        "cut and the vehicle rests there. The MPC (rigid body, fuel lumped, total 2000 kg) aims its CoM at z = 0, 2 m "
+        "below its standing height, so no descent stalls above the pad. **Mass model**: the main specs hold the total "
+        "mass at 2000 kg (a gauged propellant load; the slosh draw only moves mass between the rigid body and the "
+        "pendulum, `fixed_total_mass: true`); the variant (`fixed_total_mass=false`, the previous model) keeps the dry "
+        "mass at 1000 kg so the slosh-mass draw is also a ±25 % total-mass error the MPC does not know about. "
+        "Fleet: slosh mass U[500, 1500] kg, pendulum length U[0.15, 1.2] m, damping ratio U[0, 0.25] (DR training: "
+        "U[700, 1300], U[0.25, 1.0], U[0.01, 0.15]). Loss (the same for both controllers, `kind: touchdown`): "
+        f"(y_td)²/(1 m)² + ż_td²/(1 m/s)² + 4 ẏ_td² + 100 φ_td² + 25 φ̇_td², a running tilt and effort cost while airborne, "
+        "and the footpad altitude² at T for a vehicle still flying. No tilt limit in the MPC (the measured peak tilt "
+        "is in the table). Training budget (the same for both): "
+        f"{ls.train.iterations} iterations × {ls.train.plants} plants × {ls.train.rollouts} rollout, Adam lr {ls.train.lr}; "
+        f"plateau check: {btxt}.\n\n"
+        f"Touchdown metrics on the same seeded fleet ({fleet} vehicles, seed {seed0}):\n\n" + "\n".join(rows)
+        + "\n\n**The metric this report used before** (`landing_error` was then the horizontal miss at the fixed final "
+        "time T = 20 s on a plant without ground, kept as `miss_at_T`): it scores a vehicle at T whatever its altitude — "
+        "through the pad or still hovering — so it is not a landing error. The same trained controllers on the "
+        f"free-flight plant (ground off), same fleet: max_DR / max_nominal = {old_ratio:.3g}.\n\n" + "\n".join(oldrows)
         + ("\n\nQuick budget: 2 training iterations, fleet 200; the ratio is not the paper-scale one." if ctx.quick else "")
     )
-    return {"figures": [fig], "claims": claims, "notes": notes}
+    return {"figures": figs, "claims": claims, "notes": notes}

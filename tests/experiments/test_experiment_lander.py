@@ -140,29 +140,6 @@ def test_input_bounds_never_violated_in_closed_loop_rollouts():
     assert bool(((u_free < lo) | (u_free > hi)).any())
 
 
-# ------------------------------------------------------------------ landing metrics
-def test_landing_metrics_on_a_hand_made_trajectory():
-    from e2eqp_cli.evaluate import landing_metrics
-    from e2eqp_cli.rollout import Trajectory
-
-    ls = _load("lander_nominal.yaml")
-    exp = build_experiment(ls)
-    x = torch.zeros(3, 4, 8, dtype=F64)
-    x[-1, :, 0] = torch.tensor([0.3, -2.0, 0.0, 7.5], dtype=F64)       # y
-    x[-1, :, 1] = torch.tensor([0.1, 0.0, -0.2, 1.0], dtype=F64)       # z
-    x[-1, :, 2] = torch.tensor([-0.05, 0.0, 0.1, 0.0], dtype=F64)      # phi
-    x[-1, :, 4] = torch.tensor([3.0, 0.0, 0.0, -1.0], dtype=F64)       # y_dot
-    x[-1, :, 5] = torch.tensor([-4.0, 0.0, -1.0, 0.0], dtype=F64)      # z_dot
-    z = torch.zeros(2, 4, dtype=torch.int32)
-    traj = Trajectory(x=x, u=torch.zeros(2, 4, 2, dtype=F64), w=torch.zeros(2, 4, 2, dtype=F64),
-                      y=x[..., list(exp.plant._RIGID)], qp_iters=z, qp_status=z, failed=torch.zeros(4, dtype=torch.bool))
-    per, frac = landing_metrics(exp, traj, ls.spec)
-    np.testing.assert_allclose(per["landing_error"], [0.3, 2.0, 0.0, 7.5])
-    np.testing.assert_allclose(per["touchdown_speed"], [5.0, 0.0, 1.0, 1.0])
-    np.testing.assert_allclose(per["tilt"], [0.05, 0.0, 0.1, 0.0])
-    assert frac["fraction_within_0.5m"] == 0.5 and frac["fraction_within_2m"] == 0.75 and frac["fraction_within_10m"] == 1.0
-
-
 # ------------------------------------------------------------------ the two specs and the fleet
 def _resolved(name):
     return yaml.safe_load(resolved_yaml(_load(name).spec))
@@ -177,6 +154,13 @@ def test_specs_differ_only_in_the_slosh_randomization():
     assert nom == dr
     assert nom["policy"]["input_bounds"]["from_plant"] is True
     assert nom["policy"]["learn"] == ["Q", "R", "P"]
+
+
+def test_specs_land_on_the_ground_with_the_touchdown_loss():
+    for name in ("lander_nominal.yaml", "lander_dr.yaml"):
+        s = _load(name).spec
+        assert s.plant.params["ground_contact"] is True and s.plant.params["fixed_total_mass"] is True
+        assert s.objective.loss.kind == "touchdown" and s.eval.metrics == ["landing"]
 
 
 def test_both_controllers_are_evaluated_on_the_same_fleet_wider_than_training():
@@ -224,7 +208,11 @@ def test_eval_writes_mcap_with_a_pose_per_step(tmp_path):
                          overrides=["objective.horizon=6", "log.rollouts=2"])
     s = res.summary
     assert s["fleet"] == 6 and s["experiment"]["constraints_held_fraction"] == 1.0
-    assert set(s["experiment"]) >= {"fraction_within_0.5m", "fraction_within_10m"}
+    assert set(s["experiment"]) >= {"fraction_within_0.5m", "fraction_within_10m", "landed_fraction", "not_landed"}
+    for k in ("landing_error", "touchdown_speed", "touchdown_tilt", "landed", "miss_at_T"):
+        assert set(s["metrics"][k]) >= {"mean", "median", "p95", "p99", "max"}, k
+    assert s["experiment"]["not_landed"] == list(range(6))  # 0.6 s from 30–50 m: nobody down yet
+    np.testing.assert_allclose(res.per_rollout["landing_error"], res.per_rollout["miss_at_T"], rtol=0, atol=0)
     back = read_mcap(s["mcap"])
     poses = [t for t in back["topics"] if t.endswith("/pose")]
     assert sorted(poses) == ["/rollout/eval/0/pose", "/rollout/eval/1/pose"]
@@ -248,8 +236,9 @@ def test_reproduce_quick(tmp_path):
     ctx = Context(out_dir=tmp_path, quick=True, force=True)
     out = lx.reproduce(ctx)
     assert all(Path(f).exists() for f in out["figures"])
-    assert out["claims"][1]["holds"] is True
-    assert "max_DR / max_nominal" in out["claims"][0]["measured"]
+    assert out["claims"][3]["holds"] is True  # input bounds
+    assert "max_DR / max_nominal" in out["claims"][0]["measured"] and "pooled over fleet seeds" in out["claims"][0]["measured"]
+    assert "free-flight plant" in out["notes"]
 
 
 def test_nominal_slosh_counterfactual(tmp_path):

@@ -126,9 +126,9 @@ def test_touchdown_loss_gradient_in_closed_loop_matches_finite_differences():
     """The masked loss through an MPC closed loop: gradient w.r.t. the learned Q weights against
     central differences, on a batch with vehicles that land and one that does not."""
     from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.rollout import rollout
     from e2eqp_cli.sampling import sample_batch
     from e2eqp_cli.spec import load_spec
-    from e2eqp_cli.rollout import rollout
 
     ls = load_spec(SPECS / "lander_nominal.yaml", ["objective.horizon=30", "policy.horizon=4",
                                                   "initial_state.states.z={uniform: [2.6, 5.0]}"])
