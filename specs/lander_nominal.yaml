@@ -4,10 +4,20 @@
 # `lander_dr.yaml` is the same file except `plant.randomize` (slosh mass, length, damping ratio).
 #
 # Scenario (reusable lunar lander, propellant fraction 0.5 at touchdown): terminal descent from
-# 30–50 m altitude, up to ±20 m off target, with dispersed velocities and attitude, landing at
-# the final time T = 20 s (200 steps of 0.1 s). Reaching the target needs tilting: pitch
-# manoeuvres excite the slosh, whose mass equals the dry mass and whose frequency √(g/l₃)
-# (1.8 rad/s nominal) lies near the attitude loop's bandwidth.
+# 30–50 m CoM altitude, up to ±20 m off target, with dispersed velocities and attitude. The plant
+# has a ground: touchdown is the first instant the lower footpad (2 m below the CoM, 1.5 m to the
+# side) reaches z = 0 (interpolated within the step); the engine is cut and the vehicle rests
+# there. The MPC aims the CoM at z = 0, 2 m below its standing height, so no descent stalls above
+# the pad; T = 20 s (200 steps of 0.1 s) is the time by which it must be down. Reaching the target
+# needs tilting: pitch manoeuvres excite the slosh (√(g/l₃) = 1.8 rad/s for the isolated pendulum;
+# the coupled mode is about 1.5× that for m_f = m₁), near the attitude loop's bandwidth.
+#
+# Mass model: the total mass (2000 kg) is known — a gauged propellant load — and the slosh-mass
+# draw only decides how much of it sloshes (`fixed_total_mass: true`, m₁ = 2000 kg − m_f). The
+# alternative, dry mass fixed so that a slosh-mass draw is also a ±25 % total-mass error the
+# rigid MPC (built at 2000 kg, no integral action) does not know, is run by `e2eqp reproduce` as
+# the variant `--set plant.params.fixed_total_mass=false` (it mostly measures the altitude loop's
+# mass mismatch, not slosh). No tilt limit in the MPC: the report gives the peak tilt.
 name: lander_nominal
 description: Lunar lander with fuel slosh, rigid-body MPC, nominal slosh model (no DR)
 seed: 0
@@ -68,11 +78,11 @@ objective:
   over_disturbances: mean
   over_plants: mean
 train:
-  iterations: 24
+  iterations: 120             # from the loss curves (results/figures/lander_training.png), same for both
   plants: 32
-  rollouts: 2
+  rollouts: 1
   lr: 0.1
-  checkpoint_every: 8
+  checkpoint_every: 20
 eval:
   fleet: 1000
   seed: 2024
@@ -93,5 +103,5 @@ eval:
   radii: [0.1, 0.2, 0.5, 1, 2, 5, 10]
 log:
   rollouts: 4
-  every: 12
+  every: 60
   signals: [state, input, qp, loss, pose]

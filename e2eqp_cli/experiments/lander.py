@@ -187,7 +187,7 @@ def plot_training(curves: dict[str, list[dict]], path: Path, window: int = 10) -
         rows = [r for r in rows if "loss" in r and r.get("skipped") is None]
         it = np.array([r["iteration"] for r in rows])
         L = np.array([r["loss"] for r in rows])
-        ax.plot(it, L, color=c, alpha=0.3, lw=0.8)
+        ax.plot(it, L, color=c, alpha=0.3, lw=0.8, label=None if L.size >= window else k)
         if L.size >= window:
             ax.plot(it[window - 1:], np.convolve(L, np.ones(window) / window, "valid"), color=c, lw=2, label=k)
     ax.set_yscale("log")

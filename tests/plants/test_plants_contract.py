@@ -21,7 +21,7 @@ PLANT_CASES: dict[str, dict | None] = {
     "double_integrator": {"damping": 0.3, "input_gain": 1.2},
     "mass_spring_damper": {"force_max": 5.0},
     "cartpole": {"force_max": 20.0},
-    "lander": None,
+    "lander": {"ground_contact": False},  # free flight about hover (CoM at z = 0 is under the pad); ground: test_touchdown.py
     "quadrotor": None,
 }
 KINDS = sorted(PLANTS)

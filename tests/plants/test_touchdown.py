@@ -252,3 +252,15 @@ def test_linearization_is_free_flight():
     for ja, jb in zip(a.linearize(x0, u0), b.linearize(x0, u0)):
         torch.testing.assert_close(ja, jb, rtol=0, atol=0)
     assert float(a.linearize(x0, u0)[0][1, 5]) == pytest.approx(0.1)  # z moves: the hover point is not "landed"
+
+
+def test_touchdown_loss_needs_a_ground():
+    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.spec import load_spec
+
+    ls = load_spec(SPECS / "lander_nominal.yaml", ["plant.params.ground_contact=false"])
+    with pytest.raises(SpecError, match=r"objective.loss.kind: touchdown: needs a plant with ground contact"):
+        build_experiment(ls)
+    ls = load_spec(SPECS / "di_h2.yaml", ["objective.loss={kind: touchdown}"])
+    with pytest.raises(SpecError, match=r"needs a plant with ground contact .*plant `double_integrator` has none"):
+        build_experiment(ls)
