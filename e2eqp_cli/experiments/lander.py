@@ -66,6 +66,7 @@ def fleet_metrics(run: Path, fleet: int, seed: int, overrides: list[str] | None 
             traj = rollout(exp.plant, exp.policy, exp.estimator, dataclasses.replace(batch, p=nominal), traj.u.shape[0])
     per = landing_metrics(exp, traj, ls.spec)[0]
     per.update({f"p_{k}": v.detach().cpu().numpy() for k, v in batch.p.items()})
+    per.update({"x0_y": batch.x0[:, 0].cpu().numpy(), "x0_z": batch.x0[:, 1].cpu().numpy(), "x0_y_dot": batch.x0[:, 4].cpu().numpy()})
     return per
 
 
@@ -340,6 +341,15 @@ def reproduce(ctx) -> dict:
         o = old[k]
         oldrows.append(f"| {k} | {_g(o['miss_at_T'].max())} m | {_g(o['z_T'].min())} … {_g(o['z_T'].max())} | "
                        f"{np.mean(o['contact_height_T'] < 0):.1%} | {np.mean(np.abs(o['contact_height_T']) > 1):.1%} |")
+    tail = [r"| controller | its worst 1 % of the fleet: mean error (m) | same vehicles, slosh at nominal (m) | their m_f (kg) | l₃ (m) | ζ | \|y₀\| (m) | fleet median m_f, l₃, ζ, \|y₀\| |",
+            "|---|---|---|---|---|---|---|---|"]
+    for k in SPECS:
+        c = cf[k]
+        top = np.argsort(err[k])[-max(1, fleet // 100):]
+        med = lambda a: float(np.median(a))  # noqa: E731
+        tail.append(f"| {k} | {_g(err[k][top].mean())} | {_g(c['landing_error'][top].mean())} | {med(c['p_slosh_mass'][top]):.0f} | "
+                    f"{med(c['p_slosh_length'][top]):.2f} | {med(c['p_slosh_damping_ratio'][top]):.3f} | {med(np.abs(c['x0_y'][top])):.1f} | "
+                    f"{med(c['p_slosh_mass']):.0f}, {med(c['p_slosh_length']):.2f}, {med(c['p_slosh_damping_ratio']):.3f}, {med(np.abs(c['x0_y'])):.1f} |")
     budget = {k: plateau(curves[k]) for k in runs}
     btxt = "; ".join(f"{k}: {b['iterations']} iterations, last-20 mean loss {b['last']:.4g}, change vs the 20 before {b['change']:+.1%}"
                      for k, b in budget.items())
@@ -362,6 +372,8 @@ def reproduce(ctx) -> dict:
         f"{ls.train.iterations} iterations × {ls.train.plants} plants × {ls.train.rollouts} rollout, Adam lr {ls.train.lr}; "
         f"plateau check: {btxt}.\n\n"
         f"Touchdown metrics on the same seeded fleet ({fleet} vehicles, seed {seed0}):\n\n" + "\n".join(rows)
+        + "\n\nWhere the tails come from (each controller's worst 1 % of the vehicles, mean error and median parameters; the counterfactual "
+        "flies the same vehicles with the slosh parameters at nominal):\n\n" + "\n".join(tail)
         + "\n\n**The metric this report used before** (`landing_error` was then the horizontal miss at the fixed final "
         "time T = 20 s on a plant without ground, kept as `miss_at_T`): it scores a vehicle at T whatever its altitude — "
         "through the pad or still hovering — so it is not a landing error. The same trained controllers on the "
