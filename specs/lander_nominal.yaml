@@ -78,8 +78,8 @@ objective:
   over_disturbances: mean
   over_plants: mean
 train:
-  iterations: 120             # from the loss curves (results/figures/lander_training.png), same for both
-  plants: 32
+  iterations: 90              # the same for both; loss curves: results/figures/lander_training.png
+  plants: 16
   rollouts: 1
   lr: 0.1
   checkpoint_every: 20
