@@ -78,7 +78,7 @@ objective:
   over_disturbances: mean
   over_plants: mean
 train:
-  iterations: 40              # the same for both (the shared machine's budget, not a plateau: see REPORT); curves: results/figures/lander_training.png
+  iterations: 40              # the same for both (the shared machine's budget, not a plateau: see results/REPORT.md)
   plants: 16
   rollouts: 1
   lr: 0.1
