@@ -74,7 +74,7 @@ objective:
     horizontal_speed: 4.0       # s²/m²: (0.5 m/s)⁻²
     tilt: 100.0                 # 1/rad²: (0.1 rad)⁻²
     tilt_rate: 25.0             # s²/rad²: (0.2 rad/s)⁻²
-    not_landed: 1.0             # 1/m²: footpad altitude at T of a vehicle that has not touched down
+    not_landed: 100.0           # 1/m²: footpad altitude at T of a vehicle still flying ((0.1 m)⁻²: it must land)
     Q: [0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]   # running tilt cost while airborne (per step)
     R: [1.0e-9, 0.01]            # control effort (fuel, gimbal activity) about hover, per step
     input_reference: operating_point
