@@ -233,6 +233,13 @@ def _register_return() -> None:
 _register_return()
 
 
+def _register_touchdown() -> None:  # the lander's loss at touchdown, beside its event (plants/touchdown.py)
+    import e2eqp_cli.plants.touchdown  # noqa: F401 - registers `touchdown`
+
+
+_register_touchdown()
+
+
 def make_loss(cfg, plant, dtype=torch.float64):
     """The per-rollout loss of a spec's `objective.loss` section."""
     try:

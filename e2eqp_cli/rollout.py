@@ -32,6 +32,7 @@ class Trajectory:
     qp_status: torch.Tensor
     failed: torch.Tensor
     obs: torch.Tensor | None = None
+    p: dict | None = None  # the batch's per-rollout plant parameters (event reconstruction, e.g. touchdown time)
 
     @property
     def qp_failures(self) -> int:
@@ -90,7 +91,7 @@ def _rollout(plant, policy, estimator, batch, T: int, *, keep_obs: bool, warm_st
     return Trajectory(
         x=xs_t, u=torch.stack(us), w=batch.w[:T], y=torch.stack(ys),
         qp_iters=torch.stack(iters), qp_status=torch.stack(stats), failed=failed,
-        obs=torch.stack(obs_l) if keep_obs else None,
+        obs=torch.stack(obs_l) if keep_obs else None, p=batch.p,
     )
 
 

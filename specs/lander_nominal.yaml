@@ -4,10 +4,20 @@
 # `lander_dr.yaml` is the same file except `plant.randomize` (slosh mass, length, damping ratio).
 #
 # Scenario (reusable lunar lander, propellant fraction 0.5 at touchdown): terminal descent from
-# 30–50 m altitude, up to ±20 m off target, with dispersed velocities and attitude, landing at
-# the final time T = 20 s (200 steps of 0.1 s). Reaching the target needs tilting: pitch
-# manoeuvres excite the slosh, whose mass equals the dry mass and whose frequency √(g/l₃)
-# (1.8 rad/s nominal) lies near the attitude loop's bandwidth.
+# 30–50 m CoM altitude, up to ±20 m off target, with dispersed velocities and attitude. The plant
+# has a ground: touchdown is the first instant the lower footpad (2 m below the CoM, 1.5 m to the
+# side) reaches z = 0 (interpolated within the step); the engine is cut and the vehicle rests
+# there. The MPC aims the CoM at z = 0, 2 m below its standing height, so no descent stalls above
+# the pad; T = 20 s (200 steps of 0.1 s) is the time by which it must be down. Reaching the target
+# needs tilting: pitch manoeuvres excite the slosh (√(g/l₃) = 1.8 rad/s for the isolated pendulum;
+# the coupled mode is about 1.5× that for m_f = m₁), near the attitude loop's bandwidth.
+#
+# Mass model: the total mass (2000 kg) is known — a gauged propellant load — and the slosh-mass
+# draw only decides how much of it sloshes (`fixed_total_mass: true`, m₁ = 2000 kg − m_f). The
+# alternative, dry mass fixed so that a slosh-mass draw is also a ±25 % total-mass error the
+# rigid MPC (built at 2000 kg, no integral action) does not know, is run by `e2eqp reproduce` as
+# the variant `--set plant.params.fixed_total_mass=false` (it mostly measures the altitude loop's
+# mass mismatch, not slosh). No tilt limit in the MPC: the report gives the peak tilt.
 name: lander_nominal
 description: Lunar lander with fuel slosh, rigid-body MPC, nominal slosh model (no DR)
 seed: 0
@@ -27,6 +37,10 @@ plant:
     gimbal_max: 0.17453292519943295   # rad (10°)
     dt: 0.1                     # s, control period
     substeps: 2                 # RK4 sub-steps per control period (50 ms; ω·h ≤ 0.17 for l3 ≥ 0.15 m)
+    ground_contact: true        # the pad: touchdown (lowest footpad at z = 0) ends the flight, engine cut
+    leg_height: 2.0             # m, footpads below the CoM (CoM altitude 2 m when standing upright)
+    leg_span: 1.5               # m, footpads either side of the body axis
+    fixed_total_mass: true      # total 2000 kg known (gauged); the slosh draw moves mass between m1 and m_f
   randomize: {}                 # nominal: slosh parameters fixed
 initial_state:                  # about hover (all zero) plus these draws
   operating_point: hover
@@ -48,22 +62,27 @@ policy:
   input_bounds: {from_plant: true}   # 800 ≤ F ≤ 8000 N, |δ| ≤ 10°: hard constraints in the QP
   learn: [Q, R, P]
 objective:
-  horizon: 200                  # T: 20 s, touchdown at the final time
-  loss:                         # landing loss over the full 8-state plant [y, z, φ, ψ, ẏ, ż, φ̇, ψ̇]
-    kind: quadratic
-    Q: [1.0e-4, 1.0e-5, 0.01, 0.0, 1.0e-3, 1.0e-4, 0.01, 0.0]     # small running cost
-    R: [1.0e-9, 0.01]            # control effort (fuel) about hover
+  horizon: 200                  # T: 20 s; a vehicle still flying at T is counted (landed = 0)
+  loss:                         # the same for both controllers: precision and a soft touchdown
+    kind: touchdown             # terms at the touchdown state (masked event form, plants/touchdown.py)
+    target: 0.0                 # m, landing target y
+    position: 1.0               # 1/m²: (1 m)⁻²
+    vertical_speed: 1.0         # s²/m²: (1 m/s)⁻²
+    horizontal_speed: 4.0       # s²/m²: (0.5 m/s)⁻²
+    tilt: 100.0                 # 1/rad²: (0.1 rad)⁻²
+    tilt_rate: 25.0             # s²/rad²: (0.2 rad/s)⁻²
+    not_landed: 100.0           # 1/m²: footpad altitude at T of a vehicle still flying ((0.1 m)⁻²: it must land)
+    Q: [0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]   # running tilt cost while airborne (per step)
+    R: [1.0e-9, 0.01]            # control effort (fuel, gimbal activity) about hover, per step
     input_reference: operating_point
-    terminal_operating_point: hover
-    terminal: [100.0, 1.0, 100.0, 0.0, 10.0, 1.0, 10.0, 0.0]      # touchdown: miss distance, altitude, tilt, velocities
   over_disturbances: mean
   over_plants: mean
 train:
-  iterations: 24
-  plants: 32
-  rollouts: 2
+  iterations: 40              # the same for both (the shared machine's budget, not a plateau: see results/REPORT.md)
+  plants: 16
+  rollouts: 1
   lr: 0.1
-  checkpoint_every: 8
+  checkpoint_every: 20
 eval:
   fleet: 1000
   seed: 2024
@@ -84,5 +103,5 @@ eval:
   radii: [0.1, 0.2, 0.5, 1, 2, 5, 10]
 log:
   rollouts: 4
-  every: 12
+  every: 60
   signals: [state, input, qp, loss, pose]

@@ -257,6 +257,8 @@ def log_worst_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, k: 
             sub[f.name] = None
         elif f.name == "failed":
             sub[f.name] = v[idx]
+        elif isinstance(v, dict):  # per-rollout plant parameters (B,) by name
+            sub[f.name] = {k: (t[idx] if torch.is_tensor(t) and t.dim() > 0 else t) for k, t in v.items()}
         else:
             sub[f.name] = v[:, idx]
     t2 = dataclasses.replace(traj, **sub)
