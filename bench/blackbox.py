@@ -48,9 +48,9 @@ def first_reach(c: dict, threshold: float, window: int = 10):
 
 
 def gym_returns(ckpt: Path, episodes: int, seed: int) -> np.ndarray:
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.evaluate import evaluate_experiment
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
 
     exp = build_experiment(load_spec(ROOT / "specs" / "gym_pendulum.yaml"))
     sd = torch.load(ckpt, weights_only=False)["model"]

@@ -34,8 +34,8 @@ def fleet(exp, n: int, seed: int, T: int) -> dict:
 
 
 def main() -> None:
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)

@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "policies"))
 from policy_helpers import LinPlant, random_lti  # noqa: E402
 
+from e2eqp_cli.config import schema as S  # noqa: E402
 from e2eqp_cli.policies import make_policy  # noqa: E402
-from e2eqp_cli.spec import schema as S  # noqa: E402
 
 f64 = torch.float64
 

@@ -18,8 +18,8 @@ import numpy as np
 
 
 def main():
+    from e2eqp_cli.assemble import build_experiment
     from e2eqp_cli.evaluate import _load_target, evaluate_experiment
-    from e2eqp_cli.experiment import build_experiment
 
     ap = argparse.ArgumentParser()
     ap.add_argument("spec", type=Path)

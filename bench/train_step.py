@@ -38,11 +38,11 @@ def child(M: int, T: int) -> dict:
 
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.objective import batch_loss
     from e2eqp_cli.qp import layer
     from e2eqp_cli.sampling import sample_batch
-    from e2eqp_cli.spec import load_spec
 
     ls = load_spec(None, [f"objective.horizon={T}", f"train.rollouts={M}"], text=SPEC)
     exp = build_experiment(ls)

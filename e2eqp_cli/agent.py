@@ -44,8 +44,8 @@ class PolicyAgent:
     @classmethod
     def from_run(cls, target: str | Path, out_root: str | Path = "runs", **kw) -> PolicyAgent:
         """The trained policy of a run directory (or of a spec's newest run) with its checkpoint."""
+        from e2eqp_cli.assemble import build_experiment
         from e2eqp_cli.evaluate import _load_target
-        from e2eqp_cli.experiment import build_experiment
 
         ls, run, _ = _load_target(Path(target), Path(out_root), [], False)
         if run is None or not run.checkpoint.exists():

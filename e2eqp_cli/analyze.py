@@ -479,8 +479,8 @@ __all__ = ["analyze_run", "linear_analysis", "readable_parameters", "gain_number
 
 def resolve_run(target: Path, out_root: Path) -> Path:
     """A run directory, or a spec file's newest run under `out_root` (SpecError if none)."""
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.runs import resolve_target, runs_of
-    from e2eqp_cli.spec import load_spec
 
     run_dir, spec_path = resolve_target(Path(target), Path(out_root))
     if run_dir is not None:

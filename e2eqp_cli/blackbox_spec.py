@@ -73,7 +73,7 @@ class ReturnLossSpec(Strict):
 
 def gradient_tag(v: Any) -> Any:
     """Default the gradient kind and name the allowed ones for an unknown tag."""
-    from e2eqp_cli.spec.schema import _tag_or_raise
+    from e2eqp_cli.config.schema import _tag_or_raise
 
     return _tag_or_raise(v, "kind", GRADIENTS, "gradient kind", "analytic")
 

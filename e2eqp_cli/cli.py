@@ -108,8 +108,8 @@ def _overrides(set_: list[str] | None, seed: int | None) -> list[str]:
 def _load(spec: Path, set_: list[str] | None, seed: int | None, trust_code: bool = False):
     """Read (a small UTF-8 regular file, checked before reading), override and validate a spec;
     refuse a run name that would leave --out and user code from outside the spec's folder."""
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.runs import check_user_code, read_spec_file, runs_base
-    from e2eqp_cli.spec import load_spec
 
     ls = load_spec(spec, _overrides(set_, seed), text=read_spec_file(spec))
     runs_base(Path("."), ls.spec.name, ls)
@@ -173,7 +173,7 @@ def validate(
     """Check specs; print a one-line summary of each (exit 2 if any is invalid)."""
 
     if explain:
-        from e2eqp_cli.spec.explain import explain_schema
+        from e2eqp_cli.config.explain import explain_schema
 
         out.print(explain_schema(), highlight=False, markup=False)
         if not specs:
@@ -183,7 +183,7 @@ def validate(
     bad = 0
     for path in specs:
         try:
-            from e2eqp_cli.experiment import check_buildable, check_sweep
+            from e2eqp_cli.assemble import check_buildable, check_sweep
 
             _edge_defaults()
             ls = _load(path, set_, seed, trust_code)
@@ -216,13 +216,13 @@ def show(
     On a run directory, also the learned parameters (Q, R, P, L, network weight shapes, the
     equivalent linear gain where one exists). Piped to a file, the output is valid YAML (the QP
     and the parameters as comments)."""
-    from e2eqp_cli.spec import resolved_yaml
+    from e2eqp_cli.config import resolved_yaml
 
     _edge_defaults()
     run = None
     if Path(target).is_dir():
+        from e2eqp_cli.config import load_spec
         from e2eqp_cli.runs import RunDir, read_spec_file, resolve_target, run_user_code
-        from e2eqp_cli.spec import load_spec
 
         run = RunDir(resolve_target(Path(target), Path("."))[0])
         code = run_user_code(run)
@@ -231,7 +231,7 @@ def show(
         code = None
         ls = _load(target, set_, seed, trust_code)
     yaml_text = resolved_yaml(ls.spec)
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
 
     exp = build_experiment(ls)
     sections = [("policy QP", exp.policy.describe())]
@@ -296,8 +296,8 @@ def _prepare_resume(run_path: Path, spec: Path | None, set_, seed, trust_code: b
     """The spec to resume with: the run's own resolved spec (plus --set), or SPEC when given; any
     difference from the run other than a larger train.iterations is refused, listing the fields.
     Takes the run's lock and repairs a metrics line cut by a kill."""
+    from e2eqp_cli.config import load_spec, resolved_yaml
     from e2eqp_cli.runs import RunDir, check_resume, load_checkpoint, read_spec_file, resolve_target
-    from e2eqp_cli.spec import load_spec, resolved_yaml
 
     run = RunDir(resolve_target(run_path, Path("."))[0])
     if not run.checkpoint.exists():

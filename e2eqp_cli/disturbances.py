@@ -16,8 +16,8 @@ from typing import Annotated, Literal
 import torch
 from pydantic import Field, field_validator
 
+from e2eqp_cli.config.types import Dist, Strict
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.types import Dist, Strict
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ def register_disturbance(name: str, spec: type, sample: Callable) -> None:
     """Register a disturbance kind. `spec` is a strict pydantic model whose `kind` is a Literal of
     `name`; it may define `fixed_rollouts() -> int | None` (a bank that fixes the rollouts per plant)."""
     DISTURBANCES[name] = DisturbanceKind(name, spec, sample)
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

@@ -58,8 +58,8 @@ def _load_target(target: Path, out_root: Path, overrides: list[str], untrained: 
     """(loaded spec, run or None, notes). A spec evaluates its newest trained run (or, without one,
     its untrained policy, said in a note); a run directory evaluates its own resolved spec and the
     copy of its user code."""
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.runs import check_user_code, read_spec_file, run_user_code
-    from e2eqp_cli.spec import load_spec
 
     notes: list[str] = []
     run_dir, spec_path = resolve_target(Path(target), Path(out_root))
@@ -127,7 +127,7 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
                    untrained: bool = False, trust_code: bool = False) -> EvalResult:
     """Evaluate a run's trained policy, or (`untrained`, or a spec without a trained run) the
     initial policy of the spec; writes eval-<trained|untrained>-fleet<n>-seed<s>[-<hash>].json."""
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
     from e2eqp_cli.runs import load_checkpoint
 
     overrides = list(overrides or [])
@@ -196,9 +196,9 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         raise SpecError(f"--out {out_root}: cannot create {folder}: {exc.strerror or exc}") from None
     path = folder / (eval_name(trained, int(J.numel()), spec.eval.seed, overrides) + ".json")
     if spec.log.rollouts:  # the worst k vehicles of the fleet, worst first, for Foxglove (pose too if the plant has one)
+        from e2eqp_cli.config import resolved_yaml
         from e2eqp_cli.logs.mcap import log_worst_rollouts
         from e2eqp_cli.runs import package_versions, provenance_metadata
-        from e2eqp_cli.spec import resolved_yaml
 
         meta = {"spec": resolved_yaml(spec), **{f"version.{k}": v for k, v in package_versions().items()},
                 **provenance_metadata(), "policy": what}

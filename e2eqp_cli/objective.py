@@ -20,8 +20,8 @@ import torch
 from pydantic import Field
 
 from e2eqp_cli import risk
+from e2eqp_cli.config.types import Matrix, NonNegInt, Strict
 from e2eqp_cli.errors import SpecError, did_you_mean
-from e2eqp_cli.spec.types import Matrix, NonNegInt, Strict
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ def register_loss(name: str, spec: type, impl: type) -> None:
     field a Literal of `name`), `impl(spec, plant, dtype)` returns J (B,) when called on a
     trajectory."""
     LOSSES[name] = LossKind(name, spec, impl)
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

@@ -38,8 +38,8 @@ def _label(name: str, unit: str) -> str:
 
 def _load_exp(run: RunDir):
 
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
 
     ls = load_spec(run.resolved)
     exp = build_experiment(ls)
@@ -90,7 +90,7 @@ def _readable_history(rows: list[dict]) -> dict[str, np.ndarray]:
 
 
 def training_curve(run: RunDir) -> Path:
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
 
     plt = _plt()
     rows = [r for r in run.read_metrics() if "iteration" in r]
@@ -348,7 +348,7 @@ def frequency_figure(run: RunDir) -> Path | None:
 
 
 def make_report(target: Path, out_root: Path) -> list[Path]:
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
 
     run_dir, spec_path = resolve_target(Path(target), Path(out_root))
     if run_dir is None:

@@ -70,14 +70,14 @@ class Context:
         return p if p.exists() else SPECS_DIR / name
 
     def load(self, spec: str, overrides: list[str] | None = None):
-        from e2eqp_cli.spec import load_spec
+        from e2eqp_cli.config import load_spec
 
         return load_spec(self.spec_path(spec), list(overrides or []))
 
     def train(self, spec: str, overrides: list[str] | None = None, label: str | None = None) -> Path:
         """Train (or reuse a cached run with the same resolved spec); returns the run directory."""
+        from e2eqp_cli.config import resolved_yaml
         from e2eqp_cli.runs import runs_of, spec_hash
-        from e2eqp_cli.spec import resolved_yaml
         from e2eqp_cli.train import run_training
 
         ls = self.load(spec, overrides)

@@ -14,8 +14,8 @@ from typing import Annotated, Literal
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import Strict
 from e2eqp_cli.errors import ShapeError, did_you_mean
-from e2eqp_cli.spec.types import Strict
 
 
 def mean(J: torch.Tensor, dim: int = -1) -> torch.Tensor:
@@ -115,7 +115,7 @@ def register_risk(name: str, spec: type, fn: Callable) -> None:
     """Register a risk operator: `spec` the strict model of `objective.over_*` (its `kind` a
     Literal of `name`), `fn(J, spec, dim)` a differentiable reduction of dimension `dim`."""
     RISKS[name] = RiskKind(name, spec, fn)
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

@@ -231,7 +231,7 @@ def resolve_target(target: Path, root: Path) -> tuple[Path | None, Path | None]:
 # ---------------------------------------------------------------------- inputs and paths
 def _field_error(loaded, path: tuple, msg: str) -> SpecError:
     """A SpecError worded like the schema's: file, field path, YAML line."""
-    from e2eqp_cli.spec.loader import _Lines
+    from e2eqp_cli.config.loader import _Lines
 
     source = str(loaded.path) if loaded is not None and loaded.path is not None else "<spec>"
     field = ".".join(str(p) for p in path)

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
+from e2eqp_cli.config.types import Distribution
 from e2eqp_cli.errors import SpecError, did_you_mean
-from e2eqp_cli.spec.types import Distribution
 
 
 @dataclass

@@ -27,8 +27,8 @@ from typing import Any
 
 import yaml
 
+from e2eqp_cli.config.loader import SpecLoader, safe_load
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.loader import SpecLoader, safe_load
 
 DISCRIMINATORS = ("kind", "structure")
 

@@ -21,7 +21,7 @@ def _point(args: tuple[str, list[str], str, str]) -> dict:
     """Train one sweep point (runs in a worker process or a Ray task)."""
     import torch
 
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.train import run_training
 
     spec_path, overrides, out_root, label = args
@@ -192,7 +192,7 @@ def summary_figure(results: list[dict], path: Path) -> Path | None:
 
 
 def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None = None) -> list[str]:
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
 
     pts = sweep_points(loaded)
     for _label, ov in pts:  # validate every point before starting any

@@ -185,7 +185,7 @@ def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches:
     metric rows written after it. Returns (start iteration, lr scale, consecutive skips)."""
     if not run.checkpoint.exists():
         raise SpecError(f"--resume {run.path}: no checkpoint.pt in that directory")
-    from e2eqp_cli.experiment import load_checkpoint
+    from e2eqp_cli.assemble import load_checkpoint
     from e2eqp_cli.runs import check_resume
 
     ck = load_checkpoint(run.checkpoint)  # weights_only: a planted pickle cannot run
@@ -206,9 +206,9 @@ def _resume(run: RunDir, resolved: str, exp, opt, gen: torch.Generator, batches:
 
 def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress=None) -> TrainResult:
     """Train the spec of `loaded` into a new run directory under `out_root` (or continue `resume`)."""
-    from e2eqp_cli.experiment import check_buildable
+    from e2eqp_cli.assemble import check_buildable
+    from e2eqp_cli.config import resolved_yaml
     from e2eqp_cli.logs.mcap import RolloutLog
-    from e2eqp_cli.spec import resolved_yaml
 
     progress = progress or (lambda step, metrics: None)
     spec = loaded.spec

@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 from e2eqp_cli import baselines
-from e2eqp_cli.experiment import build_experiment
-from e2eqp_cli.spec import load_spec
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,10 +12,10 @@ import torch
 from pydantic import Field
 
 from e2eqp_cli import disturbances, plants, policies, risk
+from e2eqp_cli.config import load_spec, registry
+from e2eqp_cli.config.types import Strict
 from e2eqp_cli.plants.base import Plant, PlantParams
 from e2eqp_cli.policies.base import PolicySpecBase, QPData, QPPolicy
-from e2eqp_cli.spec import load_spec, registry
-from e2eqp_cli.spec.types import Strict
 from e2eqp_cli.train import run_training
 
 
@@ -139,7 +139,7 @@ def test_a_new_structure_plant_risk_and_disturbance_train_from_a_spec(tmp_path, 
     ls = load_spec(None, [], text=SPEC)
     assert type(ls.spec.policy) is SaturatedGainSpec and type(ls.spec.disturbance) is StepDisturbanceSpec
     assert type(ls.spec.objective.over_plants) is PowerMeanRiskSpec
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
     from e2eqp_cli.sampling import sample_batch
 
     exp = build_experiment(ls)
@@ -161,7 +161,7 @@ def test_a_new_structure_plant_risk_and_disturbance_train_from_a_spec(tmp_path, 
     # "did you mean" and --explain know the new names
     with pytest.raises(Exception, match="Did you mean `saturated_gain`"):
         load_spec(None, ["policy.structure=saturated_gian"], text=SPEC)
-    from e2eqp_cli.spec.explain import explain_schema
+    from e2eqp_cli.config.explain import explain_schema
 
     text = explain_schema()
     assert "saturated_gain" in text and "power_mean" in text and "leaky_integrator" in text and "step (" in text

@@ -20,8 +20,8 @@ from typing import Annotated, Literal
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import Matrix, PositiveInt, Strict
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ ESTIMATORS: dict[str, EstimatorKind] = {}
 
 def register_estimator(name: str, spec: type, obs_kind: str, build: Callable) -> None:
     ESTIMATORS[name] = EstimatorKind(name, spec, obs_kind, build)
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

@@ -153,7 +153,7 @@ def step_seconds(exps: dict, T: int = 40, reps: int = 5) -> dict:
 
 
 def load_trained(ctx, spec: str, overrides, run: Path):
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
 
     exp = build_experiment(ctx.load(spec, overrides))
     ck = torch.load(Path(run) / "checkpoint.pt", weights_only=True)
@@ -250,7 +250,7 @@ def reproduce(ctx) -> dict:
                 for n in exps["projection"].policy.state_dict())
 
     # equivalence of the trained weights in the other structure, both ways (fresh experiments)
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
 
     other = {"projection": "relu", "relu": "projection"}
     eq = {}

@@ -49,9 +49,9 @@ FIG_X0 = 3  # trajectories drawn per plant
 
 def build(spec: str, overrides: list[str] | None = None, checkpoint: Path | None = None):
     """Experiment from a spec in specs/ (optionally with a trained checkpoint loaded)."""
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.reproduce import SPECS_DIR
-    from e2eqp_cli.spec import load_spec
 
     ls = load_spec(SPECS_DIR / spec, list(overrides or []))
     exp = build_experiment(ls)

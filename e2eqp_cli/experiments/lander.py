@@ -50,11 +50,11 @@ def fleet_metrics(run: Path, fleet: int, seed: int, overrides: list[str] | None 
 
     import torch
 
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.evaluate import evaluate_experiment, landing_metrics
-    from e2eqp_cli.experiment import build_experiment
     from e2eqp_cli.rollout import rollout
     from e2eqp_cli.runs import RunDir
-    from e2eqp_cli.spec import load_spec
 
     rd = RunDir(Path(run))
     ls = load_spec(rd.resolved, list(overrides or []))
@@ -76,10 +76,10 @@ def free_flight_miss(run: Path, fleet: int, seed: int) -> dict[str, np.ndarray]:
     """The metric this experiment reported before the plant had a ground: |y(T)| at the fixed final
     time on the free-flight plant (ground_contact: false), with the CoM altitude at T beside it."""
 
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.evaluate import evaluate_experiment
-    from e2eqp_cli.experiment import build_experiment
     from e2eqp_cli.runs import RunDir
-    from e2eqp_cli.spec import load_spec
 
     rd = RunDir(Path(run))
     ls = load_spec(rd.resolved, ["plant.params.ground_contact=false", "objective.loss={kind: quadratic}"])
@@ -96,8 +96,8 @@ def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.
     (same initial states, seed `eval.seed`) with every randomized plant parameter reset to its
     nominal value: (F,), (F,). Their gap is the part of the landing error that the slosh dispersion
     causes; the counterfactual alone is the initial-condition (transient) floor of that controller."""
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.runs import RunDir
-    from e2eqp_cli.spec import load_spec
 
     seed = load_spec(RunDir(Path(run)).resolved).spec.eval.seed
     e = fleet_metrics(run, fleet, seed)["landing_error"]

@@ -32,10 +32,10 @@ def _overrides(ctx, spec: str) -> list[str]:
 def position_errors(run: Path) -> tuple[np.ndarray, float, dict]:
     """The evaluation trials of a run, rolled out again (same seed as `e2eqp eval`): position
     error norm (T+1, trials), dt, and the per-trial tracking metrics."""
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.evaluate import evaluate_experiment, tracking_metrics
-    from e2eqp_cli.experiment import build_experiment
     from e2eqp_cli.runs import RunDir
-    from e2eqp_cli.spec import load_spec
 
     rd = RunDir(Path(run))
     ls = load_spec(rd.resolved)

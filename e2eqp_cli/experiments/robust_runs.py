@@ -26,7 +26,7 @@ def policy_gain(policy, nx: int) -> np.ndarray:
 
 def load_run(run_dir: Path):
     """(loaded spec, experiment with the run's trained θ) of a run directory."""
-    from e2eqp_cli.experiment import load_trained
+    from e2eqp_cli.assemble import load_trained
 
     return load_trained(run_dir)
 

@@ -42,9 +42,9 @@ def _np(t) -> np.ndarray:
 
 def load_run(run: Path):
     """(experiment, checkpoint dict, run dir) of a run directory with a checkpoint."""
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.runs import RunDir
-    from e2eqp_cli.spec import load_spec
 
     run = Path(run)
     if not run.is_dir() or not (run / "resolved.yaml").exists():
@@ -204,7 +204,7 @@ def estimator_map(exp) -> dict:
 def extract(exp, *, run_path: Path | None = None, checkpoint: dict | None = None) -> dict:
     """The policy (and estimator) of an experiment as a plain dict: numpy arrays + metadata."""
     from e2eqp_cli import __version__
-    from e2eqp_cli.spec import resolved_yaml
+    from e2eqp_cli.config import resolved_yaml
 
     policy, plant = exp.policy, exp.plant
     s = policy.structure

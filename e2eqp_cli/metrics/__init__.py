@@ -28,7 +28,7 @@ BUILTIN = ("landing", "cartpole", "tracking", "episode_return")
 
 def register_metric(name: str, fn: Callable, description: str = "") -> None:
     METRICS[name] = Metric(name, fn, description or (fn.__doc__ or "").strip().splitlines()[0])
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

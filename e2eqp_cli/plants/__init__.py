@@ -22,7 +22,7 @@ def register_plant(cls: type[Plant]) -> type[Plant]:
     """Register a plant class under its `name` (usable as a decorator); the schema's plant kinds,
     "did you mean" and `validate --explain` read `PLANTS`."""
     PLANTS[cls.name] = cls
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
     return cls

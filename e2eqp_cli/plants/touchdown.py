@@ -39,8 +39,8 @@ import numpy as np
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import Matrix, Strict
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.types import Matrix, Strict
 
 Tensor = torch.Tensor
 

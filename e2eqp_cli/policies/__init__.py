@@ -47,7 +47,7 @@ def register_structure(name: str, spec: type, build: Callable, example: tuple | 
     """Register a QP structure: `spec` its strict pydantic model, `build(spec, ctx)` its module,
     `example` a (policy, estimator) section pair the contract test builds on the double integrator."""
     STRUCTURES[name] = StructureKind(name, spec, build, example)
-    from e2eqp_cli.spec import registry
+    from e2eqp_cli.config import registry
 
     registry.changed()
 

@@ -11,8 +11,8 @@ from typing import Annotated, Any
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import PositiveInt, Strict
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec.types import PositiveInt, Strict
 
 Tensor = torch.Tensor
 

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from pydantic import Field, field_validator
 
+from e2eqp_cli.config.types import Matrix
 from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.policies.base import CvxpyForm, PolicySpecBase, QPData, QPPolicy
-from e2eqp_cli.spec.types import Matrix
 
 
 class CvxpySpec(PolicySpecBase):

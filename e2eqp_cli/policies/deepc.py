@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import Matrix, PositiveInt, Strict
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
     BoundsSpec,
@@ -42,7 +43,6 @@ from e2eqp_cli.policies.base import (
     reference_vector,
     resolve_input_bounds,
 )
-from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
 
 
 class DeePCDataSpec(Strict):

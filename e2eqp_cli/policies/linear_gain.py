@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import Matrix
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
     CvxpyForm,
@@ -33,7 +34,6 @@ from e2eqp_cli.policies.base import (
     resolve_input_bounds,
 )
 from e2eqp_cli.policies.context import BoundsSpec
-from e2eqp_cli.spec.types import Matrix
 
 
 class LinearGainSpec(PolicySpecBase):

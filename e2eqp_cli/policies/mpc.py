@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 
+from e2eqp_cli.config.types import Matrix, PositiveInt, Strict
 from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.policies.base import (
     BoundsSpec,
@@ -53,7 +54,6 @@ from e2eqp_cli.policies.base import (
     resolve_input_bounds,
     state_indices,
 )
-from e2eqp_cli.spec.types import Matrix, PositiveInt, Strict
 
 
 class ModelSpec(Strict):

@@ -16,6 +16,7 @@ from typing import Annotated, Literal
 import torch
 from pydantic import Field
 
+from e2eqp_cli.config.types import PositiveInt
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.policies.base import (
     BoundsSpec,
@@ -27,7 +28,6 @@ from e2eqp_cli.policies.base import (
     pick_learned,
     resolve_input_bounds,
 )
-from e2eqp_cli.spec.types import PositiveInt
 
 
 class ProjectionSpec(PolicySpecBase):

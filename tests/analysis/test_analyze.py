@@ -20,9 +20,9 @@ from e2eqp_cli.analyze import (
     linear_analysis,
     readable_parameters,
 )
+from e2eqp_cli.assemble import build_experiment
 from e2eqp_cli.cli import app
-from e2eqp_cli.experiment import build_experiment
-from e2eqp_cli.spec import load_spec
+from e2eqp_cli.config import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 SPECS = ROOT / "specs"

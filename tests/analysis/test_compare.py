@@ -34,9 +34,9 @@ def evals(tmp_path_factory):
 
 
 def test_per_vehicle_csv_is_the_fleet_in_order(evals):
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.sampling import sample_batch
-    from e2eqp_cli.spec import load_spec
 
     _, run, _ = evals
     ev_path = RunDir(run).eval_json

@@ -8,9 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from e2eqp_cli.cli import app
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.plants import PLANTS, make_plant
 from e2eqp_cli.report import _readable_history, risk_label
-from e2eqp_cli.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()

@@ -8,8 +8,8 @@ import pytest
 from typer.testing import CliRunner
 
 from e2eqp_cli.cli import app
+from e2eqp_cli.config import load_spec, resolved_yaml
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec import load_spec, resolved_yaml
 from e2eqp_cli.spec_compose import DELETE, Replace, merge
 
 ROOT = Path(__file__).resolve().parents[2]

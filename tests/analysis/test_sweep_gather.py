@@ -45,7 +45,7 @@ def test_sweep_on_a_two_node_ray_cluster(tmp_path):
     ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.sweep import run_sweep
 
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})

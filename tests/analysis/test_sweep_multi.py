@@ -11,8 +11,8 @@ import torch
 from typer.testing import CliRunner
 
 from e2eqp_cli.cli import app
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec import load_spec
 from e2eqp_cli.sweep import sweep_params, sweep_points
 
 ROOT = Path(__file__).resolve().parents[2]

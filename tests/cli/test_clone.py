@@ -122,8 +122,8 @@ def test_setup_ships_every_spec_as_package_data():
 def test_readme_example_spec_and_every_sweep_point_build():
     import torch
 
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.sweep import sweep_points
 
     block = re.findall(r"```yaml\n(.*?)```", (ROOT / "README.md").read_text(), re.S)[0]

@@ -32,8 +32,8 @@ def test_show_run_prints_q_r_p_and_the_riccati_gain_of_the_unconstrained_mpc(tmp
     assert not np.allclose(np.diag(Q), [0.1, 0.1], rtol=1e-3)
     # independent reference: the N-step Riccati recursion on the MPC's model with the printed
     # weights gives the gain of the unconstrained MPC, which |u| <= 1 leaves untouched near x = 0
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
 
     pol = build_experiment(load_spec(run / "resolved.yaml")).policy
     A, B = pol.A.detach().numpy(), pol.B.detach().numpy()
@@ -65,7 +65,7 @@ def test_show_piped_to_a_file_is_valid_yaml(tmp_path):
                            text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     back = yaml.safe_load(f.read_text())
-    from e2eqp_cli.spec import load_spec, resolved_yaml
+    from e2eqp_cli.config import load_spec, resolved_yaml
 
     assert back == yaml.safe_load(resolved_yaml(load_spec(SPEC).spec))
     assert "projection" in f.read_text()  # the QP description is there, as comments

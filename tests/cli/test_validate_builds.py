@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -122,7 +122,7 @@ def test_an_alias_bomb_exits_2_from_the_cli(tmp_path):
 
 def test_the_readme_spec_and_every_sweep_point_build(tmp_path):
     """The README's example spec (its `sweep:` over objective.over_plants.beta included)."""
-    from e2eqp_cli.experiment import check_buildable, check_sweep
+    from e2eqp_cli.assemble import check_buildable, check_sweep
 
     text = (ROOT / "README.md").read_text()
     block = re.search(r"## A spec, section by section\n\n```yaml\n(.*?)```", text, re.S).group(1)

@@ -16,11 +16,11 @@ import pytest
 import scipy.linalg
 import torch
 
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.evaluate import cartpole_metrics
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.experiments import cartpole as cp
-from e2eqp_cli.spec import load_spec
 
 SPECS = Path(__file__).resolve().parents[2] / "specs"
 

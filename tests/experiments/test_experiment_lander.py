@@ -11,14 +11,14 @@ import pytest
 import torch
 import yaml
 
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec, resolved_yaml
 from e2eqp_cli.errors import ShapeError, SpecError
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.experiments import lander as lx
 from e2eqp_cli.plants import make_plant
 from e2eqp_cli.qp import solve_qp
 from e2eqp_cli.rollout import rollout
 from e2eqp_cli.sampling import sample_batch
-from e2eqp_cli.spec import load_spec, resolved_yaml
 
 F64 = torch.float64
 SPECS = Path(__file__).resolve().parents[2] / "specs"
@@ -114,7 +114,7 @@ def test_input_bounds_never_violated_in_closed_loop_rollouts():
     ])
     exp = build_experiment(ls)
     init = ls.spec.initial_state.model_copy(deep=True)
-    from e2eqp_cli.spec.types import _parse_distribution as dist
+    from e2eqp_cli.config.types import _parse_distribution as dist
 
     init.states.update({"y": dist({"uniform": [-40, 40]}), "phi": dist({"uniform": [-0.3, 0.3]}),
                         "z_dot": dist({"uniform": [-8, 4]}), "phi_dot": dist({"uniform": [-0.3, 0.3]})})

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from e2eqp_cli.assemble import build_experiment
 from e2eqp_cli.baselines.bryson import bryson_weights
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.policies.mpc import steady_state_target
-from e2eqp_cli.spec import load_spec
 
 SPECS = Path(__file__).resolve().parents[2] / "specs"
 

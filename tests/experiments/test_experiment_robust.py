@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from e2eqp_cli.assemble import build_experiment
 from e2eqp_cli.baselines import (
     closed_loop,
     dlqr,
@@ -22,10 +23,9 @@ from e2eqp_cli.baselines import (
     hinf_norm,
     worst_case_hinf,
 )
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.experiments import robust as R
-from e2eqp_cli.spec import load_spec
 
 SPECS = Path(__file__).resolve().parents[2] / "specs"
 EYE2, EYE1 = np.eye(2), np.eye(1)

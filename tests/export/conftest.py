@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from e2eqp_cli.spec import load_spec
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.train import run_training
 
 ROOT = Path(__file__).resolve().parents[2]

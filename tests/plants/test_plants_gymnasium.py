@@ -14,15 +14,15 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from e2eqp_cli.assemble import build_experiment
 from e2eqp_cli.cli import app
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.estimators import NoEstimator
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.logs.mcap import read_mcap
 from e2eqp_cli.plants import make_plant
 from e2eqp_cli.rollout import Loss, rollout
 from e2eqp_cli.sampling import sample_batch
-from e2eqp_cli.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 GYM_SPEC = ROOT / "specs" / "gym_pendulum.yaml"
@@ -50,8 +50,8 @@ def test_pendulum_model_steps_as_the_environment():
 
 
 def _projection(features, plant, seed=0):
+    from e2eqp_cli.config.schema import BoundsSpec, ProjectionPolicy
     from e2eqp_cli.policies import make_policy
-    from e2eqp_cli.spec.schema import BoundsSpec, ProjectionPolicy
 
     spec = ProjectionPolicy(structure="projection", hidden=8, features=features, init_scale=1.0, output_scale=2.0,
                             input_bounds=BoundsSpec(from_plant=True))  # R weights the applied (saturated) torque
@@ -209,7 +209,7 @@ def test_core_package_does_not_import_the_black_box_simulators():
     import subprocess
 
     code = (
-        "import sys; from e2eqp_cli.spec import load_spec; from e2eqp_cli.experiment import build_experiment; "
+        "import sys; from e2eqp_cli.config import load_spec; from e2eqp_cli.assemble import build_experiment; "
         f"ls = load_spec({str(ROOT / 'tests' / 'assets' / 'di_projection.yaml')!r}); build_experiment(ls); "
         "import e2eqp_cli.gradients, e2eqp_cli.agent; "
         "bad = [m for m in ('gymnasium', 'mujoco') if m in sys.modules]; assert not bad, bad"

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
 from e2eqp_cli.plants import make_plant
-from e2eqp_cli.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 XML = ROOT / "specs" / "models" / "cartpole.xml"

@@ -125,10 +125,10 @@ def test_event_gradient_matches_finite_differences():
 def test_touchdown_loss_gradient_in_closed_loop_matches_finite_differences():
     """The masked loss through an MPC closed loop: gradient w.r.t. the learned Q weights against
     central differences, on a batch with vehicles that land and one that does not."""
-    from e2eqp_cli.experiment import build_experiment
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.rollout import rollout
     from e2eqp_cli.sampling import sample_batch
-    from e2eqp_cli.spec import load_spec
 
     ls = load_spec(SPECS / "lander_nominal.yaml", ["objective.horizon=30", "policy.horizon=4",
                                                   "initial_state.states.z={uniform: [2.6, 5.0]}"])
@@ -189,7 +189,7 @@ def test_loss_terms_on_a_known_touchdown():
 def test_landing_metrics_on_a_known_touchdown():
     from types import SimpleNamespace
 
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
 
     spec = load_spec(SPECS / "lander_nominal.yaml").spec
     plant = make_plant("lander", {})
@@ -255,8 +255,8 @@ def test_linearization_is_free_flight():
 
 
 def test_touchdown_loss_needs_a_ground():
-    from e2eqp_cli.experiment import build_experiment
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.config import load_spec
 
     ls = load_spec(SPECS / "lander_nominal.yaml", ["plant.params.ground_contact=false"])
     with pytest.raises(SpecError, match=r"objective.loss.kind \(line \d+\): touchdown: needs a plant with ground contact"):

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from e2eqp_cli.experiment import build_experiment
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.objective import batch_loss
 from e2eqp_cli.policies import STRUCTURES
 from e2eqp_cli.sampling import sample_batch
-from e2eqp_cli.spec import load_spec
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 

@@ -78,8 +78,8 @@ def test_errors():
 def test_saturated_gain_is_the_box_qp_and_reports_itself():
     """input_bounds: u = clip(−Kx) equals the box QP solved by Clarabel (cvxpy form) and by our
     solver on build()'s data; the gradient is the QP's (0 on saturated members)."""
+    from e2eqp_cli.config.schema import BoundsSpec
     from e2eqp_cli.qp import solve_qp
-    from e2eqp_cli.spec.schema import BoundsSpec
 
     plant = make_plant("mass_spring_damper", {"force_max": 2.0})  # actuator limits ±2 N
     pol = lg(plant, K=[[3.0, 1.0]], input_bounds=BoundsSpec(from_plant=True))

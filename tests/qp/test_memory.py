@@ -4,8 +4,8 @@ through the autograd ctx that Python's gc cannot break)."""
 import gc
 from pathlib import Path
 
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.qp.layer import _State
-from e2eqp_cli.spec import load_spec
 from e2eqp_cli.train import run_training
 
 SPEC = Path(__file__).resolve().parents[1] / "assets" / "di_mpc.yaml"

@@ -12,8 +12,9 @@ import pytest
 import scipy.stats
 import torch
 
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.experiment import build_experiment
 from e2eqp_cli.gradients import (
     estimate_gradient,
     flat,
@@ -22,7 +23,6 @@ from e2eqp_cli.gradients import (
     shape_losses,
 )
 from e2eqp_cli.sampling import sample_batch
-from e2eqp_cli.spec import load_spec
 from e2eqp_cli.train import batch_loss
 
 ROOT = Path(__file__).resolve().parents[2]

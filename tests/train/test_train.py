@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from e2eqp_cli.experiment import build_experiment
+from e2eqp_cli.assemble import build_experiment
+from e2eqp_cli.config import load_spec
 from e2eqp_cli.logs.mcap import read_mcap
 from e2eqp_cli.logs.rollouts import log_rollouts
 from e2eqp_cli.objective import batch_loss
 from e2eqp_cli.sampling import sample_batch
-from e2eqp_cli.spec import load_spec
 from e2eqp_cli.train import run_training
 
 ROOT = Path(__file__).resolve().parents[2]

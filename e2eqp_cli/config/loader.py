@@ -11,9 +11,9 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
+from e2eqp_cli.config import schema
+from e2eqp_cli.config.types import PathError
 from e2eqp_cli.errors import SpecError
-from e2eqp_cli.spec import schema
-from e2eqp_cli.spec.types import PathError
 
 #: a YAML document that expands (through aliases) to more nodes than this is refused: a spec is
 #: a few hundred nodes, and the "billion laughs" alias bomb is 10⁹ from 1 KB.

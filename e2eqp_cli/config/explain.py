@@ -7,7 +7,7 @@ import typing
 from pydantic import BaseModel
 from pydantic_core import PydanticUndefined
 
-from e2eqp_cli.spec.schema import current
+from e2eqp_cli.config.schema import current
 
 
 def _models(ann: typing.Any) -> list[type[BaseModel]]:
@@ -20,7 +20,7 @@ def _models(ann: typing.Any) -> list[type[BaseModel]]:
 
 
 def _type_name(ann: typing.Any) -> str:
-    s = str(ann).replace("typing.", "").replace("e2eqp_cli.spec.schema.", "").replace("e2eqp_cli.spec.types.", "")
+    s = str(ann).replace("typing.", "").replace("e2eqp_cli.config.schema.", "").replace("e2eqp_cli.config.types.", "")
     return s if len(s) < 60 else s[:57] + "..."
 
 

@@ -18,9 +18,9 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, field_validator, model_validator
 
 from e2eqp_cli.blackbox_spec import Gradient, gradient_tag
+from e2eqp_cli.config import registry
+from e2eqp_cli.config.types import Dist, NonNegInt, PathError, PositiveInt, Strict
 from e2eqp_cli.errors import did_you_mean
-from e2eqp_cli.spec import registry
-from e2eqp_cli.spec.types import Dist, NonNegInt, PathError, PositiveInt, Strict
 
 
 def _check_tag(v: Any, key: str, allowed: tuple[str, ...] | list[str], what: str, default: str | None = None) -> Any:

@@ -1,5 +1,5 @@
 """The registries' change counter: registering a structure, plant, disturbance, estimator, loss,
-risk operator or eval metric bumps it, and the schema (`e2eqp_cli.spec.schema.current()`) is
+risk operator or eval metric bumps it, and the schema (`e2eqp_cli.config.schema.current()`) is
 generated again from the registries on its next use."""
 
 from __future__ import annotations

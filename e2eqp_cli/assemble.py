@@ -222,7 +222,7 @@ def check_buildable(loaded) -> Experiment:
 def check_sweep(loaded) -> list[str]:
     """`check_buildable` at every point of the spec's sweep (as `e2eqp sweep` makes them);
     returns the points (`path=value`)."""
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
     from e2eqp_cli.sweep import sweep_points
 
     if loaded.spec.sweep is None:
@@ -251,7 +251,7 @@ def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None):
     spec (or `loaded`, a spec already loaded for it) and the checkpoint's θ when there is one."""
     from pathlib import Path
 
-    from e2eqp_cli.spec import load_spec
+    from e2eqp_cli.config import load_spec
 
     run_dir = Path(run_dir)
     ls = loaded if loaded is not None else load_spec(run_dir / "resolved.yaml", list(overrides or []))
