@@ -15,6 +15,10 @@ class ShapeError(E2EQPError, ValueError):
     """Tensors passed to a function have inconsistent shapes; the message names the argument."""
 
 
+class NonFiniteError(E2EQPError, ValueError):
+    """QP data holds NaN or inf (e.g. a diverged θ made H non-finite); the message names the argument."""
+
+
 class SolverError(E2EQPError, RuntimeError):
     """A solver could not produce a usable answer (only raised outside batched solves)."""
 

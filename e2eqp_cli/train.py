@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from e2eqp_cli.errors import RunError, SpecError
+from e2eqp_cli.errors import NonFiniteError, RunError, SpecError
 from e2eqp_cli.logs.rollouts import log_rollouts
 from e2eqp_cli.objective import batch_loss
 from e2eqp_cli.runs import RunDir, atomic_torch_save, atomic_write_text, package_versions
@@ -107,13 +107,18 @@ def train_step(exp, opt, params: dict, batch, T: int, *, it: int, lr_scale: floa
     """
     spec = exp.spec
     est = None
-    if spec.train.gradient.kind == "analytic":
-        L, J, traj, n_bad = batch_loss(exp, batch, T)
-    else:  # a black-box estimate from perturbed rollouts; L, J at θ itself
-        from e2eqp_cli.gradients import estimate_gradient
+    try:
+        if spec.train.gradient.kind == "analytic":
+            L, J, traj, n_bad = batch_loss(exp, batch, T)
+        else:  # a black-box estimate from perturbed rollouts; L, J at θ itself
+            from e2eqp_cli.gradients import estimate_gradient
 
-        est = estimate_gradient(exp, batch, T, gen)
-        L, J, traj, n_bad = est.L, est.J, est.traj, est.n_failed
+            est = estimate_gradient(exp, batch, T, gen)
+            L, J, traj, n_bad = est.L, est.J, est.traj, est.n_failed
+    except NonFiniteError as exc:  # θ itself diverged (e.g. H non-finite): no rollout to score
+        row = {"iteration": it, "loss": None, "T": T, "qp_failures": 0, "failed_rollouts": batch.x0.shape[0],
+               "J_mean": None, "J_max": None, "skipped": f"non-finite QP data from θ ({exc})"}
+        return StepResult(row=row, traj=None, J=None)
     row = {"iteration": it, "loss": float(L.detach()), "T": T, "qp_failures": traj.qp_failures,
            "failed_rollouts": n_bad, "J_mean": _finite_stat(J, torch.mean), "J_max": _finite_stat(J, torch.max)}
     if est is not None:
@@ -269,7 +274,7 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         if it % spec.train.log_every == 0 or it == its - 1:
             run.append_metrics(row)
         progress(it + 1, row)
-        if spec.log.rollouts and (it % spec.log.every == 0 or it == its - 1):
+        if spec.log.rollouts and step.traj is not None and (it % spec.log.every == 0 or it == its - 1):
             mlog = log_rollouts(exp, step.traj, step.J.detach(), run.mcap, metadata, f"train/it{it}", spec.log.rollouts, mlog)
         if (it + 1) % spec.train.checkpoint_every == 0:
             save_checkpoint(it + 1)

@@ -112,7 +112,9 @@ def _check_finite(name: str, x: torch.Tensor) -> None:
     if math.isfinite(float(x.detach().sum())):
         return
     if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: contains NaN or inf (shape {_shape(x)})")
+        from e2eqp_cli.errors import NonFiniteError
+
+        raise NonFiniteError(f"{name}: contains NaN or inf (shape {_shape(x)})")
 
 
 def _matrix(name: str, A, rows: str, M: int, n: int) -> torch.Tensor:

@@ -292,3 +292,17 @@ def test_resume_loads_a_checkpoint_as_data_only(tmp_path):
     with pytest.raises(SpecError, match="not a usable e2eqp checkpoint"):
         run_training(load_spec(SPEC, ["train.iterations=1", "log.rollouts=0"]), tmp_path, resume=res.run_dir)
     assert not (tmp_path / "pwned").exists()
+
+
+def test_a_diverged_theta_is_a_skipped_step_and_then_training_diverged(tmp_path):
+    """lr = 1e6 without clipping makes the MPC's H non-finite after one step: every later step is
+    skipped ("non-finite QP data from θ", not an internal error) and the run ends with exit 1."""
+    r = subprocess.run(
+        [sys.executable, "-m", "e2eqp_cli", "train", str(ROOT / "tests" / "assets" / "di_mpc.yaml"), "--out", str(tmp_path),
+         "-q", "--set", "train.lr=1e6", "--set", "train.iterations=15", "--set", "train.grad_clip=null"],
+        capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "training diverged" in r.stderr and "internal error" not in r.stdout + r.stderr
+    rows = [json.loads(line) for line in next((tmp_path / "di_mpc").iterdir()).joinpath("metrics.jsonl").read_text().splitlines()]
+    skipped = [row for row in rows if "non-finite QP data from θ" in (row.get("skipped") or "")]
+    assert len(skipped) >= 5 and all(row["loss"] is None for row in skipped)
