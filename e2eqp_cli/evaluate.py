@@ -141,6 +141,13 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
                         f"frequencies and each plant carries one whole bank, so the fleet must be a multiple of {n_roll}; "
                         f"use {' or '.join(str(v) for v in (lo, hi) if v > 0)}")
     exp = build_experiment(ls)
+    if fleet:  # the spec's own eval.fleet was checked at load; a --fleet is checked here, before allocating
+        from e2eqp_cli.assemble import check_memory
+
+        try:
+            check_memory(spec, exp.plant, fleet=n)
+        except SpecError as exc:
+            raise SpecError(f"--fleet {n}: {exc}") from None
     trained = False
     if run is not None and not untrained:
         if not run.checkpoint.exists():

@@ -133,3 +133,14 @@ def test_the_readme_spec_and_every_sweep_point_build(tmp_path):
     assert check_sweep(ls) == [f"objective.over_plants.beta={v}" for v in (0.01, 0.1, 1, 10)]
     with pytest.raises(SpecError, match=r"sweep\.path .*no field `beta`"):
         load_spec(p, ["objective.over_plants=mean"])
+
+
+def test_eval_fleet_option_is_memory_checked_before_allocating(tmp_path):
+    """`eval --fleet 1e9` is refused with exit 2 and the estimate (not a crash while allocating)."""
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "e2eqp_cli", "eval", str(ROOT / "tests" / "assets" / "di_projection.yaml"),
+                        "--untrained", "--fleet", "1000000000", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert re.search(r"--fleet 1000000000: .*needs about [\d.e+]+ GiB, more than this machine's", r.stderr), r.stderr
+    assert time.perf_counter() - t0 < 30
