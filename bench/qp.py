@@ -74,25 +74,7 @@ def sparse_mpc(A, B, N, Q, R, x0, umax=1.0):
     return H, q, G, torch.full((2 * nU,), umax, dtype=f64), E, b
 
 
-def double_integrator(dt=0.1):
-    A = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=f64)
-    B = torch.tensor([[0.5 * dt * dt], [dt]], dtype=f64)
-    return A, B
-
-
-def six_state(dt=0.1):
-    g = torch.Generator().manual_seed(6)
-    K = torch.randn(3, 3, generator=g, dtype=f64)
-    K = -(K @ K.T + torch.eye(3, dtype=f64))
-    Ac = torch.zeros(6, 6, dtype=f64)
-    Ac[:3, 3:] = torch.eye(3, dtype=f64)
-    Ac[3:, :3] = K
-    Ac[3:, 3:] = -0.1 * torch.eye(3, dtype=f64)
-    A = torch.linalg.matrix_exp(Ac * dt)
-    B = torch.zeros(6, 2, dtype=f64)
-    B[3, 0] = B[5, 1] = dt
-    B[4, :] = 0.5 * dt
-    return A, B
+from qp_families import double_integrator, six_state  # noqa: E402 (the models, one home)
 
 
 def problems(M, seed=0):
