@@ -19,7 +19,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "qp"))
 from reference import batch_reference  # noqa: E402
 
-import e2eqp_cli.qp.layer as layer  # noqa: E402
 from e2eqp_cli.qp import SolverOptions, solve_qp  # noqa: E402
 
 CASES = [(20, 1e2), (20, 1e6), (60, 1e4), (60, 1e8), (100, 1e6), (30, 1e10)]
@@ -28,15 +27,6 @@ CASES = [(20, 1e2), (20, 1e6), (60, 1e4), (60, 1e8), (100, 1e6), (30, 1e10)]
 def main():
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    seen = {}
-    real = layer.bound_pdas
-
-    def counted(*a):
-        out = real(*a)
-        seen["general"], seen["iters"] = int((~out[4]).sum()), float(out[3].double().mean())
-        return out
-
-    layer.bound_pdas = counted
     g = torch.Generator().manual_seed(0)
     print("| n | cond(H) | to the general path, kernel / torch | mean iterations, kernel / torch "
           "| time ms, kernel / torch | max |z_k − z_t| | max rel err vs reference (8 members) |")
@@ -52,8 +42,11 @@ def main():
             opts = SolverOptions(kernel=enabled)
             solve_qp(H, q[:2], G, h, options=opts)  # warm-up (compile, memos)
             t = time.perf_counter()
-            z = solve_qp(H, q, G, h, options=opts)
-            row[enabled] = (z, seen["general"], seen["iters"], (time.perf_counter() - t) * 1e3)
+            z, info = solve_qp(H, q, G, h, options=opts, return_info=True)
+            ms = (time.perf_counter() - t) * 1e3
+            # the members the bound path handed to the general path, and the bound path's mean
+            # iterations (theirs included: they are the sum over both paths)
+            row[enabled] = (z, int(info.fallback.sum()), float(info.iterations.double().mean()), ms)
         zr, _ = batch_reference(H, q[:8], G, h)
         zk, zt = row[True][0], row[False][0]
         err = float(((zk[:8] - zr).norm(dim=1) / (1 + zr.norm(dim=1))).max())

@@ -33,25 +33,7 @@ from e2eqp_cli.policies.context import (  # noqa: E402,F401  (the construction s
     PredictionModel,
     disturbance_input_matrix,
 )
-
-
-@dataclass
-class QPData:
-    """One batch of QPs ``min ½zᵀHz + qᵀz s.t. Gz ≤ h, Ez = b``.
-
-    Shapes: H (n, n) or (M, n, n); q (M, n); G (m, n) or (M, m, n); h (m,) or (M, m);
-    E (p, n) or (M, p, n); b (p,) or (M, p). Absent constraints are None.
-    """
-
-    H: Tensor
-    q: Tensor
-    G: Tensor | None = None
-    h: Tensor | None = None
-    E: Tensor | None = None
-    b: Tensor | None = None
-
-    def as_args(self) -> tuple:
-        return (self.H, self.q, self.G, self.h, self.E, self.b)
+from e2eqp_cli.qp._checks import QPData  # noqa: E402,F401  (one batch of QPs: the solver's own class)
 
 
 @dataclass

@@ -23,12 +23,15 @@ v_j = w_i / c_j for the row j = c_j e_iᵀ that holds variable i.
 
 from __future__ import annotations
 
-import numpy as np
+from typing import NamedTuple
+
 import torch
 
-from e2eqp_cli.qp import _kernel
+from e2eqp_cli.qp._bound_factor import BoundFactor, SetFactor, _hmv
 from e2eqp_cli.qp._checks import QPData, _Memo
-from e2eqp_cli.qp.solver import bound_rows, owning_rows, residuals
+from e2eqp_cli.qp._result import Adjoint, PathResult
+from e2eqp_cli.qp._separable import bound_rows
+from e2eqp_cli.qp.solver import MAX_ITER, SOLVED, residuals, weakly_active
 
 
 class BoundStructure:
@@ -129,159 +132,6 @@ def bound_structure(d: QPData):
     return BoundStructure(d, gs, hf)
 
 
-def _hmv(H, x):
-    return x @ H if H.dim() == 2 else torch.matmul(H, x.unsqueeze(-1)).squeeze(-1)
-
-
-def _gather_sq(H, idx, valid):
-    """H[idx, idx] per member (H shared or batched), identity on padded slots."""
-    if H.dim() == 2:
-        P = H[idx.unsqueeze(-1), idx.unsqueeze(-2)]
-    else:
-        P = torch.gather(torch.gather(H, 1, idx.unsqueeze(-1).expand(-1, -1, H.shape[-1])), 2,
-                         idx.unsqueeze(-2).expand(-1, idx.shape[1], -1))
-    return _pad_identity(P, valid)
-
-
-def _pad_identity(P, valid):
-    P = P.masked_fill(~(valid.unsqueeze(-1) & valid.unsqueeze(-2)), 0.0)
-    P.diagonal(dim1=-2, dim2=-1).add_(~valid)
-    return P
-
-
-class SetFactor:
-    """Solves  z_A = zb_A,  H_FF z_F = r_F − H_FA zb_A  for members `rows` with set `held`.
-
-    A member with |F| ≤ |A| (or a batched H) factors the reduced |F|×|F| matrix H_FF; one with
-    |A| < |F| and a shared H factors the |A|×|A| Schur complement (H⁻¹)_AA instead:
-    z = H⁻¹r + (H⁻¹)_{:,A} ν with (H⁻¹)_AA ν = zb_A − (H⁻¹r)_A. Both kinds share one padded
-    batched factorization (size: the largest min(|A|, |F|); identity on padded slots), gathered
-    from the stacked pair X2 = [H, H⁻¹] with one index per member.
-    """
-
-    def __init__(self, H, Hinv, X2, held, rows):
-        self.H, self.Hinv, self.X2, self.held, self.rows = H, Hinv, X2, held, rows
-        k, n = held.shape
-        nh = held.sum(-1)
-        if Hinv is not None:
-            useA = 2 * nh < n
-            sel = held == useA.unsqueeze(-1)  # A for useA members, F for the others
-            cnt = torch.where(useA, nh, n - nh)
-            na = int(useA.sum())
-            self.anyA, self.anyF = na > 0, na < k
-        else:
-            useA, sel, cnt = None, ~held, n - nh
-            self.anyA, self.anyF = False, True
-        self.useA = useA
-        kk = int(cnt.max()) if k else 0
-        self.L = None
-        self.ok = torch.ones(k, dtype=torch.bool, device=held.device)
-        if kk == 0:
-            return
-        self.idx = idx = torch.argsort((~sel).to(torch.int8), dim=1, stable=True)[:, :kk]
-        valid = torch.arange(kk, device=held.device) < cnt.unsqueeze(-1)
-        if Hinv is not None:
-            # X2 is [H, H⁻¹] bordered by an identity block: padded slot p reads the dummy
-            # variable n + p, so the gathered matrix needs no masking
-            N = X2.shape[-1]
-            im = torch.where(valid, idx, torch.arange(n, n + kk, device=idx.device))
-            flat = im.unsqueeze(-1) * N + im.unsqueeze(-2)
-            flat += (useA.to(torch.long) * (N * N))[:, None, None]
-            P = X2.view(-1).take(flat)
-        else:
-            P = _gather_sq(H if H.dim() == 2 else H[rows], idx, valid)
-        self.L, info = torch.linalg.cholesky_ex(P)
-        self.ok = info == 0
-        self.vf = valid.to(P.dtype)
-
-    def take(self, keep):
-        """The factor restricted to the members `keep` (a bool mask over `rows`)."""
-        f = SetFactor.__new__(SetFactor)
-        f.H, f.Hinv, f.X2 = self.H, self.Hinv, self.X2
-        f.held, f.rows, f.ok = self.held[keep], self.rows[keep], self.ok[keep]
-        f.useA = None if self.useA is None else self.useA[keep]
-        f.anyA, f.anyF, f.L = self.anyA, self.anyF, self.L
-        if self.L is not None:
-            f.idx, f.vf, f.L = self.idx[keep], self.vf[keep], self.L[keep]
-        return f
-
-    def solve(self, r, zb):
-        """r, zb: (k, n) for the members `rows` (in that order)."""
-        held, Hinv = self.held, self.Hinv
-        if Hinv is None:
-            H = self.H if self.H.dim() == 2 else self.H[self.rows]
-            if self.L is None:
-                return zb.clone()
-            full = r - _hmv(H, zb)
-        else:
-            z0 = r @ Hinv if self.anyA or self.L is None else None
-            if self.L is None:
-                return torch.where(held, zb, z0)
-            if not self.anyA:
-                full = r - zb @ self.H
-            elif not self.anyF:
-                full = zb - z0
-            else:
-                full = torch.where(self.useA.unsqueeze(-1), zb - z0, r - zb @ self.H)
-        rhs = full.gather(1, self.idx) * self.vf
-        y = torch.cholesky_solve(rhs.unsqueeze(-1), self.L).squeeze(-1) * self.vf
-        s = torch.zeros_like(r).scatter_(1, self.idx, y)
-        if not self.anyA:
-            return torch.where(held, zb, s)
-        zA = torch.addmm(z0, s, Hinv)
-        if not self.anyF:
-            return torch.where(held, zb, zA)
-        return torch.where(held, zb, torch.where(self.useA.unsqueeze(-1), zA, s))
-
-
-class BoundFactor:
-    """The factors of the final sets, as a list of (members, SetFactor) from the iterations."""
-
-    weak_included = False  # whether the active rows returned with it hold the weakly active ones
-
-    def __init__(self, bs: BoundStructure, H, Hinv, X2, held, M):
-        self.bs, self.H, self.Hinv, self.X2, self.held, self.M = bs, H, Hinv, X2, held, M
-        self.pieces = []
-
-    def solve(self, r, zb):
-        if len(self.pieces) == 1 and self.pieces[0][0].numel() == self.M:
-            return self.pieces[0][1].solve(r, zb)
-        z = torch.full_like(r, float("nan"))
-        for rows, f in self.pieces:
-            z[rows] = f.solve(r[rows], zb[rows])
-        return z
-
-    def refactor(self, held):
-        """Re-factor the members whose set differs from `held` (weakly active rows added)."""
-        diff = (held != self.held).any(-1)
-        if bool(diff.any()):
-            idx = torch.nonzero(diff).squeeze(1)
-            keep = []
-            for rows, f in self.pieces:
-                k = ~diff[rows]
-                if bool(k.all()):
-                    keep.append((rows, f))
-                elif bool(k.any()):
-                    keep.append((rows[k], f.take(k)))
-            keep.append((idx, SetFactor(self.H, self.Hinv, self.X2, held[idx], idx)))
-            self.pieces, self.held = keep, held
-
-    def adjoint(self, gz, active, lam):
-        """[u; v] for the KKT system on the row set `active` (M, m); λ (M, m) picks the row of
-        a variable held by two rows (`solver.owning_rows`)."""
-        bs = self.bs
-        n = gz.shape[1]
-        a_lo, a_hi = bs.vars_from_rows(active, n)
-        held = a_lo | a_hi
-        self.refactor(held)
-        u = self.solve(gz * ~held, torch.zeros_like(gz))
-        u = torch.nan_to_num(u, nan=0.0)  # members not on this path are overwritten
-        w = gz - _hmv(self.H, u)
-        own = owning_rows(active, lam, bs.col, bs.up, n)
-        v = own * w.index_select(1, bs.col) / bs.coef
-        return u, v
-
-
 def _cold_start(H, q, Hinv, W, Lmax, lo, hi, steps, a_lo=None, a_hi=None):
     """A guess of the active set: FISTA (projected gradient with Nesterov momentum, step 1/λ_max(H))
     from the clamped unconstrained minimizer; a variable is held where the iterate sits on a
@@ -321,29 +171,26 @@ def _step(H, Hinv, X2, al, ah, work, parts, noise):
     return sf, zw, n_lo, n_hi, stop
 
 
-_NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
+class BoundResult(NamedTuple):
+    """The bound-only path's answer (torch or compiled)."""
+
+    z: torch.Tensor  # (M, n)
+    lam: torch.Tensor  # (M, m)
+    active: torch.Tensor  # (M, m) bool (weakly active rows included when fac.weak_included)
+    iters: torch.Tensor  # (M,) long
+    ok: torch.Tensor  # (M,) bool: verified
+    fac: BoundFactor  # the final sets' factors, for the adjoint
+    residuals: tuple  # (pres, dres) of (z, λ)
 
 
-def bound_pdas(d: QPData, bs: BoundStructure, warm, opts):
-    """Returns z, lam (M, m), active rows (M, m), iterations (M,), verified (M,), BoundFactor and
-    the residuals (pres, dres) of (z, lam). `opts`: a SolverOptions (tol, active_set_iter,
-    kernel, kernel_steps, kernel_pdas_iter, fista_steps, warm_fista)."""
-    tol, max_iter = opts.tol, opts.active_set_iter
-    if (opts.kernel and _kernel.HAVE_NUMBA and bs.Hinv is not None and d.q.device.type == "cpu"
-            and d.q.dtype in _NP_DTYPE and _kernel.ready(_NP_DTYPE[d.q.dtype])):
-        return _bound_kernel(d, bs, warm, opts)
+def _initial_sets(d: QPData, bs: BoundStructure, warm, opts, parts, pack, noise):
+    """The first sets (a_lo, a_hi) (M, n): the warm start's, or FISTA's guess from it or from
+    scratch; and `first`, the warm guess's step when it already settled every working member."""
     M, n = d.M, d.n
-    H, q = d.H, d.q
-    dt, dev = q.dtype, q.device
+    H, q, dev = d.H, d.q, d.q.device
     lo, hi = bs.lo, bs.hi
-    noise = 100 * torch.finfo(dt).eps
-    lo_s, hi_s = bs.lo_s, bs.hi_s
     Hinv, X2 = bs.Hinv, bs.X2
-    qmax = q.abs().amax(-1, keepdim=True)
-    # per-member data of the members still iterating, compacted together
     full_m, work = bs.full_m, bs.work
-    parts = (q, lo, hi, lo_s, hi_s, qmax.expand(-1, n))
-    pack = None if full_m else torch.stack(parts, 1)[work]  # stacked when the loop compacts
     first = None  # the first step's result when it was taken on the warm guess
     if warm is not None:
         a_lo, a_hi = bs.vars_from_rows(warm, n)
@@ -366,6 +213,77 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, opts):
     else:
         a_lo = torch.zeros(M, n, dtype=torch.bool, device=dev)
         a_hi = torch.zeros_like(a_lo)
+    return a_lo, a_hi, first
+
+
+def _iterate(H, Hinv, X2, q, a_lo, a_hi, work, parts, pack, first, fac, max_iter, noise):
+    """The active-set iteration of the members `work` from (a_lo, a_hi), updated in place to the
+    final sets; the finished members' factors go to `fac`. Returns z, iterations, converged."""
+    M, dev = q.shape[0], q.device
+    if pack is None:
+        pack = torch.stack(parts, 1)
+    al, ah = a_lo[work], a_hi[work]
+    z = torch.zeros_like(q)
+    iters = torch.zeros(M, dtype=torch.long, device=dev)
+    conv = torch.zeros(M, dtype=torch.bool, device=dev)
+    done = torch.zeros(work.numel(), dtype=torch.bool, device=dev)  # of the current work list
+    sf = None
+    its = 0
+    for its in range(1, (max_iter if work.numel() else 0) + 1):
+        if first is not None:  # the warm guess's step, already taken
+            sf, zw, n_lo, n_hi, stop = first
+            first = None
+        else:
+            sf, zw, n_lo, n_hi, stop = _step(H, Hinv, X2, al, ah, work, pack.unbind(1), noise)
+        done = done | stop
+        nd = int(done.sum())
+        if nd == work.numel():
+            z[work] = zw
+            break
+        # members that stopped keep their set (their solve is repeated, not re-decided)
+        ah = torch.where(done.unsqueeze(-1), ah, n_hi)
+        al = torch.where(done.unsqueeze(-1), al, n_lo)
+        if 2 * nd >= work.numel():
+            # compact: the finished members leave with their factor
+            fin = torch.nonzero(done).squeeze(1)
+            z[work[fin]] = zw[fin]
+            conv[work[fin]] = True
+            iters[work] = its
+            fac.pieces.append((work[fin], sf.take(done)))
+            a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
+            keep = ~done
+            work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
+            # the remaining members' solve and factor (read after the loop when this was
+            # its last iteration)
+            zw, sf = zw[keep], sf.take(keep)
+    if sf is not None:
+        z[work] = zw
+        conv[work] = done
+        iters[work] = its
+        a_lo[work], a_hi[work] = al, ah
+        # every finished member of this list kept its set since it finished: sf is its factor
+        # (members that did not finish are unverified and go to the general path)
+        fac.pieces.append((work, sf))
+    return z, iters, conv
+
+
+def bound_pdas(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
+    """The torch bound-only active-set iteration (a `BoundResult`). `opts`: a SolverOptions (tol,
+    active_set_iter, fista_steps, warm_fista)."""
+    tol, max_iter = opts.tol, opts.active_set_iter
+    M, n = d.M, d.n
+    H, q = d.H, d.q
+    dt, dev = q.dtype, q.device
+    lo, hi = bs.lo, bs.hi
+    noise = 100 * torch.finfo(dt).eps
+    lo_s, hi_s = bs.lo_s, bs.hi_s
+    Hinv, X2 = bs.Hinv, bs.X2
+    qmax = q.abs().amax(-1, keepdim=True)
+    # per-member data of the members still iterating, compacted together
+    full_m, work = bs.full_m, bs.work
+    parts = (q, lo, hi, lo_s, hi_s, qmax.expand(-1, n))
+    pack = None if full_m else torch.stack(parts, 1)[work]  # stacked when the loop compacts
+    a_lo, a_hi, first = _initial_sets(d, bs, warm, opts, parts, pack, noise)
     fac = BoundFactor(bs, H, Hinv, X2, a_lo | a_hi, M)
     if first is not None and full_m:
         # the warm guess held for every member: one step, its factor is the final one
@@ -373,50 +291,8 @@ def bound_pdas(d: QPData, bs: BoundStructure, warm, opts):
         iters = torch.ones(M, dtype=torch.long, device=dev)
         conv = torch.ones(M, dtype=torch.bool, device=dev)
     else:
-        if pack is None:
-            pack = torch.stack(parts, 1)
-        al, ah = a_lo[work], a_hi[work]
-        z = torch.zeros_like(q)
-        iters = torch.zeros(M, dtype=torch.long, device=dev)
-        conv = torch.zeros(M, dtype=torch.bool, device=dev)
-        done = torch.zeros(work.numel(), dtype=torch.bool, device=dev)  # of the current work list
-        sf = None
-        its = 0
-        for its in range(1, (max_iter if work.numel() else 0) + 1):
-            if first is not None:  # the warm guess's step, already taken
-                sf, zw, n_lo, n_hi, stop = first
-                first = None
-            else:
-                sf, zw, n_lo, n_hi, stop = _step(H, Hinv, X2, al, ah, work, pack.unbind(1), noise)
-            done = done | stop
-            nd = int(done.sum())
-            if nd == work.numel():
-                z[work] = zw
-                break
-            # members that stopped keep their set (their solve is repeated, not re-decided)
-            ah = torch.where(done.unsqueeze(-1), ah, n_hi)
-            al = torch.where(done.unsqueeze(-1), al, n_lo)
-            if 2 * nd >= work.numel():
-                # compact: the finished members leave with their factor
-                fin = torch.nonzero(done).squeeze(1)
-                z[work[fin]] = zw[fin]
-                conv[work[fin]] = True
-                iters[work] = its
-                fac.pieces.append((work[fin], sf.take(done)))
-                a_lo[work[fin]], a_hi[work[fin]] = al[fin], ah[fin]
-                keep = ~done
-                work, pack, al, ah, done = work[keep], pack[keep], al[keep], ah[keep], done[keep]
-                # the remaining members' solve and factor (read after the loop when this was
-                # its last iteration)
-                zw, sf = zw[keep], sf.take(keep)
-        if sf is not None:
-            z[work] = zw
-            conv[work] = done
-            iters[work] = its
-            a_lo[work], a_hi[work] = al, ah
-            # every finished member of this list kept its set since it finished: sf is its factor
-            # (members that did not finish are unverified and go to the general path)
-            fac.pieces.append((work, sf))
+        z, iters, conv = _iterate(H, Hinv, X2, q, a_lo, a_hi, work, parts, pack, first, fac,
+                                  max_iter, noise)
     held = a_lo | a_hi
     fac.held = held
     if fac.pieces:
@@ -438,74 +314,35 @@ def _verify(d: QPData, bs: BoundStructure, z, a_lo, a_hi, iters, conv, fac, tol)
     lam = lam.clamp(min=0)
     pres, dres = residuals(d, z, lam, z.new_zeros(M, 0))
     ok = conv & bs.eligible & sign_ok & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
-    return z, lam, active, iters, ok, fac, (pres, dres)
+    return BoundResult(z, lam, active, iters, ok, fac, (pres, dres))
 
 
-class KernelFactor(BoundFactor):
-    """The per-member factors written by the compiled kernel (`_kernel`), same interface."""
-
-    def __init__(self, bs: BoundStructure, H, Hn, Hinvn, held, useA, kk, idx, L, M):
-        super().__init__(bs, H, bs.Hinv, bs.X2, held, M)
-        self.useA, self.kk, self.idx, self.L = useA, kk, idx, L
-        self.Hn, self.Hinvn = Hn, Hinvn  # numpy views of H and H⁻¹
-
-    def solve(self, r, zb):
-        out = torch.empty(r.shape, dtype=r.dtype, device="cpu")
-        _kernel.solve_sets(self.Hn, self.Hinvn, self.held.contiguous().numpy(), self.useA.numpy(),
-                           self.kk.numpy(), self.idx.numpy(), self.L.numpy(),
-                           r.detach().contiguous().numpy(), zb.detach().contiguous().numpy(),
-                           out.numpy())
-        return out
-
-    def refactor(self, held):
-        diff = (held != self.held).any(-1)
-        if bool(diff.any()):
-            held = held.contiguous()
-            rows = torch.nonzero(diff).squeeze(1)
-            _kernel.refactor(self.Hn, self.Hinvn, held.numpy(), rows.numpy(), self.useA.numpy(),
-                             self.kk.numpy(), self.idx.numpy(), self.L.numpy())
-            self.held = held
+def bound_path_result(d: QPData, r: BoundResult, tol) -> PathResult:
+    """A BoundResult as a PathResult (weakly active rows added; unverified: MAX_ITER)."""
+    active = r.active
+    if not r.fac.weak_included:
+        active = active | weakly_active(d, r.z, tol)
+    status = torch.where(r.ok, SOLVED, MAX_ITER)
+    return PathResult(r.z, r.lam, r.z.new_zeros(d.M, 0), active, r.iters, status, r.residuals, r.fac)
 
 
-def _bound_kernel(d: QPData, bs: BoundStructure, warm, opts):
-    """bound_pdas through the compiled kernel (CPU, shared positive-definite H): PDAS for
-    opts.kernel_pdas_iter iterations, then the monotone primal active-set method
-    (opts.kernel_steps set solves at most, default 3n + 20) for members PDAS did not settle;
-    members neither settles take the general path."""
-    M, n = d.M, d.n
-    tol = opts.tol
-    pas_iter = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
-    dt = d.q.dtype
-    k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
-    cpu = torch.device("cpu")  # explicit: a default-device context must not move the buffers
-    z = torch.empty(M, n, dtype=dt, device=cpu)
-    a_lo = torch.empty(M, n, dtype=torch.bool, device=cpu)
-    a_hi = torch.empty(M, n, dtype=torch.bool, device=cpu)
-    iters = torch.zeros(M, dtype=torch.long, device=cpu)
-    conv = torch.zeros(M, dtype=torch.bool, device=cpu)
-    useA = torch.zeros(M, dtype=torch.bool, device=cpu)
-    kk = torch.zeros(M, dtype=torch.long, device=cpu)
-    idx = torch.zeros(M, k, dtype=torch.long, device=cpu)
-    L = torch.zeros(M, k, k, dtype=dt, device=cpu)
-    if warm is not None:
-        wlo, whi = (x.contiguous().numpy() for x in bs.vars_from_rows(warm, n))
-    else:
-        wlo = whi = np.zeros((1, 1), dtype=np.bool_)
-    np_ = lambda x: x.detach().contiguous().numpy()
-    Hn, Hinvn, qn, eln = np_(d.H), np_(bs.Hinv), np_(d.q), np_(bs.eligible)
-    _kernel.bound_forward(Hn, Hinvn, qn, np_(bs.lo), np_(bs.hi),
-                          np_(bs.lo_s), np_(bs.hi_s), eln, wlo, whi, warm is not None,
-                          100 * torch.finfo(dt).eps, opts.kernel_pdas_iter, pas_iter, z.numpy(),
-                          a_lo.numpy(), a_hi.numpy(),
-                          iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
-    fac = KernelFactor(bs, d.H, Hn, Hinvn, a_lo | a_hi, useA, kk, idx, L, M)
-    mr = bs.col.shape[0]
-    lam = torch.empty(M, mr, dtype=dt, device=cpu)
-    active = torch.empty(M, mr, dtype=torch.bool, device=cpu)
-    pres, dres = torch.empty(M, dtype=dt, device=cpu), torch.empty(M, dtype=dt, device=cpu)
-    ok = torch.empty(M, dtype=torch.bool, device=cpu)
-    _kernel.bound_verify(Hn, qn, z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
-                         np_(bs.coef), np_(d.h), eln, conv.numpy(), tol, lam.numpy(),
-                         active.numpy(), pres.numpy(), dres.numpy(), ok.numpy())
-    fac.weak_included = True  # `active` already holds the weakly active rows
-    return z, lam, active, iters, ok, fac, (pres, dres)
+class BoundTorchPath:
+    """Bound-only G (shared), positive-definite H (shared or batched), no E: the torch iteration
+    (any device). Unverified members fall back to the general path."""
+
+    name = "bounds-torch"
+    fallback = True
+
+    @staticmethod
+    def detect(d: QPData, opts):
+        """A BoundStructure, else None."""
+        return bound_structure(d) if opts.bounds_fast_path else None
+
+    @staticmethod
+    def forward(d: QPData, bs: BoundStructure, opts, warm) -> PathResult:
+        return bound_path_result(d, bound_pdas(d, bs, warm, opts), opts.tol)
+
+    @staticmethod
+    def adjoint(fac: BoundFactor, gz, active, lam) -> Adjoint:
+        u, v = fac.adjoint(gz, active, lam)
+        return Adjoint(u, v, torch.ones(gz.shape[0], dtype=torch.bool, device=gz.device))

@@ -13,14 +13,24 @@ from e2eqp_cli.errors import ShapeError
 
 @dataclass
 class QPData:
-    """A validated batch of QPs. Shared (unbatched) matrices keep their 2-D shape."""
+    """One batch of QPs ``min ½zᵀHz + qᵀz s.t. Gz ≤ h, Ez = b`` (a policy's `build` returns one;
+    `validate` returns the checked one the solver works on).
 
-    H: torch.Tensor  # (n, n) or (M, n, n)
-    q: torch.Tensor  # (M, n)
-    G: torch.Tensor | None  # (m, n) or (M, m, n)
-    h: torch.Tensor | None  # (M, m)
-    E: torch.Tensor | None  # (p, n) or (M, p, n)
-    b: torch.Tensor | None  # (M, p)
+    Shapes: H (n, n) or (M, n, n); q (M, n); G (m, n) or (M, m, n); h (m,) or (M, m);
+    E (p, n) or (M, p, n); b (p,) or (M, p). Absent constraints are None. Shared (unbatched)
+    matrices keep their 2-D shape; after `validate`, h and b are (M, ·).
+    """
+
+    H: torch.Tensor
+    q: torch.Tensor
+    G: torch.Tensor | None = None
+    h: torch.Tensor | None = None
+    E: torch.Tensor | None = None
+    b: torch.Tensor | None = None
+
+    def as_args(self) -> tuple:
+        """(H, q, G, h, E, b), the positional arguments of `solve_qp`."""
+        return (self.H, self.q, self.G, self.h, self.E, self.b)
 
     @property
     def M(self) -> int:

@@ -13,13 +13,17 @@ The backward pass reuses each member's final QR factors: no refactorization.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
+from e2eqp_cli.qp import _dual_adjoint as KA
 from e2eqp_cli.qp import _dual_kernel as K
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData
-from e2eqp_cli.qp.solver import residuals
+from e2eqp_cli.qp._result import Adjoint, PathResult
+from e2eqp_cli.qp.solver import MAX_ITER, SOLVED, residuals
 
 _NP = {torch.float64: np.float64, torch.float32: np.float32}
 _READY: dict = {}
@@ -112,20 +116,35 @@ class DualFactor:
         args = (f.Ct, f.cn, self.m, f.Linv, self.Qs, self.Rs, self.acts, self.sgns, self.kk, extra,
                 g, u, v, self.eps)
         if threads > 1 and M >= 2 * threads:
-            K.adjoint_parallel(*args, threads)
+            KA.adjoint_parallel(*args, threads)
         else:
-            K.adjoint(*args)
+            KA.adjoint(*args)
         return torch.from_numpy(u), torch.from_numpy(v)
 
 
-def dual_forward(d: QPData, warm, tol: float, max_steps: int, threads: int = 1):
-    """Returns None when H is not positive definite, else z, lam (M, m), nu (M, p), active
-    (M, m, weakly active rows included), iterations (M,: 1 + add/drop steps), verified (M,), the kernel status (M,),
-    the DualFactor and the residuals (pres, dres)."""
+class DualResult(NamedTuple):
+    """The compiled dual method's answer for every member."""
+
+    z: torch.Tensor  # (M, n)
+    lam: torch.Tensor  # (M, m)
+    nu: torch.Tensor  # (M, p)
+    active: torch.Tensor  # (M, m) bool, weakly active rows included
+    iters: torch.Tensor  # (M,) long: 1 + add/drop steps
+    ok: torch.Tensor  # (M,) bool: verified
+    kernel_status: torch.Tensor  # (M,) long: the kernel's OK / ITER / INFEASIBLE / DEGENERATE
+    fac: DualFactor  # the final QR factors, for the adjoint
+    residuals: tuple  # (pres, dres) of (z, λ, ν)
+
+
+def factor_for(d: QPData):
+    """The (memoized) factor of the batch's shared H, G, E, or None when H is not positive definite."""
+    f = _CACHE.get(d.H, d.G, d.E, _NP[d.q.dtype])
+    return f if f.ok else None
+
+
+def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
+    """Every member through the compiled dual method from the factor `f` (see `factor_for`)."""
     npd = _NP[d.q.dtype]
-    f = _CACHE.get(d.H, d.G, d.E, npd)
-    if not f.ok:
-        return None
     M, n, m, p = d.M, d.n, d.m, d.p
     q = np.ascontiguousarray(d.q.detach().numpy())
     parts = [x.detach() for x in (d.h, d.b) if x is not None]
@@ -162,7 +181,44 @@ def dual_forward(d: QPData, warm, tol: float, max_steps: int, threads: int = 1):
         active = active | ((zt @ d.G.detach().T - d.h) >= -10 * tol * (1 + d.h.abs()))
     fac = DualFactor(f, m, p, Qs, Rs, acts, sgns, kk, eps)
     # iterations as the other paths count them: the solve on the first set, then one per step
-    return zt, lam_t, nu_t, active, torch.from_numpy(steps) + 1, ok, st, fac, (pres, dres)
+    return DualResult(zt, lam_t, nu_t, active, torch.from_numpy(steps) + 1, ok, st, fac, (pres, dres))
+
+
+class DualState(NamedTuple):
+    fac: DualFactor
+    threads: int
+
+
+class DualKernelPath:
+    """General constraints with H, G and E all shared and H positive definite, on CPU in
+    float32/64, kernels on: the compiled Goldfarb–Idnani method. Unverified, infeasible or
+    degenerate members fall back to the general torch path (which decides their status)."""
+
+    name = "dual-kernel"
+    fallback = True
+
+    @staticmethod
+    def detect(d: QPData, opts):
+        """The factor of H (and C = [G; E]L⁻ᵀ), else None."""
+        return factor_for(d) if applies(d, opts.kernel) else None
+
+    @staticmethod
+    def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
+        r = dual_forward(d, f, warm, opts.tol, _steps(d, opts), opts.thread_count())
+        status = torch.where(r.ok, SOLVED, MAX_ITER)
+        return PathResult(r.z, r.lam, r.nu, r.active, r.iters, status, r.residuals,
+                          DualState(r.fac, opts.thread_count()))
+
+    @staticmethod
+    def adjoint(st: DualState, gz, active, lam) -> Adjoint:
+        u, v = st.fac.adjoint(gz, active, st.threads)
+        return Adjoint(u, v, torch.ones(gz.shape[0], dtype=torch.bool, device=gz.device))
+
+
+def _steps(d: QPData, opts) -> int:
+    """Add and drop steps of the compiled dual active-set method before a member is handed to
+    the torch path (default: each row may enter about three times)."""
+    return opts.kernel_steps if opts.kernel_steps is not None else 3 * (d.m + d.p) + 20
 
 
 def _smoke(dt) -> bool:
@@ -182,7 +238,7 @@ def _smoke(dt) -> bool:
     eps = float(np.finfo(dt).eps)
     K.solve(f.Ct, f.cn, 1, 1, f.Linv, q, hh, w, False, 50, eps, Qs, Rs, acts, sgns, kk, z, lam, status, steps)
     u, v = np.empty((M, n), dtype=dt), np.empty((M, 2), dtype=dt)
-    K.adjoint(f.Ct, f.cn, 1, f.Linv, Qs, Rs, acts, sgns, kk, np.ones((M, 1), dtype=np.bool_),
+    KA.adjoint(f.Ct, f.cn, 1, f.Linv, Qs, Rs, acts, sgns, kk, np.ones((M, 1), dtype=np.bool_),
               np.ones((M, n), dtype=dt), u, v, eps)
     good = (status[0] == K.OK and abs(z[0, 0] - 1) < 1e-5 and abs(z[0, 1] - 0.5) < 1e-5
             and abs(lam[0, 0] - 2) < 1e-4 and abs(lam[0, 1] + 1) < 1e-4 and np.abs(u).max() < 1e-5)

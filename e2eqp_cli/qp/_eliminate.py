@@ -29,6 +29,8 @@ bounded): eliminating through touched columns moved the objective by 3e-6 relati
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
@@ -131,7 +133,17 @@ def _pd(A) -> bool:
     return bool((torch.linalg.cholesky_ex(A.detach())[1] == 0).all())
 
 
-def reduce(plan: Plan, H, q, G, h, b):
+class Reduced(NamedTuple):
+    """The equality-free QP in y and the particular solution v = Y b (z = Z y + v)."""
+
+    H: torch.Tensor  # (n−p, n−p) or (M, ·, ·)
+    q: torch.Tensor  # (M, n−p)
+    G: torch.Tensor | None  # (m, n−p) or (M, m, n−p)
+    h: torch.Tensor | None  # (M, m)
+    v: torch.Tensor  # (M, n)
+
+
+def reduce(plan: Plan, H, q, G, h, b) -> Reduced | None:
     """The equality-free QP in y (see the module docstring); b and h as (M, ·). None when H_y
     is not positive definite (H singular on the null space of E: the reduced problem would have
     a family of solutions, the full KKT system picks one), so the caller takes the general path."""
@@ -145,12 +157,12 @@ def reduce(plan: Plan, H, q, G, h, b):
     v = b @ plan.Y.T  # (M, n): the particular solution Y b
     qy = (q + mv(H, v)) @ Z
     if G is None:
-        return Hy, qy, None, None, v
+        return Reduced(Hy, qy, None, None, v)
     if G.dim() == 2 and not _needs_grad(G) and not Z.requires_grad:
         Gy = plan.gy.get(G, lambda Gd: Gd @ Z)
     else:
         Gy = G @ Z
-    return Hy, qy, Gy, h - mv(G, v), v
+    return Reduced(Hy, qy, Gy, h - mv(G, v), v)
 
 
 def _needs_grad(x) -> bool:

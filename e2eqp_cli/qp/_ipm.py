@@ -8,6 +8,8 @@ E K⁻¹Eᵀ) and reused for the predictor and the corrector.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from e2eqp_cli.qp._checks import QPData
@@ -32,8 +34,17 @@ def _max_step(x, dx):
     return ratio.amin(-1).clamp(max=1.0) if x.shape[-1] else x.new_ones(x.shape[0])
 
 
-def ipm(d: QPData, tol: float, max_iter: int):
-    """Solve every member; returns z, lam, s, nu, status (M,), iterations (M,)."""
+class IPMResult(NamedTuple):
+    z: torch.Tensor  # (M, n)
+    lam: torch.Tensor  # (M, m)
+    s: torch.Tensor  # (M, m) slacks h − Gz
+    nu: torch.Tensor  # (M, p)
+    status: torch.Tensor  # (M,) long
+    iters: torch.Tensor  # (M,) long
+
+
+def ipm(d: QPData, tol: float, max_iter: int) -> IPMResult:
+    """Solve every member (see `IPMResult`)."""
     M, n, m, p = d.M, d.n, d.m, d.p
     dt, dev = d.q.dtype, d.q.device
     H, q, G, h, E, b = d.H, d.q, d.G, d.h, d.E, d.b
@@ -185,4 +196,4 @@ def ipm(d: QPData, tol: float, max_iter: int):
         lam = (lam + alpha * dl).clamp(min=torch.finfo(dt).tiny)
         if dnu is not None:
             nu = nu + alpha * dnu
-    return z, lam, s, nu, status, iters
+    return IPMResult(z, lam, s, nu, status, iters)

@@ -5,189 +5,62 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _dual, _eliminate
-from e2eqp_cli.qp._bounds import bound_pdas, bound_structure
+from e2eqp_cli.qp import _eliminate
 from e2eqp_cli.qp._checks import QPData, validate
-from e2eqp_cli.qp._ipm import ipm
+from e2eqp_cli.qp._general import GeneralPath
 from e2eqp_cli.qp.options import SolverOptions
+from e2eqp_cli.qp.paths import choose
 from e2eqp_cli.qp.solver import (
     DUAL_INFEASIBLE,
     MAX_ITER,
     PRIMAL_INFEASIBLE,
     SOLVED,
-    ActiveSetKKT,
     QPInfo,
-    h_is_pd,
-    mv,
-    one_of_opposite_rows,
-    owning_rows,
-    pdas,
     residuals,
-    separable_solve,
-    separable_structure,
-    stack_constraints,
 )
 
 
 class _State:
-    """What the backward pass needs from the forward pass."""
+    """What the backward pass needs from the forward pass: the batch, the final (z, λ, ν, active
+    set), the path and its state, and the members handed to the general path (idx, its state)."""
 
-    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "kkt", "rho", "sep", "bfac", "dfac", "rest",
-                 "threads")
-
-
-def _weakly_active(d: QPData, z, tol):
-    return (mv(d.G, z) - d.h) >= -10 * tol * (1 + d.h.abs())
-
-
-def _general(d: QPData, opts: SolverOptions, warm):
-    """PDAS on the (m+p) Schur complement, IPM fallback and polish. Returns
-    z, lam, nu, active, iters, status, kkt (None when the backward must rebuild it), rho."""
-    M, m = d.M, d.m
-    dev = d.q.device
-    tol, max_iter = opts.tol, opts.max_iter
-    pd = h_is_pd(d.H)
-    rho = 0.0 if bool(pd.all()) else 1.0
-    a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
-    z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, opts.active_set_iter)
-    status = torch.where(ok, SOLVED, MAX_ITER)
-    fresh_kkt = kkt
-    if not bool(ok.all()):
-        idx = torch.nonzero(~ok).squeeze(1)
-        sub = d.subset(idx)
-        z2, lam2, s2, nu2, st2, it2 = ipm(sub, tol, max_iter)
-        if m:
-            a2 = lam2 > s2
-            zp, lp, npol, ap, itp, okp, _ = pdas(sub, a2, rho, tol, opts.polish_iter)
-            okp = okp & (st2 != PRIMAL_INFEASIBLE) & (st2 != DUAL_INFEASIBLE)
-        else:
-            okp = torch.zeros_like(idx, dtype=torch.bool)
-            zp, lp, npol, ap, itp = z2, lam2, nu2, lam2 > s2, it2 * 0
-        k = okp[:, None]
-        z[idx] = torch.where(k, zp, z2)
-        lam[idx] = torch.where(k, lp, lam2)
-        nu[idx] = torch.where(k, npol, nu2)
-        active[idx] = torch.where(k, ap, lam2 > s2)
-        status[idx] = torch.where(okp, SOLVED, st2)
-        iters[idx] = iters[idx] + it2 + itp
-        fresh_kkt = None
-    if m:
-        active = active | _weakly_active(d, z, tol)
-    if fresh_kkt is not None and m and not bool((fresh_kkt.mask[:, :m] == active).all()):
-        fresh_kkt = None
-    return z, lam, nu, active, iters, status, fresh_kkt, rho
+    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "path", "state", "rest")
 
 
 def _forward(d: QPData, opts: SolverOptions, warm):
-    M = d.M
-    dev, dt = d.q.device, d.q.dtype
-    if dt != torch.float64 and opts.tol < 1e-5:
+    """One path for the batch (`paths.choose`), its unverified members through the general path."""
+    if d.q.dtype != torch.float64 and opts.tol < 1e-5:
         opts = opts.replace(tol=1e-5)
-    tol = opts.tol
-    st = _State()
-    st.d, st.sep, st.kkt, st.bfac, st.rest, st.rho = d, None, None, None, None, 0.0
-    st.dfac = None
-    pres_dres = None
-
-    sep = separable_structure(d)
-    bs = bound_structure(d) if sep is None and opts.bounds_fast_path else None
-    if sep is not None:
-        z, lam, active, status = separable_solve(d, sep, tol)
-        nu = z.new_zeros(M, 0)
-        iters = torch.ones(M, dtype=torch.long, device=dev)
-        st.sep = sep
-    elif bs is not None:
-        # bounds on variables only: primal active set on the n×n masked system
-        z, lam, active, iters, ok, bfac, res = bound_pdas(d, bs, warm, opts)
-        nu = z.new_zeros(M, 0)
-        if not bfac.weak_included:
-            active = active | _weakly_active(d, z, tol)
-        status = torch.where(ok, SOLVED, MAX_ITER)
-        st.bfac = bfac
-        if bool(ok.all()):
-            pres_dres = res  # residuals of the answer, computed by the verification
-        else:
-            idx = torch.nonzero(~ok).squeeze(1)
+    path, structure = choose(d, opts)
+    r = path.forward(d, structure, opts, warm)
+    z, lam, nu, active, iters, status = r.z, r.lam, r.nu, r.active, r.iters, r.status
+    res, rest, fallback = r.residuals, None, None
+    if path.fallback:
+        fallback = status != SOLVED
+        if bool(fallback.any()):  # unverified, infeasible or degenerate: the torch path decides
+            idx = torch.nonzero(fallback).squeeze(1)
             sub = d.subset(idx)
-            z2, lam2, _, act2, it2, st2, kkt2, rho2 = _general(sub, opts, None if warm is None else warm[idx])
-            z[idx], lam[idx], active[idx], status[idx] = z2, lam2, act2, st2
-            iters[idx] = iters[idx] + it2
-            st.rest = (idx, sub, kkt2, rho2)
-    else:
-        dual = (_dual.dual_forward(d, warm, tol, _dual_steps(d, opts), opts.thread_count())
-                if _dual.applies(d, opts.kernel) else None)
-        if dual is not None:
-            z, lam, nu, active, iters, ok, _, st.dfac, res = dual
-            status = torch.where(ok, SOLVED, MAX_ITER)
-            if bool(ok.all()):
-                pres_dres = res
-            else:  # unverified, infeasible or degenerate members: the torch path decides
-                idx = torch.nonzero(~ok).squeeze(1)
-                sub = d.subset(idx)
-                z2, lam2, nu2, act2, it2, st2, kkt2, rho2 = _general(sub, opts, None if warm is None else warm[idx])
-                z[idx], lam[idx], nu[idx], active[idx], status[idx] = z2, lam2, nu2, act2, st2
-                iters[idx] = iters[idx] + it2
-                st.rest = (idx, sub, kkt2, rho2)
-        else:
-            z, lam, nu, active, iters, status, st.kkt, st.rho = _general(d, opts, warm)
-    pres, dres = residuals(d, z, lam, nu) if pres_dres is None else pres_dres
-    info = QPInfo(status, iters, pres, dres, lam, nu, active)
+            g = GeneralPath.forward(sub, None, opts, None if warm is None else warm[idx])
+            z[idx], lam[idx], nu[idx], active[idx], status[idx] = g.z, g.lam, g.nu, g.active, g.status
+            iters[idx] = iters[idx] + g.iters
+            rest, res = (idx, g.state), None
+    pres, dres = residuals(d, z, lam, nu) if res is None else res
+    info = QPInfo(status, iters, pres, dres, lam, nu, active, path.name, fallback)
+    st = _State()
+    st.d, st.path, st.state, st.rest = d, path, r.state, rest
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
-    st.threads = opts.thread_count()
     return z, info, st
 
 
-def _dual_steps(d: QPData, opts: SolverOptions) -> int:
-    """Add and drop steps of the compiled dual active-set method before a member is handed to
-    the torch path (default: each row may enter about three times)."""
-    return opts.kernel_steps if opts.kernel_steps is not None else 3 * (d.m + d.p) + 20
-
-
-def _general_adjoint(d: QPData, kkt, active, rho, gz, lam):
-    C, dvec = stack_constraints(d)
-    held = one_of_opposite_rows(d.G, active, lam)
-    if held is not active:
-        active, kkt = held, None
-    if kkt is None:
-        mask = active
-        if d.p:
-            mask = torch.cat([mask, torch.ones(d.M, d.p, dtype=torch.bool, device=gz.device)], 1)
-        if C is None:
-            mask = torch.zeros(d.M, 0, dtype=torch.bool, device=gz.device)
-        kkt = ActiveSetKKT(d, C, dvec, mask, rho)
-    zero = torch.zeros_like(kkt.fm)
-    u, v = kkt.solve(gz, zero)
-    # one refinement step: the factorization carries a tiny diagonal shift on the active rows,
-    # which an ill-conditioned active set amplifies (measured 2e-6 relative at cond(K) ≈ 1e6)
-    u, v = kkt.refine(u, v, gz, zero)
-    return u, v, kkt.ok
-
-
 def _adjoint(st: _State, gz):
-    """[u; v] = K⁻¹ [gz; 0] for the KKT matrix K of the final active set."""
-    d = st.d
-    if st.sep is not None:
-        Hd, col, coef = st.sep
-        act = st.active
-        cnt = torch.zeros_like(gz).index_add_(1, col, act.to(gz.dtype))
-        # a variable held by two bounds: the row with the larger λ takes the whole adjoint
-        own = owning_rows(act, st.lam, col, coef > 0, gz.shape[1])
-        u = torch.where(cnt > 0, torch.zeros_like(gz), gz / Hd)
-        v = own * gz[:, col] / coef
-        return u, v, torch.ones_like(st.solved)
-    if st.bfac is not None or st.dfac is not None:
-        if st.bfac is not None:
-            u, v = st.bfac.adjoint(gz, st.active, st.lam)
-        else:
-            u, v = st.dfac.adjoint(gz, st.active, st.threads)
-        ok = torch.ones_like(st.solved)
-        if st.rest is not None:
-            idx, sub, kkt2, rho2 = st.rest
-            u2, v2, ok2 = _general_adjoint(sub, kkt2, st.active[idx], rho2, gz[idx], st.lam[idx])
-            u, v, ok = u.clone(), v.clone(), ok.clone()
-            u[idx], v[idx], ok[idx] = u2, v2, ok2
-        return u, v, ok
-    return _general_adjoint(d, st.kkt, st.active, st.rho, gz, st.lam)
+    """[u; v] = K⁻¹ [gz; 0] for the KKT matrix K of the final active set, and where it is valid."""
+    u, v, ok = st.path.adjoint(st.state, gz, st.active, st.lam)
+    if st.rest is not None:
+        idx, gstate = st.rest
+        u2, v2, ok2 = GeneralPath.adjoint(gstate, gz[idx], st.active[idx], st.lam[idx])
+        u, v, ok = u.clone(), v.clone(), ok.clone()
+        u[idx], v[idx], ok[idx] = u2, v2, ok2
+    return u, v, ok
 
 
 class _QPFunction(torch.autograd.Function):
@@ -327,10 +200,9 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
         return _empty(d, return_info)
     if d.G is None:
         warm_start = None
-    plan = _eliminate.plan_for(d.E, d.G) if d.E is not None and opts.eliminate else None
-    reduced = None if plan is None else _eliminate.reduce(plan, d.H, d.q, d.G, d.h, d.b)
-    if reduced is not None:
-        return _solve_eliminated(plan, reduced, d, opts, warm_start, return_info)
+    elim = EliminatedPath.detect(d, opts)
+    if elim is not None:
+        return EliminatedPath.forward(d, elim, opts, warm_start, return_info)
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
         box = {"args": (d, opts, warm_start)}
@@ -353,21 +225,37 @@ def _empty(d: QPData, return_info):
                      e(d.m, torch.bool))
 
 
-def _solve_eliminated(plan, reduced, d: QPData, opts: SolverOptions, warm_start, return_info):
-    """The shared equalities eliminated (see `_eliminate`): solve the QP in y, map back."""
-    Hy, qy, Gy, hy, v = reduced
-    y, iy = solve_qp(Hy, qy, Gy, hy, warm_start=warm_start, return_info=True, options=opts)
-    z = y @ plan.Z.T + v
-    solved = iy.status == SOLVED
-    if z.requires_grad and not bool(solved.all()):
-        z = torch.where(solved.unsqueeze(-1), z, z.detach())  # failed members: zero gradient
-    if not return_info:
-        return z
-    with torch.no_grad():
-        nu = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
-        dd = QPData(*(None if x is None else x.detach() for x in (d.H, d.q, d.G, d.h, d.E, d.b)))
-        pres, dres = residuals(dd, z.detach(), iy.lam, nu)
-    return z, QPInfo(iy.status, iy.iterations, pres, dres, iy.lam, nu, iy.active)
+class EliminatedPath:
+    """A shared, full-rank E eliminated through variables no inequality touches (`_eliminate`):
+    the reduced QP in y is solved by `solve_qp` (so through one of `paths.PATHS`), z = Z y + Y b.
+    The reduction and the map back are torch ops outside the solver's autograd node, so the
+    adjoint is autograd's chain rule through them around the inner path's adjoint."""
+
+    name = "eliminated"
+
+    @staticmethod
+    def detect(d: QPData, opts: SolverOptions):
+        """(plan, reduced problem), else None."""
+        plan = _eliminate.plan_for(d.E, d.G) if d.E is not None and opts.eliminate else None
+        reduced = None if plan is None else _eliminate.reduce(plan, d.H, d.q, d.G, d.h, d.b)
+        return None if reduced is None else (plan, reduced)
+
+    @staticmethod
+    def forward(d: QPData, found, opts: SolverOptions, warm_start, return_info):
+        plan, red = found
+        y, iy = solve_qp(red.H, red.q, red.G, red.h, warm_start=warm_start, return_info=True, options=opts)
+        z = y @ plan.Z.T + red.v
+        solved = iy.status == SOLVED
+        if z.requires_grad and not bool(solved.all()):
+            z = torch.where(solved.unsqueeze(-1), z, z.detach())  # failed members: zero gradient
+        if not return_info:
+            return z
+        with torch.no_grad():
+            nu = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
+            dd = QPData(*(None if x is None else x.detach() for x in (d.H, d.q, d.G, d.h, d.E, d.b)))
+            pres, dres = residuals(dd, z.detach(), iy.lam, nu)
+        return z, QPInfo(iy.status, iy.iterations, pres, dres, iy.lam, nu, iy.active,
+                         "eliminated/" + iy.path, iy.fallback)
 
 
 __all__ = ["solve_qp", "SolverOptions", "QPInfo", "SOLVED", "MAX_ITER", "PRIMAL_INFEASIBLE", "DUAL_INFEASIBLE"]

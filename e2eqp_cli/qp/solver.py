@@ -1,13 +1,12 @@
-"""Batched forward solvers for ``min ½zᵀHz + qᵀz  s.t.  Gz ≤ h, Ez = b``.
+"""Shared pieces of the solver for ``min ½zᵀHz + qᵀz  s.t.  Gz ≤ h, Ez = b``: the statuses,
+`QPInfo`, residuals, the active-set KKT factorization and the torch PDAS iteration. The paths that
+use them are listed in `paths`; the general torch path (`_general`) runs, per batch member:
 
-Three engines, tried in this order for every batch member:
-
-1. A closed form for separable problems (diagonal H, bound-only G, no E): a clamp.
-2. A primal–dual active-set (PDAS) iteration: guess the active set A, solve the
+1. A primal–dual active-set (PDAS) iteration: guess the active set A, solve the
    equality-constrained KKT system on A exactly (Schur complement on C_A = [G_A; E],
    batched Cholesky), update A from the signs of λ and of the violations, stop when A repeats.
    Every accepted answer is verified (primal and dual feasibility, relative KKT residuals).
-3. A batched Mehrotra predictor–corrector interior-point method (IPM) for the members the
+2. A batched Mehrotra predictor–corrector interior-point method (IPM, `_ipm`) for the members the
    active-set iteration did not verify; its answer is then polished by PDAS started from the
    IPM's active set, and the polish is kept only when it verifies.
 
@@ -17,10 +16,11 @@ All members advance together; per-member masks decide what is accepted.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
-from e2eqp_cli.qp._checks import QPData, _Memo
+from e2eqp_cli.qp._checks import QPData
 
 SOLVED = 0
 MAX_ITER = 1
@@ -41,6 +41,11 @@ class QPInfo:
         nu: (M, p) equality multipliers ν.
         active: (M, m) bool, the final active set (weakly active constraints included);
             pass it back as ``warm_start`` to the next, similar call.
+        path: the path that took the call (`e2eqp_cli.qp.paths`: "separable", "bounds-torch",
+            "bounds-kernel", "general-torch", "dual-kernel"; "eliminated/" + the path of the
+            reduced problem).
+        fallback: (M,) bool, members that path did not verify, handed to the general torch path
+            (None for a path without a fallback).
     """
 
     status: torch.Tensor
@@ -50,6 +55,8 @@ class QPInfo:
     lam: torch.Tensor
     nu: torch.Tensor
     active: torch.Tensor
+    path: str = ""
+    fallback: torch.Tensor | None = None
 
 
 # ----------------------------------------------------------------------------- small helpers
@@ -260,10 +267,22 @@ def h_is_pd(H: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------- PDAS
+class PDASResult(NamedTuple):
+    """The primal–dual active-set iteration's answer (see `pdas`)."""
+
+    z: torch.Tensor  # (M, n)
+    lam: torch.Tensor  # (M, m), clamped at 0
+    nu: torch.Tensor  # (M, p)
+    active: torch.Tensor  # (M, m) bool: the last set
+    iters: torch.Tensor  # (M,) long
+    ok: torch.Tensor  # (M,) bool: verified
+    kkt: ActiveSetKKT  # the last factorization
+
+
 def pdas(d: QPData, a0: torch.Tensor, rho: float, tol: float, max_iter: int, base=None):
     """Primal–dual active-set iteration from the guess a0 (M, m).
 
-    Returns z, lam, nu, active, iterations (M,), verified (M,) and the last factorization.
+    Returns a `PDASResult`.
     """
     M, m, p = d.M, d.m, d.p
     C, dvec = stack_constraints(d)
@@ -300,122 +319,9 @@ def pdas(d: QPData, a0: torch.Tensor, rho: float, tol: float, max_iter: int, bas
     ok = done & (pres <= tol) & (dres <= tol) & torch.isfinite(z).all(-1)
     if m:
         ok = ok & (lam >= -tol * (1 + lam.abs().amax(-1, keepdim=True))).all(-1)
-    return z, lam.clamp(min=0), nu, a, iters, ok, kkt
+    return PDASResult(z, lam.clamp(min=0), nu, a, iters, ok, kkt)
 
 
-# ----------------------------------------------------------------------------- separable closed form
-def bound_rows(G: torch.Tensor):
-    """(col, coef) when every row of G is c_j e_{col_j}ᵀ with ≤ one upper and one lower row per
-    variable, else None."""
-    nz = G != 0
-    if not bool((nz.sum(1) == 1).all()):
-        return None
-    col = nz.to(torch.int64).argmax(1)
-    coef = G.gather(1, col[:, None]).squeeze(1)
-    n = G.shape[1]
-    up = torch.bincount(col[coef > 0], minlength=n)
-    lo = torch.bincount(col[coef < 0], minlength=n)
-    if bool((up > 1).any()) or bool((lo > 1).any()):
-        return None
-    return col, coef
-
-
-def owning_rows(active, lam, col, up, n: int):
-    """The rows that carry their variable's adjoint in the backward pass: every active row,
-    except that a variable held by two active rows (both bounds weakly active, or a box
-    narrower than the tolerance) gives it to the row with the larger multiplier λ (the upper
-    row on a tie): that is the bound the solution actually rests on."""
-    a = active.to(lam.dtype)
-    M = a.shape[0]
-    cnt = a.new_zeros(M, n).index_add_(1, col, a)
-    both = cnt.index_select(1, col) >= 2
-    lam_a = lam * a
-    other = a.new_zeros(M, n).index_add_(1, col, lam_a).index_select(1, col) - lam_a
-    wins = torch.where(up, lam_a >= other, lam_a > other)
-    return active & (~both | wins)
-
-
-def _opposite_pairs(G):
-    """(j, k), j < k: the row pairs of G with G_k = −c·G_j, c > 0 (a two-sided constraint, e.g.
-    both bounds of one variable)."""
-    nrm = G.norm(dim=1, keepdim=True)
-    U = G / torch.where(nrm > 0, nrm, torch.ones_like(nrm))
-    C = U @ U.T
-    eps = 1e3 * torch.finfo(G.dtype).eps
-    j, k = torch.nonzero(torch.triu(C <= -1.0 + eps, diagonal=1), as_tuple=True)
-    return j, k
-
-
-_PAIRS_MEMO = _Memo(values_only=True)
-
-
-def one_of_opposite_rows(G, active, lam):
-    """The active set for the backward pass: of two active rows that are opposite multiples of
-    each other (their constraint holds at equality from both sides, e.g. a box narrower than
-    the tolerance), only the one with the larger λ stays (the first on a tie). Keeping both
-    makes the KKT matrix singular, and its regularized solve splits the adjoint between them."""
-    if G is None or G.dim() != 2 or not bool(active.any()):
-        return active
-    j, k = _PAIRS_MEMO.get(G, _opposite_pairs)
-    if j.numel() == 0:
-        return active
-    both = active[:, j] & active[:, k]
-    if not bool(both.any()):
-        return active
-    lose_k = both & (lam[:, j] >= lam[:, k])
-    active = active.clone()
-    active[:, k] &= ~lose_k
-    active[:, j] &= ~(both & ~lose_k)
-    return active
-
-
-def _positive_diagonal(H) -> bool:
-    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
-    return not (bool((H - torch.diag_embed(Hd)).abs().amax() > 0) or not bool((Hd > 0).all()))
-
-
-_DIAG_MEMO = _Memo(values_only=True)
-
-
-def separable_structure(d: QPData):
-    """Detect diag(H) with bound-only shared G (≤ one upper and one lower row per variable), no E.
-
-    Returns (Hdiag, col (m,), coef (m,)) or None.
-    """
-    if d.E is not None or d.G is None or d.G.dim() != 2:
-        return None
-    H = d.H
-    # a shared H is often the same values call after call (a rollout): its test is memoized
-    if not (_DIAG_MEMO.get(H, _positive_diagonal) if H.dim() == 2 else _positive_diagonal(H)):
-        return None
-    Hd = torch.diagonal(H, dim1=-2, dim2=-1)
-    struct = bound_rows(d.G)
-    if struct is None:
-        return None
-    col, coef = struct
-    return Hd, col, coef
-
-
-def separable_solve(d: QPData, struct, tol: float):
-    """z = clamp(-q/diag(H), lower, upper), with λ from stationarity."""
-    Hd, col, coef = struct
-    M, n = d.M, d.n
-    dt, dev = d.q.dtype, d.q.device
-    bnd = d.h / coef  # (M, m): the bound value of each row
-    up_rows = coef > 0
-    U = torch.full((M, n), float("inf"), dtype=dt, device=dev)
-    Lo = torch.full((M, n), float("-inf"), dtype=dt, device=dev)
-    if bool(up_rows.any()):
-        U[:, col[up_rows]] = bnd[:, up_rows]
-    if bool((~up_rows).any()):
-        Lo[:, col[~up_rows]] = bnd[:, ~up_rows]
-    z0 = -d.q / Hd
-    z = torch.minimum(torch.maximum(z0, Lo), U)
-    feasible = (Lo <= U).all(-1)
-    zc = z[:, col]  # (M, m)
-    active = (coef * zc - d.h) >= -10 * tol * (1 + d.h.abs())
-    r = -(Hd * z + d.q)  # (M, n): Σ coef_i λ_i on each column
-    # a variable held by both bounds: the clamp gives the multiplier to the row whose sign matches
-    lam = (r[:, col] / coef).clamp(min=0) * active
-    status = torch.where(feasible, SOLVED, PRIMAL_INFEASIBLE)
-    return z, lam, active, status
+def weakly_active(d: QPData, z, tol):
+    """(M, m) rows with G_j z ≥ h_j − 10·tol·(1 + |h_j|): active or weakly active at z."""
+    return (mv(d.G, z) - d.h) >= -10 * tol * (1 + d.h.abs())

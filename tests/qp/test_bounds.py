@@ -8,6 +8,7 @@ import torch
 from reference import batch_reference
 
 import e2eqp_cli.qp._bounds as _bounds
+import e2eqp_cli.qp._bounds_kernel as _bounds_kernel
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions
 from e2eqp_cli.qp import solve_qp as _solve_qp
 from e2eqp_cli.qp._bounds import bound_structure
@@ -27,8 +28,8 @@ def impl(request, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "OPTS", opts)
     monkeypatch.setattr(sys.modules[__name__], "solve_qp", functools.partial(_solve_qp, options=opts))
     calls = []
-    real = _bounds._bound_kernel
-    monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
+    real = _bounds_kernel.bound_kernel
+    monkeypatch.setattr(_bounds_kernel, "bound_kernel", lambda *a: calls.append(1) or real(*a))
     yield request.param
     if request.param == "torch":
         assert not calls  # the torch path really ran (tests/qp/test_kernel.py: the kernel does)

@@ -7,7 +7,6 @@ import torch
 from reference import batch_reference, exact_reference
 
 import e2eqp_cli.qp._dual as _dual
-import e2eqp_cli.qp.layer as layer
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, solve_qp
 
 f64 = torch.float64
@@ -31,7 +30,7 @@ def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64):
 def _spy(monkeypatch):
     calls = []
     real = _dual.dual_forward
-    monkeypatch.setattr(layer._dual, "dual_forward", lambda *a: calls.append(a[0].M) or real(*a))
+    monkeypatch.setattr(_dual, "dual_forward", lambda *a: calls.append(a[0].M) or real(*a))
     return calls
 
 

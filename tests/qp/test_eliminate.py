@@ -6,7 +6,6 @@ from problems import random_qp
 from reference import batch_reference, kkt_residual
 
 import e2eqp_cli.qp._eliminate as _eliminate
-import e2eqp_cli.qp.layer as layer
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, solve_qp
 
 f64 = torch.float64
@@ -59,11 +58,9 @@ def test_sparse_mpc_equals_condensed_and_takes_the_bound_path(monkeypatch):
     sparse, cond, nX = _sparse_and_condensed(16)
     plan = _eliminate.plan_for(sparse[4], sparse[2])
     assert plan is not None and torch.equal(plan.basic, torch.arange(nX))  # the states
-    calls = []
-    real = layer.bound_pdas
-    monkeypatch.setattr(layer, "bound_pdas", lambda *a, **k: calls.append(1) or real(*a, **k))
     z, info = solve_qp(*sparse, return_info=True)
-    assert calls, "the eliminated sparse MPC must take the bound fast path"
+    assert info.path in ("eliminated/bounds-kernel", "eliminated/bounds-torch"), \
+        "the eliminated sparse MPC must take the bound fast path"
     zc, infoc = solve_qp(*cond, return_info=True)
     assert (info.status == SOLVED).all()
     act = infoc.active

@@ -7,8 +7,7 @@ import pytest
 import torch
 from reference import batch_reference
 
-import e2eqp_cli.qp._bounds as _bounds
-import e2eqp_cli.qp._kernel as _kernel
+import e2eqp_cli.qp._bounds_kernel as _bounds_kernel
 from e2eqp_cli.qp import SOLVED, SolverOptions
 from e2eqp_cli.qp import solve_qp as _solve_qp
 
@@ -41,8 +40,8 @@ def _box_qp(M, n, seed, inf_frac=0.2, dtype=f64):
 
 def _both(monkeypatch, *args, **kw):
     calls = []
-    real = _bounds._bound_kernel
-    monkeypatch.setattr(_bounds, "_bound_kernel", lambda *a: calls.append(1) or real(*a))
+    real = _bounds_kernel.bound_kernel
+    monkeypatch.setattr(_bounds_kernel, "bound_kernel", lambda *a: calls.append(1) or real(*a))
     _use_kernel(monkeypatch, True)
     zk, ik = solve_qp(*args, return_info=True, **kw)
     assert calls, "the kernel must have run"
@@ -167,14 +166,9 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     q = 1e3 * torch.randn(64, n, generator=g, dtype=f64)
     I = torch.eye(n, dtype=f64)
     G, h = torch.cat([I, -I]), torch.ones(2 * n, dtype=f64)
-    import e2eqp_cli.qp.layer as layer
-
-    general = []
-    real = layer._general
-    monkeypatch.setattr(layer, "_general", lambda d, *a: general.append(d.M) or real(d, *a))
     _use_kernel(monkeypatch, True)
     zk, ik = solve_qp(H, q, G, h, return_info=True)
-    assert not general  # every member settled in the kernel
+    assert ik.path == "bounds-kernel" and not ik.fallback.any()  # every member settled in the kernel
     _use_kernel(monkeypatch, False)
     zt, it = solve_qp(H, q, G, h, return_info=True)
     assert (ik.status == SOLVED).all() and (it.status == SOLVED).all()
@@ -208,4 +202,4 @@ def test_kernel_buffers_stay_on_the_cpu_under_a_default_device(monkeypatch):
 
 
 def test_kernel_self_check_passes():
-    assert _kernel.ready(__import__("numpy").float64) and _kernel.ready(__import__("numpy").float32)
+    assert _bounds_kernel.ready(__import__("numpy").float64) and _bounds_kernel.ready(__import__("numpy").float32)
