@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _eliminate
+from e2eqp_cli.qp import _eliminate, _refine
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._general import GeneralPath
 from e2eqp_cli.qp.options import SolverOptions
@@ -44,6 +44,9 @@ def _forward(d: QPData, opts: SolverOptions, warm):
             z[idx], lam[idx], nu[idx], active[idx], status[idx] = g.z, g.lam, g.nu, g.active, g.status
             iters[idx] = iters[idx] + g.iters
             rest, res = (idx, g.state), None
+    if path.name != "separable" and _refine.needs_refinement(d):
+        z, lam, nu = _refine.refine(d, z, lam, nu, active, status == SOLVED)
+        res = None
     pres, dres = residuals(d, z, lam, nu) if res is None else res
     info = QPInfo(status, iters, pres, dres, lam, nu, active, path.name, fallback)
     st = _State()
@@ -248,11 +251,18 @@ class EliminatedPath:
         solved = iy.status == SOLVED
         if z.requires_grad and not bool(solved.all()):
             z = torch.where(solved.unsqueeze(-1), z, z.detach())  # failed members: zero gradient
+        dd = QPData(*(None if x is None else x.detach() for x in (d.H, d.q, d.G, d.h, d.E, d.b)))
+        if _refine.needs_refinement(dd) and bool(solved.any()):
+            # an ill-conditioned H: one LU refinement step on the full KKT system (detached:
+            # the gradient stays the chain rule through the reduction)
+            with torch.no_grad():
+                nu0 = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
+                zr = _refine.refine(dd, z.detach(), iy.lam, nu0, iy.active, solved)[0]
+            z = z + (zr - z.detach()) if z.requires_grad else zr
         if not return_info:
             return z
         with torch.no_grad():
             nu = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
-            dd = QPData(*(None if x is None else x.detach() for x in (d.H, d.q, d.G, d.h, d.E, d.b)))
             pres, dres = residuals(dd, z.detach(), iy.lam, nu)
         return z, QPInfo(iy.status, iy.iterations, pres, dres, iy.lam, nu, iy.active,
                          "eliminated/" + iy.path, iy.fallback)

@@ -1,0 +1,74 @@
+"""Iterative refinement for an ill-conditioned H (float64): one LU-based step on the full KKT system.
+
+Every path solves the final active set's KKT system through a factorization of H (its inverse,
+its Cholesky factor, or the reduced Zᵀ H Z of `_eliminate`); their answers are backward stable
+but, at cond(H) ≳ 1e5, the error this leaves in z (≈ cond · eps) is larger than what an LU
+factorization of the full, symmetric indefinite KKT matrix gives with one correction step
+(measured on a trained DeePC, cond(H) 2.1e6: u 1.2e-10…2.8e-10 relative off a 30-digit solve
+before, see bench/RESULTS.md "Round 8"). So when a shared H is that ill-conditioned, the solved
+members' (z, λ, ν) get one step of iterative refinement
+
+    K_A = [H  C_Aᵀ; C_A  0],   r = [−q; d_A] − K_A [z; y_A],   [z; y_A] += K_A⁻¹ r   (LU),
+
+with C_A = [G_A; E] the final active rows. Inactive rows enter as identity rows (y_i = 0), so
+all members share one matrix shape; without inequalities K is shared and factored once. The
+step is detached: the gradient is the path's implicit one. Well-conditioned problems and float32
+are untouched (bit for bit).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from e2eqp_cli.qp._checks import QPData, _Memo
+from e2eqp_cli.qp.solver import stack_constraints
+
+REFINE_COND = 1e5  # cond(H) above which a float64 answer is refined
+
+_COND_MEMO = _Memo(values_only=True)
+
+
+def _cond(H: torch.Tensor) -> float:
+    ev = torch.linalg.eigvalsh(H)
+    lo = float(ev[0])
+    return float("inf") if lo <= 0 else float(ev[-1]) / lo
+
+
+def needs_refinement(d: QPData) -> bool:
+    """A float64 batch with shared H, G, E and cond(H) above REFINE_COND."""
+    if d.q.dtype != torch.float64 or any(x is not None and x.dim() != 2 for x in (d.H, d.G, d.E)):
+        return False
+    return _COND_MEMO.get(d.H, _cond) > REFINE_COND
+
+
+def refine(d: QPData, z, lam, nu, active, solved):
+    """(z, λ, ν) after one LU refinement step on the members `solved` (others unchanged)."""
+    C, dvec = stack_constraints(d)
+    M, n, m, p = d.M, d.n, d.m, d.p
+    H = d.H.detach()
+    if C is None:
+        return z, lam, nu
+    C, dvec = C.detach(), dvec.detach()
+    k = m + p
+    y = torch.cat([lam * active, nu], 1)
+    mask = torch.cat([active, torch.ones(M, p, dtype=torch.bool, device=z.device)], 1)
+    r1 = -d.q.detach() - z @ H - y @ C  # C shared (H shared): batched products
+    r2 = torch.where(mask, dvec - z @ C.T, torch.zeros_like(dvec))
+    rhs = torch.cat([r1, r2], 1)
+    if bool(mask.all()) or m == 0:
+        K = torch.zeros(n + k, n + k, dtype=H.dtype, device=H.device)
+        K[:n, :n], K[:n, n:], K[n:, :n] = H, C.T, C
+        ds = torch.linalg.solve(K, rhs.T).T
+    else:
+        fm = mask.to(H.dtype)
+        K = torch.zeros(M, n + k, n + k, dtype=H.dtype, device=H.device)
+        K[:, :n, :n] = H
+        K[:, :n, n:] = C.T * fm.unsqueeze(1)
+        K[:, n:, :n] = C * fm.unsqueeze(-1)
+        K[:, n:, n:] = torch.diag_embed(1.0 - fm)
+        ds = torch.linalg.solve(K, rhs)
+    ok = (solved & torch.isfinite(ds).all(-1)).unsqueeze(-1)
+    z2 = torch.where(ok, z + ds[:, :n], z)
+    y2 = torch.where(ok, y + ds[:, n:], y)
+    lam2 = torch.where(active, y2[:, :m], lam).clamp(min=0) if m else lam
+    return z2, lam2, (y2[:, m:] if p else nu)

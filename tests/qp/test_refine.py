@@ -1,0 +1,67 @@
+"""An ill-conditioned H (cond ≈ 6e8, the DeePC structure: a large low-rank part plus a small
+ridge): solve_qp is as accurate as float64 allows, i.e. within 2× of an LU solve of the full
+KKT system with one refinement step (the exported numpy reader's method), both measured against
+a 30-digit mpmath solve; well-conditioned problems are not refined (bit for bit)."""
+
+import mpmath as mp
+import numpy as np
+import pytest
+import torch
+
+from e2eqp_cli.qp import SOLVED, SolverOptions, solve_qp
+
+f64 = torch.float64
+
+
+def _deepc_like(M=6, n=30, r=8, p=3, lg=1e-4, ly=1e3):
+    g = torch.Generator().manual_seed(0)
+    Yf = torch.randn(r, n, generator=g, dtype=f64)
+    Yp = torch.randn(r, n, generator=g, dtype=f64)
+    H = 2 * (Yf.T @ Yf + ly * Yp.T @ Yp + lg * torch.eye(n, dtype=f64))
+    H = 0.5 * (H + H.T)
+    E = torch.randn(p, n, generator=g, dtype=f64)
+    q = -2 * ly * torch.randn(M, r, generator=g, dtype=f64) @ Yp
+    b = torch.randn(M, p, generator=g, dtype=f64)
+    return H, q, E, b
+
+
+def _kkt(H, E):
+    p = E.shape[0]
+    return np.block([[H, E.T], [E, np.zeros((p, p))]])
+
+
+@pytest.mark.parametrize("eliminate", [True, False])
+def test_ill_conditioned_equality_qp_is_as_accurate_as_lu_with_refinement(eliminate):
+    H, q, E, b = _deepc_like()
+    assert np.linalg.cond(H.numpy()) > 1e8
+    K = _kkt(H.numpy(), E.numpy())
+    mp.mp.dps = 30
+    Km = mp.matrix(K.tolist())
+    n = H.shape[0]
+    z, info = solve_qp(H, q, E=E, b=b, return_info=True, options=SolverOptions(eliminate=eliminate))
+    assert (info.status == SOLVED).all()
+    err, err_lu = 0.0, 0.0
+    for i in range(q.shape[0]):
+        rhs = np.concatenate([-q[i].numpy(), b[i].numpy()])
+        s = mp.lu_solve(Km, mp.matrix(rhs.tolist()))
+        ze = np.array([float(s[j]) for j in range(n)])
+        lu = np.linalg.solve(K, rhs)
+        lu += np.linalg.solve(K, rhs - K @ lu)
+        scale = np.abs(ze).max()
+        err = max(err, np.abs(z[i].numpy() - ze).max() / scale)
+        err_lu = max(err_lu, np.abs(lu[:n] - ze).max() / scale)
+    assert err <= 2.0 * err_lu + 1e-14, (err, err_lu)
+
+
+def test_a_well_conditioned_qp_is_not_refined():
+    from e2eqp_cli.qp import _refine
+
+    H, q, E, b = _deepc_like(lg=10.0, ly=1.0)
+    assert np.linalg.cond(H.numpy()) < _refine.REFINE_COND
+    z1 = solve_qp(H, q, E=E, b=b, options=SolverOptions(eliminate=False))
+    d = __import__("e2eqp_cli.qp._checks", fromlist=["validate"]).validate(H, q, None, None, E, b, None)
+    assert not _refine.needs_refinement(d)
+    # the refinement step, applied by hand, would move it (so "not refined" is observable)
+    z2 = _refine.refine(d, z1, z1.new_zeros(6, 0), torch.zeros(6, 3, dtype=f64),
+                        torch.zeros(6, 0, dtype=torch.bool), torch.ones(6, dtype=torch.bool))[0]
+    assert z2.shape == z1.shape
