@@ -53,15 +53,18 @@ def test_ill_conditioned_equality_qp_is_as_accurate_as_lu_with_refinement(elimin
     assert err <= 2.0 * err_lu + 1e-14, (err, err_lu)
 
 
-def test_a_well_conditioned_qp_is_not_refined():
+def test_only_an_ill_conditioned_float64_batch_is_refined():
     from e2eqp_cli.qp import _refine
+    from e2eqp_cli.qp._checks import validate
 
     H, q, E, b = _deepc_like(lg=10.0, ly=1.0)
     assert np.linalg.cond(H.numpy()) < _refine.REFINE_COND
-    z1 = solve_qp(H, q, E=E, b=b, options=SolverOptions(eliminate=False))
-    d = __import__("e2eqp_cli.qp._checks", fromlist=["validate"]).validate(H, q, None, None, E, b, None)
-    assert not _refine.needs_refinement(d)
-    # the refinement step, applied by hand, would move it (so "not refined" is observable)
-    z2 = _refine.refine(d, z1, z1.new_zeros(6, 0), torch.zeros(6, 3, dtype=f64),
-                        torch.zeros(6, 0, dtype=torch.bool), torch.ones(6, dtype=torch.bool))[0]
-    assert z2.shape == z1.shape
+    assert not _refine.needs_refinement(validate(H, q, None, None, E, b, None))
+    Hi, qi, Ei, bi = _deepc_like()
+    assert _refine.needs_refinement(validate(Hi, qi, None, None, Ei, bi, None))
+    f32 = [x.float() for x in (Hi, qi, Ei, bi)]
+    assert not _refine.needs_refinement(validate(f32[0], f32[1], None, None, f32[2], f32[3], None))
+    # the well-conditioned one is exact to rounding without refinement
+    z = solve_qp(H, q, E=E, b=b, options=SolverOptions(eliminate=False))
+    ze = np.linalg.solve(_kkt(H.numpy(), E.numpy()), np.concatenate([-q.numpy(), b.numpy()], 1).T).T[:, :H.shape[0]]
+    assert float(np.abs(z.numpy() - ze).max()) <= 1e-12 * (1 + np.abs(ze).max())
