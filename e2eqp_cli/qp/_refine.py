@@ -10,7 +10,8 @@ members' (z, λ, ν) get one step of iterative refinement
 
     K_A = [H  C_Aᵀ; C_A  0],   r = [−q; d_A] − K_A [z; y_A],   [z; y_A] += K_A⁻¹ r   (LU),
 
-with C_A = [G_A; E] the final active rows. Inactive rows enter as identity rows (y_i = 0), so
+with C_A = [G_A; E] the final active rows (a member whose correction is not small, i.e. a
+singular K_A, keeps its answer). Inactive rows enter as identity rows (y_i = 0), so
 all members share one matrix shape; without inequalities K is shared and factored once. The
 step is detached: the gradient is the path's implicit one. Well-conditioned problems and float32
 are untouched (bit for bit).
@@ -21,9 +22,10 @@ from __future__ import annotations
 import torch
 
 from e2eqp_cli.qp._checks import QPData, _Memo
-from e2eqp_cli.qp.solver import stack_constraints
+from e2eqp_cli.qp.solver import _amax, residuals, stack_constraints
 
 REFINE_COND = 1e5  # cond(H) above which a float64 answer is refined
+_MAX_STEP = 1e-6  # relative size of an accepted correction
 
 _COND_MEMO = _Memo(values_only=True)
 
@@ -41,8 +43,10 @@ def needs_refinement(d: QPData) -> bool:
     return _COND_MEMO.get(d.H, _cond) > REFINE_COND
 
 
-def refine(d: QPData, z, lam, nu, active, solved):
-    """(z, λ, ν) after one LU refinement step on the members `solved` (others unchanged)."""
+def refine(d: QPData, z, lam, nu, active, solved, tol):
+    """(z, λ, ν) after one LU refinement step on the members `solved` (others unchanged); a
+    member whose refined answer fails the acceptance test (relative KKT residuals ≤ tol) keeps
+    its answer."""
     C, dvec = stack_constraints(d)
     M, n, m, p = d.M, d.n, d.m, d.p
     H = d.H.detach()
@@ -58,7 +62,8 @@ def refine(d: QPData, z, lam, nu, active, solved):
     if bool(mask.all()) or m == 0:
         K = torch.zeros(n + k, n + k, dtype=H.dtype, device=H.device)
         K[:n, :n], K[:n, n:], K[n:, :n] = H, C.T, C
-        ds = torch.linalg.solve(K, rhs.T).T
+        ds, info = torch.linalg.solve_ex(K, rhs.T)
+        ds, fine = ds.T, (info == 0).expand(M)
     else:
         fm = mask.to(H.dtype)
         K = torch.zeros(M, n + k, n + k, dtype=H.dtype, device=H.device)
@@ -66,9 +71,19 @@ def refine(d: QPData, z, lam, nu, active, solved):
         K[:, :n, n:] = C.T * fm.unsqueeze(1)
         K[:, n:, :n] = C * fm.unsqueeze(-1)
         K[:, n:, n:] = torch.diag_embed(1.0 - fm)
-        ds = torch.linalg.solve(K, rhs)
-    ok = (solved & torch.isfinite(ds).all(-1)).unsqueeze(-1)
-    z2 = torch.where(ok, z + ds[:, :n], z)
-    y2 = torch.where(ok, y + ds[:, n:], y)
+        ds, info = torch.linalg.solve_ex(K, rhs)
+        fine = info == 0
+    # a correction is small; a large one means K_A is singular (e.g. both bounds of a box
+    # narrower than the tolerance active, or dependent active rows): that member is left as is
+    dz, dy = ds[:, :n], ds[:, n:]
+    small = ((dz.abs().amax(-1) <= _MAX_STEP * (1 + z.abs().amax(-1)))
+             & (_amax(dy) <= _MAX_STEP * (1 + _amax(y))))
+    ok = (solved & fine & torch.isfinite(ds).all(-1) & small).unsqueeze(-1)
+    z2, y2 = z + dz, y + dy
     lam2 = torch.where(active, y2[:, :m], lam).clamp(min=0) if m else lam
-    return z2, lam2, (y2[:, m:] if p else nu)
+    nu2 = y2[:, m:] if p else nu
+    dd = QPData(H, d.q.detach(), None if d.G is None else d.G.detach(), None if d.h is None else d.h.detach(),
+                None if d.E is None else d.E.detach(), None if d.b is None else d.b.detach())
+    pres, dres = residuals(dd, z2, lam2, nu2)
+    ok = ok & ((pres <= tol) & (dres <= tol)).unsqueeze(-1)
+    return torch.where(ok, z2, z), torch.where(ok, lam2, lam), torch.where(ok, nu2, nu)

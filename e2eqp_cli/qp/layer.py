@@ -45,7 +45,7 @@ def _forward(d: QPData, opts: SolverOptions, warm):
             iters[idx] = iters[idx] + g.iters
             rest, res = (idx, g.state), None
     if path.name != "separable" and _refine.needs_refinement(d):
-        z, lam, nu = _refine.refine(d, z, lam, nu, active, status == SOLVED)
+        z, lam, nu = _refine.refine(d, z, lam, nu, active, status == SOLVED, opts.tol)
         res = None
     pres, dres = residuals(d, z, lam, nu) if res is None else res
     info = QPInfo(status, iters, pres, dres, lam, nu, active, path.name, fallback)
@@ -257,7 +257,7 @@ class EliminatedPath:
             # the gradient stays the chain rule through the reduction)
             with torch.no_grad():
                 nu0 = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
-                zr = _refine.refine(dd, z.detach(), iy.lam, nu0, iy.active, solved)[0]
+                zr = _refine.refine(dd, z.detach(), iy.lam, nu0, iy.active, solved, opts.tol)[0]
             z = z + (zr - z.detach()) if z.requires_grad else zr
         if not return_info:
             return z
