@@ -23,57 +23,44 @@ so that at a closed-loop steady state the regulated coordinates sit on r exactly
 ‖u‖²_R instead would trade a steady offset against the input that holds off the disturbance. One slack per bounded state coordinate, shared over the horizon, so the QP is
 always feasible and the slack count does not grow with N. The action is u = z[:nu] + u_op.
 
+The structure is four files: this one (the spec, the policy module, the QP's cost), `mpc_model.py`
+(the prediction model, condensing, the offset-free target, the DARE), `mpc_bounds.py` (the input
+and state bound rows of G z ≤ h) and `mpc_statement.py` (`to_cvxpy`, `describe`).
+
 Observation: `state` → the plant state (M, plant.nx) (the model's states are selected and x_op
 subtracted); `estimate` → [x̂ (n, model coordinates); ĉ (nc)] from the disturbance observer.
 """
 
 from __future__ import annotations
 
-import math
-from typing import Annotated, Literal
+from typing import Literal
 
-import numpy as np
 import torch
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from e2eqp_cli.config.types import Matrix, PositiveInt, Strict
 from e2eqp_cli.errors import SpecError, did_you_mean
 from e2eqp_cli.policies.base import (
     BoundsSpec,
-    CvxpyForm,
     PDWeight,
     PolicySpecBase,
     PredictionModel,
     QPData,
     QPPolicy,
     as_matrix,
-    as_rect,
     disturbance_input_matrix,
     pick_learned,
     reference_vector,
-    resolve_input_bounds,
-    state_indices,
 )
-
-
-class ModelSpec(Strict):
-    """Prediction model of a model-based QP: given matrices, or the plant's linearization at a
-    named operating point (optionally a named reduced model of the plant, e.g. the lander's rigid
-    body), restricted to a subset of state coordinates."""
-
-    source: Literal["plant", "matrices"] = "plant"
-    operating_point: str | None = Field(None, description="named operating point of the plant")
-    reduced: str | None = Field(None, description="a reduced model the plant provides (e.g. `rigid`, `hover`)")
-    states: list[str] | None = Field(None, description="plant state names kept in the model (default: all)")
-    A: Matrix | None = None
-    B: Matrix | None = None
-    learn: list[Literal["A", "B"]] = Field(default_factory=list, description="model matrices that are learned")
-
-    @model_validator(mode="after")
-    def _check(self) -> ModelSpec:
-        if self.source == "matrices" and (self.A is None or self.B is None):
-            raise ValueError("source: matrices needs A and B")
-        return self
+from e2eqp_cli.policies.mpc_bounds import MPCConstraints, SoftStateBoundsSpec
+from e2eqp_cli.policies.mpc_model import (
+    ModelSpec,
+    condense,
+    dare,
+    resolve_model,
+    steady_state_target,
+)
+from e2eqp_cli.policies.mpc_statement import MPCStatement
 
 
 class CostSpec(Strict):
@@ -85,16 +72,6 @@ class CostSpec(Strict):
     parametrization: Literal["log_diag", "cholesky"] = Field(
         "log_diag", description="positive-definite parametrization of learned weights"
     )
-
-
-class SoftStateBoundsSpec(Strict):
-    states: list[str]
-    lo: list[float]
-    hi: list[float]
-    slack_weight: Annotated[float, Field(gt=0)] = 1e3
-    kind: Literal["soft", "hard"] = Field(
-        "soft", description="soft: lo − s ≤ x_k ≤ hi + s with a penalized slack s ≥ 0 (always feasible); "
-        "hard: lo ≤ x_k ≤ hi on every predicted step (a member whose QP is infeasible is flagged)")
 
 
 class MPCSpec(PolicySpecBase):
@@ -117,106 +94,11 @@ class MPCSpec(PolicySpecBase):
         nz = N * nu
         return itemsize * (3 * nz * nz + 2 * N * n * nz + N * n * n + 8 * rollouts * nz)
 
+
 Tensor = torch.Tensor
 
 
-def resolve_model(mspec, plant, dtype=torch.float64):
-    """(A, B, state_idx, x_op (n,), u_op (nu,), state names) of an MPC's prediction model."""
-    nu = plant.nu
-    x_full = torch.zeros(plant.nx, dtype=torch.float64)
-    u_op = torch.zeros(nu, dtype=torch.float64)
-    if mspec.operating_point is not None:
-        try:
-            op = plant.operating_point(mspec.operating_point)
-        except SpecError as exc:
-            raise SpecError(f"policy.model.operating_point: {exc}") from None
-        x_full, u_op = (t.to(torch.float64) for t in op)
-    if mspec.source == "plant":
-        src = plant
-        if mspec.reduced is not None:
-            fn = getattr(plant, "reduced_model", None)
-            if fn is None:
-                raise SpecError(
-                    f"policy.model.reduced: plant `{getattr(plant, 'name', '?')}` provides no reduced models"
-                )
-            src = fn(mspec.reduced)
-        names = list(src.state_names)
-        x0 = x_full[state_indices(names, plant.state_names, "policy.model.reduced")] if src is not plant else x_full
-        A, B, _ = src.linearize(x0, u_op)
-        A, B = torch.as_tensor(A, dtype=torch.float64), torch.as_tensor(B, dtype=torch.float64)
-        if mspec.states is not None:
-            keep = state_indices(mspec.states, names, "policy.model.states")
-            A, B, names = A[keep][:, keep], B[keep], [names[i] for i in keep]
-    else:
-        n = len(mspec.A) if isinstance(mspec.A, list) and isinstance(mspec.A[0], list) else None
-        if n is None:
-            raise SpecError("policy.model.A: expected a list of rows (n × n)")
-        A = as_rect(mspec.A, n, n, "policy.model.A")
-        B = as_rect(mspec.B, n, nu, "policy.model.B") if isinstance(mspec.B[0], list) else None
-        if B is None:
-            raise SpecError(f"policy.model.B: expected a list of rows ({n} × {nu})")
-        if mspec.states is not None:
-            names = list(mspec.states)
-            if len(names) != n:
-                raise SpecError(f"policy.model.states: {len(names)} names given for a model with {n} states")
-        elif n == plant.nx:
-            names = list(plant.state_names)
-        else:
-            raise SpecError(
-                f"policy.model: the model has {n} states but the plant has {plant.nx}; "
-                "name the plant states it uses in policy.model.states"
-            )
-    idx = state_indices(names, plant.state_names, "policy.model.states")
-    return A.to(dtype), B.to(dtype), idx, x_full[idx].to(dtype), u_op.to(dtype), names
-
-
-def condense(A: Tensor, B: Tensor, E: Tensor, N: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Φ (N, n, n), Γ (N, n, N·nu), Ψ (N, n, nc) with x_k = Φ_{k-1} x_0 + Γ_{k-1} U + Ψ_{k-1} c."""
-    n, nu = B.shape
-    Phi, Psi, cols = [], [], []
-    Ak, S = torch.eye(n, dtype=A.dtype), torch.zeros_like(E)
-    AkB = []  # A^k B
-    for _ in range(N):
-        S = S + Ak @ E
-        AkB.append(Ak @ B)
-        Ak = A @ Ak
-        Phi.append(Ak)
-        Psi.append(S)
-    zero = torch.zeros(n, nu, dtype=A.dtype)
-    for k in range(N):  # row block k is x_{k+1}: column j holds A^{k-j} B for j ≤ k
-        cols.append(torch.cat([AkB[k - j] if j <= k else zero for j in range(N)], dim=1))
-    return torch.stack(Phi), torch.stack(cols), torch.stack(Psi)
-
-
-def steady_state_target(A: Tensor, B: Tensor, E: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Offset-free target (x_s, u_s) = (x_r + K_x c, u_r + K_u c), affine in the disturbance c.
-
-    Solves (A − I) x_s + B u_s = −E c with x_s[:n−nc] = r[:n−nc] for the minimum-norm
-    (x_s − r, u_s). A (n, n), B (n, nu), E (n, nc), r (n,) -> x_r (n,), K_x (n, nc), u_r (nu,),
-    K_u (nu, nc). Differentiable in A and B (a learned model)."""
-    n, nu = B.shape
-    nc = E.shape[1]
-    nt = n - nc
-    eye = torch.eye(n, dtype=A.dtype)
-    M = torch.cat([torch.cat([A - eye, B], 1), torch.cat([eye[:nt], torch.zeros(nt, nu, dtype=A.dtype)], 1)], 0)
-    Mp = torch.linalg.pinv(M)  # (n + nu, n + nt)
-    rhs_r = torch.cat([-(A - eye) @ r, torch.zeros(nt, dtype=A.dtype)])
-    rhs_c = torch.cat([-E, torch.zeros(nt, nc, dtype=A.dtype)], 0)
-    d_r, K = Mp @ rhs_r, Mp @ rhs_c
-    return r + d_r[:n], K[:n], d_r[n:], K[n:]
-
-
-def dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> Tensor:
-    from scipy.linalg import solve_discrete_are
-
-    try:
-        P = solve_discrete_are(A.double().numpy(), B.double().numpy(), Q.double().numpy(), R.double().numpy())
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise SpecError(f"policy.cost.P: dare has no stabilizing solution for this model and Q, R ({exc})") from None
-    return torch.tensor(0.5 * (P + P.T), dtype=A.dtype)
-
-
-class MPCPolicy(QPPolicy):
+class MPCPolicy(MPCConstraints, MPCStatement, QPPolicy):
     """Condensed linear MPC (see the module docstring for the QP)."""
 
     structure = "mpc"
@@ -272,32 +154,7 @@ class MPCPolicy(QPPolicy):
             for k, t in zip(("x_r", "K_x", "u_r", "K_u"), steady_state_target(A, B, E, self.r)):
                 self.register_buffer(k, t, persistent=False)
 
-        # input bounds (deviation coordinates); infinite sides are dropped
-        lo, hi = (torch.full((nu,), -math.inf, dtype=dtype), torch.full((nu,), math.inf, dtype=dtype))
-        if spec.input_bounds is not None:
-            lo, hi = resolve_input_bounds(spec.input_bounds, plant, "policy.input_bounds", dtype)
-        self.u_lo, self.u_hi = lo, hi
-        self.iu_hi = [i for i in range(nu) if math.isfinite(hi[i])]
-        self.iu_lo = [i for i in range(nu) if math.isfinite(lo[i])]
-
-        # soft state bounds
-        self.nb = self.ns = 0  # bounded states; slacks (nb when soft, 0 when hard)
-        self.ix_hi, self.ix_lo, self.bound_idx = [], [], []
-        sb = spec.state_bounds
-        if sb is not None:
-            bidx = state_indices(sb.states, names, "policy.state_bounds.states")
-            if len(sb.lo) != len(bidx) or len(sb.hi) != len(bidx):
-                raise SpecError(
-                    f"policy.state_bounds: lo and hi need {len(bidx)} values (one per listed state), "
-                    f"got {len(sb.lo)} and {len(sb.hi)}"
-                )
-            self.bound_idx, self.nb, self.rho = bidx, len(bidx), float(sb.slack_weight)
-            self.ns = 0 if sb.kind == "hard" else self.nb
-            xlo = torch.tensor(sb.lo, dtype=dtype) - x_op[bidx]
-            xhi = torch.tensor(sb.hi, dtype=dtype) - x_op[bidx]
-            self.ix_hi = [j for j in range(self.nb) if math.isfinite(xhi[j])]
-            self.ix_lo = [j for j in range(self.nb) if math.isfinite(xlo[j])]
-            self.x_lo_dev, self.x_hi_dev = xlo, xhi
+        self._init_bounds(spec, plant, names, x_op, dtype)
         self.nz = N * nu + self.ns
         self._build_constant_blocks(dtype)
         if not self.model_learned:
@@ -327,32 +184,6 @@ class MPCPolicy(QPPolicy):
     def P(self) -> Tensor:
         return self.Qw() if self.Pw is None else self.Pw()
 
-    def _build_constant_blocks(self, dtype):
-        """Input-bound rows of G and h (constant), and the block layout used to shift warm starts."""
-        N, nu, nz = self.N, self.nu, self.nz
-        eye = torch.eye(N * nu, nz, dtype=dtype)
-        rows, h, self.blocks = [], [], []  # blocks: (offset, width) of time-indexed groups, N rows each
-        off = 0
-        for sign, ii, bound in ((1.0, self.iu_hi, self.u_hi), (-1.0, self.iu_lo, self.u_lo)):
-            if ii:
-                sel = torch.tensor([k * nu + i for k in range(N) for i in ii])
-                rows.append(sign * eye[sel])
-                h.append((sign * (bound[ii] - self.u_op[ii])).repeat(N))
-                self.blocks.append((off, len(ii)))
-                off += N * len(ii)
-        self.m_input = off
-        G_u = torch.cat(rows) if rows else torch.zeros(0, nz, dtype=dtype)
-        h_u = torch.cat(h) if h else torch.zeros(0, dtype=dtype)
-        self.register_buffer("G_u", G_u, persistent=False)
-        self.register_buffer("h_u", h_u, persistent=False)
-        if self.nb:
-            for ii in (self.ix_hi, self.ix_lo):
-                if ii:
-                    self.blocks.append((off, len(ii)))
-                    off += N * len(ii)
-            off += self.ns  # s ≥ 0
-        self.m = off
-
     # ------------------------------------------------------------------ QP
     def _split_obs(self, obs: Tensor) -> tuple[Tensor, Tensor | None]:
         if self.obs_kind == "state":
@@ -362,7 +193,7 @@ class MPCPolicy(QPPolicy):
 
     def _theta_terms(self, with_c: bool) -> dict:
         """Everything in the QP that depends on θ alone (not on the observation)."""
-        N, nu, nb = self.N, self.nu, self.nb
+        N, nb = self.N, self.nb
         if self.model_learned:
             Phi, Gam, Psi = condense(self.A, self.B, self.E, N)
         else:
@@ -384,16 +215,7 @@ class MPCPolicy(QPPolicy):
             return t
         ns = self.ns
         t["H"] = torch.block_diag(0.5 * (Huu + Huu.T), 2.0 * self.rho * torch.eye(ns, dtype=Huu.dtype))
-        Gb = Gam[:, self.bound_idx]  # (N, nb, N·nu)
-        eye_s = torch.eye(nb, dtype=Huu.dtype)[:, :ns]  # hard bounds: no slack columns
-        rows = [self.G_u]
-        for sign, ii in ((1.0, self.ix_hi), (-1.0, self.ix_lo)):
-            if ii:
-                Gx = sign * Gb[:, ii].reshape(N * len(ii), N * nu)
-                rows.append(torch.cat([Gx, -eye_s[ii].repeat(N, 1)], dim=1))
-        if ns:
-            rows.append(torch.cat([torch.zeros(ns, N * nu, dtype=Huu.dtype), -torch.eye(ns, dtype=Huu.dtype)], dim=1))
-        t["G"] = torch.cat(rows)
+        t["G"] = self._state_bound_G(Gam, Huu.dtype)
         return t
 
     def build(self, obs: Tensor) -> QPData:
@@ -410,17 +232,7 @@ class MPCPolicy(QPPolicy):
             return QPData(t["H"], q_u, G, h)
         H = t["H"]
         q = torch.cat([q_u, torch.full((M, self.ns), self.rho, dtype=q_u.dtype)], dim=1)
-        # predicted bounded states: Xb = Phi_b x0 + Gam_b U + Psi_b c, (N, nb) per member
-        bi = self.bound_idx
-        free = (t["Phi"][:, bi] @ x0.T).permute(2, 0, 1)  # (M, N, nb)
-        if c is not None:
-            free = free + (t["Psi"][:, bi] @ c.T).permute(2, 0, 1)
-        hs = [self.h_u.expand(M, -1)]
-        for sign, ii, bound in ((1.0, self.ix_hi, self.x_hi_dev), (-1.0, self.ix_lo, self.x_lo_dev)):
-            if ii:
-                hs.append((sign * (bound[ii] - free[:, :, ii])).reshape(M, -1))
-        hs.append(torch.zeros(M, self.ns, dtype=H.dtype))
-        return QPData(H, q, t["G"], torch.cat(hs, dim=1))
+        return QPData(H, q, t["G"], self._state_bound_h(t, x0, c, H.dtype))
 
     def _target(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         if self.model_learned:
@@ -447,89 +259,9 @@ class MPCPolicy(QPPolicy):
             a[:, off: off + N * w] = torch.cat([blk[:, 1:], blk[:, -1:]], dim=1).reshape(-1, N * w)
         return a
 
-    # ------------------------------------------------------------------ cvxpy statement
-    def to_cvxpy(self) -> CvxpyForm:
-        import cvxpy as cp
-
-        N, n, nu, nb, nc = self.N, self.n, self.nu, self.nb, self.nc
-        npf = lambda t: t.detach().double().numpy()  # noqa: E731
-        obs = cp.Parameter(self.n_obs, name="obs")
-        theta = {
-            "Q": cp.Parameter((n, n), name="Q_sqrt", value=self.Qw.sqrt_factor()),
-            "R": cp.Parameter((nu, nu), name="R_sqrt", value=self.Rw.sqrt_factor()),
-        }
-        theta["P"] = theta["Q"] if self.Pw is None else cp.Parameter((n, n), name="P_sqrt", value=self.Pw.sqrt_factor())
-        A = cp.Parameter((n, n), name="A", value=npf(self.A)) if self.A.requires_grad else npf(self.A)
-        B = cp.Parameter((n, nu), name="B", value=npf(self.B)) if self.B.requires_grad else npf(self.B)
-        for k, v in (("A", A), ("B", B)):
-            if isinstance(v, cp.Parameter):
-                theta[k] = v
-        z = cp.Variable(self.nz, name="z")
-        X = [cp.Variable(n, name=f"x{k}") for k in range(N + 1)]
-        U = [z[k * nu:(k + 1) * nu] for k in range(N)]
-        r, x_op = npf(self.r), npf(self.x_op)
-        if self.obs_kind == "state":
-            S = np.zeros((n, self.n_obs))
-            S[np.arange(n), self.state_idx] = 1.0
-            cons = [X[0] == S @ obs - x_op]
-        else:
-            cons = [X[0] == obs[:n]]
-        Ec = npf(self.E) @ obs[n:n + nc] if self.disturbance_input else 0.0
-        for k in range(N):
-            cons.append(X[k + 1] == A @ X[k] + B @ U[k] + Ec)
-        xs, us = r, np.zeros(nu)
-        if self.disturbance_input:  # target variables keep θ·(affine in obs) DPP
-            x_r, K_x, u_r, K_u = (npf(t) for t in steady_state_target(self.A, self.B, self.E, self.r))
-            xs, us = cp.Variable(n, name="x_s"), cp.Variable(nu, name="u_s")
-            cons += [xs == x_r + K_x @ obs[n:n + nc], us == u_r + K_u @ obs[n:n + nc]]
-        cost = sum(cp.sum_squares(theta["Q"] @ (X[k] - xs)) for k in range(1, N))
-        cost += cp.sum_squares(theta["P"] @ (X[N] - xs))
-        cost += sum(cp.sum_squares(theta["R"] @ (U[k] - us)) for k in range(N))
-        for i in self.iu_hi:
-            cons += [U[k][i] <= float(self.u_hi[i] - self.u_op[i]) for k in range(N)]
-        for i in self.iu_lo:
-            cons += [U[k][i] >= float(self.u_lo[i] - self.u_op[i]) for k in range(N)]
-        if nb:
-            bi = self.bound_idx
-            if self.ns:
-                s = z[N * nu:]
-                cost += self.rho * (cp.sum(s) + cp.sum_squares(s))
-                cons.append(s >= 0)
-            sl = (lambda j: s[j]) if self.ns else (lambda j: 0.0)
-            for j in self.ix_hi:
-                cons += [X[k][bi[j]] <= float(self.x_hi_dev[j]) + sl(j) for k in range(1, N + 1)]
-            for j in self.ix_lo:
-                cons += [X[k][bi[j]] >= float(self.x_lo_dev[j]) - sl(j) for k in range(1, N + 1)]
-        return CvxpyForm(cp.Problem(cp.Minimize(cost), cons), obs, z, theta)
-
     def prediction_model(self) -> PredictionModel:
         return PredictionModel(A=self.A.detach(), B=self.B.detach(), E=self.E, x_op=self.x_op, u_op=self.u_op,
                                state_idx=list(self.state_idx))
-
-    def describe(self) -> str:
-        N, n, nu, nb = self.N, self.n, self.nu, self.nb
-        learned = ", ".join(self.learn_names) or "(none)"
-        dep_H = "θ (" + ", ".join(k for k in ("Q", "R", "P", "A", "B") if k in self.learn_names) + ")"
-        lines = [
-            f"mpc (condensed): {self.nz} variables (N·nu = {N}·{nu} inputs + {self.ns} slacks), "
-            f"{self.m} inequalities, 0 equalities; horizon N = {N}",
-            f"  model: {n} states [{', '.join(self.state_names)}], {nu} inputs, "
-            f"x_op = {self.x_op.tolist()}, u_op = {self.u_op.tolist()}"
-            + (", offset-free: x⁺ = A x + B u + E ĉ, E = [0; dt·I], target (x_s, u_s)(ĉ) with "
-               f"x_s[{', '.join(self.state_names[: n - self.nc])}] = r" if self.disturbance_input else ""),
-            ("  min Σ_{k=1}^{N-1} ‖x_k − x_s‖²_Q + ‖x_N − x_s‖²_P + Σ_{k=0}^{N-1} ‖u_k − u_s‖²_R"
-             if self.disturbance_input else "  min Σ_{k=1}^{N-1} ‖x_k − r‖²_Q + ‖x_N − r‖²_P + Σ_{k=0}^{N-1} ‖u_k‖²_R")
-            + (" + ρ(1ᵀs + sᵀs)" if self.ns else "")
-            + f"   (P: {self.P_source})",
-            f"  s.t. input bounds lo ≤ u_k + u_op ≤ hi ({len(self.iu_lo) + len(self.iu_hi)} per step)"
-            + (f"; soft state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] with slack s ≥ 0, ρ = {self.rho:g}" if self.ns else "")
-            + (f"; hard state bounds on [{', '.join(self.state_names[i] for i in self.bound_idx)}] on every predicted step" if nb and not self.ns else ""),
-            f"  H = 2(ΓᵀQ̄Γ + R̄) depends on {dep_H if dep_H != 'θ ()' else 'nothing learned'}, not on the observation (unbatched)",
-            "  q = 2ΓᵀQ̄(Φx₀ + Ψĉ − x̄_s) − 2R̄ū_s depends on θ and the observation; G "
-            + ("and h depend on the observation (predicted bounded states)" if nb else "and h are constant"),
-            f"  u = z[:nu] + u_op;  θ (learned): {learned} ({self.Qw.parametrization} weights)",
-        ]
-        return "\n".join(lines)
 
 
 def _register() -> None:
@@ -540,4 +272,7 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["MPCPolicy", "MPCSpec", "condense", "dare", "resolve_model", "steady_state_target", "did_you_mean"]
+__all__ = [
+    "CostSpec", "MPCPolicy", "MPCSpec", "ModelSpec", "SoftStateBoundsSpec",
+    "condense", "dare", "resolve_model", "steady_state_target", "did_you_mean",
+]
