@@ -246,9 +246,10 @@ def load_checkpoint(path) -> dict:
     return load(path)
 
 
-def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None):
+def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None, require: bool = False):
     """(loaded spec, experiment with the run's trained θ) of a run directory: its own resolved
-    spec (or `loaded`, a spec already loaded for it) and the checkpoint's θ when there is one."""
+    spec (or `loaded`, a spec already loaded for it) and the checkpoint's θ when there is one
+    (`require`: a run without a checkpoint is a RunError, not the untrained policy)."""
     from pathlib import Path
 
     from e2eqp_cli.config import load_spec
@@ -259,4 +260,8 @@ def load_trained(run_dir, overrides: list[str] | None = None, *, loaded=None):
     ck = run_dir / "checkpoint.pt"
     if ck.exists():
         exp.load_state_dict(load_checkpoint(ck)["model"])
+    elif require:
+        from e2eqp_cli.errors import RunError
+
+        raise RunError(f"{run_dir}: no checkpoint.pt (the run has not trained)")
     return ls, exp

@@ -15,16 +15,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from e2eqp_cli.config.types import Strict  # the one base of every spec model
 
 PositiveInt = Annotated[int, Field(ge=1)]
-
-
-class Strict(BaseModel):
-    """The spec models' strictness (as `spec.types.Strict`, which this module cannot import:
-    the schema imports this module while the `spec` package is initializing)."""
-
-    model_config = ConfigDict(extra="forbid", validate_default=True, frozen=False, allow_inf_nan=False)
 
 GRADIENTS = ("analytic", "es", "spsa")
 

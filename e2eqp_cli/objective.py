@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import torch
 from pydantic import Field
@@ -285,17 +285,27 @@ class Objective:
         return L, J, n_bad
 
 
-def batch_loss(exp, batch, T: int):
+class BatchLoss(NamedTuple):
+    """One batch's closed loop, reduced: L (scalar), J (B,) per rollout, the trajectory, and the
+    number of failed rollouts (masked out of L)."""
+
+    L: torch.Tensor
+    J: torch.Tensor
+    traj: Any
+    n_failed: int
+
+
+def batch_loss(exp, batch, T: int) -> BatchLoss:
     """Roll the experiment's closed loop out on `batch` for T steps and reduce:
     (L, J (B,), trajectory, n_failed)."""
     from e2eqp_cli.rollout import rollout
 
     traj = rollout(exp.plant, exp.policy, exp.estimator, batch, T)
     L, J, n_bad = exp.objective(traj, batch)
-    return L, J, traj, n_bad
+    return BatchLoss(L, J, traj, n_bad)
 
 
 __all__ = [
-    "LOSSES", "GainRatioLoss", "GainRatioLossSpec", "Objective", "QuadraticLoss", "QuadraticLossSpec",
+    "LOSSES", "BatchLoss", "GainRatioLoss", "GainRatioLossSpec", "Objective", "QuadraticLoss", "QuadraticLossSpec",
     "as_matrix", "batch_loss", "finite_or_masked", "gain_ratio", "make_loss", "register_loss",
 ]

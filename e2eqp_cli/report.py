@@ -37,17 +37,9 @@ def _label(name: str, unit: str) -> str:
 
 
 def _load_exp(run: RunDir):
+    from e2eqp_cli.assemble import load_trained
 
-    from e2eqp_cli.assemble import build_experiment
-    from e2eqp_cli.config import load_spec
-
-    ls = load_spec(run.resolved)
-    exp = build_experiment(ls)
-    if run.checkpoint.exists():
-        from e2eqp_cli.runs import load_checkpoint
-
-        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])  # weights_only: no pickle runs
-    return ls, exp
+    return load_trained(run.path)  # weights_only: no pickle runs
 
 
 # ------------------------------------------------------------------------------ training curve

@@ -60,6 +60,8 @@ class Context:
     stages: dict[str, float] = field(default_factory=dict)
     seeds: dict[str, int] = field(default_factory=dict)
     summaries: dict[str, dict] = field(default_factory=dict)
+    #: the code's identity in the stage cache (default: `code_fingerprint()` of this package)
+    fingerprint: str | None = None
 
     @property
     def runs(self) -> Path:
@@ -81,7 +83,7 @@ class Context:
         from e2eqp_cli.train import run_training
 
         ls = self.load(spec, overrides)
-        h = spec_hash(resolved_yaml(ls.spec) + f"\n# e2eqp code {code_fingerprint()}\n")
+        h = spec_hash(resolved_yaml(ls.spec) + f"\n# e2eqp code {self.fingerprint or code_fingerprint()}\n")
         label = label or ls.spec.name
         self.seeds[label] = ls.spec.seed
         if not self.force:

@@ -13,6 +13,8 @@ radius >= 1) is ``inf``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.linalg
 import scipy.optimize
@@ -32,7 +34,16 @@ from e2eqp_cli.errors import SolverError
 STABILITY_MARGIN = 1e-12
 
 
-def closed_loop(A, B, Bw, K, Qe, Re):
+class ClosedLoop(NamedTuple):
+    """State-space data (Acl, Bcl, Ccl, Dcl) of a closed loop w -> e."""
+
+    Acl: np.ndarray  # (n, n)
+    Bcl: np.ndarray  # (n, n_w)
+    Ccl: np.ndarray  # (n + m, n)
+    Dcl: np.ndarray  # (n + m, n_w)
+
+
+def closed_loop(A, B, Bw, K, Qe, Re) -> ClosedLoop:
     """State-space data of the closed loop ``w -> e`` under ``u = -K x``.
 
     Args:
@@ -51,7 +62,7 @@ def closed_loop(A, B, Bw, K, Qe, Re):
     Acl = A - B @ K
     Ccl = np.vstack([psd_sqrt(Qe), -psd_sqrt(Re) @ K])
     Dcl = np.zeros((n + m, Bw.shape[1]))
-    return Acl, Bw.copy(), Ccl, Dcl
+    return ClosedLoop(Acl, Bw.copy(), Ccl, Dcl)
 
 
 def _check_ss(A, B, C, D):

@@ -1,6 +1,11 @@
-"""Spec schema and loading: the models of `schema` (generated from the registries) and `load_spec`."""
+"""Spec schema and loading: the models of `schema` (generated from the registries) and `load_spec`.
 
-from e2eqp_cli.config.loader import LoadedSpec, load_spec, resolved_yaml
+The names are resolved on first use, so that a module the schema imports (`blackbox_spec`) can
+itself import `config.types` without a cycle through the loader."""
+
+from __future__ import annotations
+
+_LOADER = ("LoadedSpec", "load_spec", "resolved_yaml")
 
 
 def __getattr__(name: str):
@@ -8,6 +13,10 @@ def __getattr__(name: str):
         from e2eqp_cli.config.schema import current
 
         return current()
+    if name in _LOADER:
+        from e2eqp_cli.config import loader
+
+        return getattr(loader, name)
     raise AttributeError(name)
 
 

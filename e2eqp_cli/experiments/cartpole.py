@@ -153,12 +153,10 @@ def step_seconds(exps: dict, T: int = 40, reps: int = 5) -> dict:
 
 
 def load_trained(ctx, spec: str, overrides, run: Path):
-    from e2eqp_cli.assemble import build_experiment
+    """The experiment of `spec` with `overrides` (the spec the run trained) and the run's θ."""
+    from e2eqp_cli.assemble import load_trained as load
 
-    exp = build_experiment(ctx.load(spec, overrides))
-    ck = torch.load(Path(run) / "checkpoint.pt", weights_only=True)
-    exp.load_state_dict(ck["model"])
-    return exp
+    return load(Path(run), loaded=ctx.load(spec, overrides), require=True)[1]
 
 
 def phase_portrait(trajs: dict, path: Path) -> Path:

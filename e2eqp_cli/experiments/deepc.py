@@ -47,18 +47,16 @@ EQUIV_TOL = 1e-4
 FIG_X0 = 3  # trajectories drawn per plant
 
 
-def build(spec: str, overrides: list[str] | None = None, checkpoint: Path | None = None):
-    """Experiment from a spec in specs/ (optionally with a trained checkpoint loaded)."""
-    from e2eqp_cli.assemble import build_experiment
+def build(spec: str, overrides: list[str] | None = None, run: Path | None = None):
+    """Experiment from a spec in specs/ (optionally with a trained run's θ loaded)."""
+    from e2eqp_cli.assemble import build_experiment, load_trained
     from e2eqp_cli.config import load_spec
     from e2eqp_cli.reproduce import SPECS_DIR
 
     ls = load_spec(SPECS_DIR / spec, list(overrides or []))
-    exp = build_experiment(ls)
-    if checkpoint is not None:
-        ck = torch.load(checkpoint, weights_only=True)
-        exp.load_state_dict(ck["model"])
-    return exp
+    if run is not None:
+        return load_trained(run, loaded=ls, require=True)[1]
+    return build_experiment(ls)
 
 
 def fleet_costs(exp, fleet: int, seed: int, T: int | None = None, keep: bool = False):
@@ -97,7 +95,7 @@ def compare(ctx, key: str) -> dict:
     run = ctx.train(spec, over, label=f"deepc {key}")
     fleet = QUICK_FLEET if ctx.quick else FULL_FLEET
     hand = build(spec)
-    learned = build(spec, checkpoint=run / "checkpoint.pt")
+    learned = build(spec, run=run)
     mpc = build(mpc_spec)
     seed = hand.spec.eval.seed
     out = {"run": str(run), "fleet": fleet, "seed": seed, "data": hand.policy.data_report,

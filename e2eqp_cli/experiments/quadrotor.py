@@ -32,16 +32,10 @@ def _overrides(ctx, spec: str) -> list[str]:
 def position_errors(run: Path) -> tuple[np.ndarray, float, dict]:
     """The evaluation trials of a run, rolled out again (same seed as `e2eqp eval`): position
     error norm (T+1, trials), dt, and the per-trial tracking metrics."""
-    from e2eqp_cli.assemble import build_experiment
-    from e2eqp_cli.config import load_spec
+    from e2eqp_cli.assemble import load_trained
     from e2eqp_cli.evaluate import evaluate_experiment, tracking_metrics
-    from e2eqp_cli.runs import RunDir
 
-    rd = RunDir(Path(run))
-    ls = load_spec(rd.resolved)
-    exp = build_experiment(ls)
-    if rd.checkpoint.exists():
-        exp.load_state_dict(torch.load(rd.checkpoint, weights_only=True)["model"])
+    ls, exp = load_trained(Path(run))
     traj, _, _ = evaluate_experiment(exp, fleet=ls.spec.eval.fleet, seed=ls.spec.eval.seed)
     per, _ = tracking_metrics(exp, traj, ls.spec)
     ref = torch.as_tensor(ls.spec.objective.loss.reference[:3], dtype=traj.x.dtype)

@@ -6,12 +6,21 @@ matrix per rollout, the usual model of actuator-effectiveness uncertainty.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import torch
 from pydantic import Field, model_validator
 
 from e2eqp_cli.plants.base import ParamValues, Plant, PlantParams, Tensor
+
+
+class LTIMatrices(NamedTuple):
+    """Nominal matrices of x⁺ = A x + B u + Bw w, y = C x (float64)."""
+
+    A: Tensor
+    B: Tensor
+    Bw: Tensor
+    C: Tensor
 
 Matrix = list[list[float]]
 
@@ -75,9 +84,9 @@ class LTI(Plant):
         self.output_names = tuple(f"y{i}" for i in range(self._C.shape[0]))
 
     @property
-    def matrices(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def matrices(self) -> LTIMatrices:
         """Nominal (A, B, Bw, C), float64 (B at input_gain from params)."""
-        return self._A, self.params.input_gain * self._B, self._Bw, self._C
+        return LTIMatrices(self._A, self.params.input_gain * self._B, self._Bw, self._C)
 
     def _step(self, x: Tensor, u: Tensor, w: Tensor, P: ParamValues) -> Tensor:
         A, B, Bw = (m.to(x) for m in (self._A, self._B, self._Bw))

@@ -55,6 +55,7 @@ from e2eqp_cli.policies.base import (
 from e2eqp_cli.policies.mpc_bounds import MPCConstraints, SoftStateBoundsSpec
 from e2eqp_cli.policies.mpc_model import (
     ModelSpec,
+    SteadyStateTarget,
     condense,
     dare,
     resolve_model,
@@ -234,10 +235,10 @@ class MPCPolicy(MPCConstraints, MPCStatement, QPPolicy):
         q = torch.cat([q_u, torch.full((M, self.ns), self.rho, dtype=q_u.dtype)], dim=1)
         return QPData(H, q, t["G"], self._state_bound_h(t, x0, c, H.dtype))
 
-    def _target(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _target(self) -> SteadyStateTarget:
         if self.model_learned:
             return steady_state_target(self.A, self.B, self.E, self.r)
-        return self.x_r, self.K_x, self.u_r, self.K_u
+        return SteadyStateTarget(self.x_r, self.K_x, self.u_r, self.K_u)
 
     def readout(self, z: Tensor) -> Tensor:
         # The QP holds the input bounds to its relative KKT tolerance, which with inputs of mixed
