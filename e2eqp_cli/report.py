@@ -170,6 +170,34 @@ def _rollout_label(i: int, batch, plant, randomized: list[str]) -> str:
     return "; ".join(parts)
 
 
+def _draw_inputs(axes, t, u, pick, plant, exp) -> None:
+    """One axis per input: the picked rollouts' inputs, the plant's and the policy's bounds."""
+    pb, pol = _bounds(exp)
+    for k in range(u.shape[2]):
+        a = axes[k]
+        for j, b in enumerate(pick):
+            a.step(t[:-1], u[:, b, k], where="post", lw=1, color=f"C{j}")
+        name = plant.input_names[k]
+        a.set_ylabel(_label(name, plant.unit(name)), fontsize=8)
+        for bnds, style, what in ((pb, dict(color="k", ls="--", lw=0.9), "actuator limit (plant)"),
+                                  (pol, dict(color="r", ls=":", lw=1.1), "policy bound (QP constraint)")):
+            if bnds is None:
+                continue
+            drawn = False
+            for v in (bnds[0][k], bnds[1][k]):
+                if math.isfinite(v):
+                    a.axhline(v, label=what if not drawn else None, **style)
+                    drawn = True
+            if drawn:
+                a.legend(fontsize=7, loc="upper right")
+        if pb is not None:
+            lo, hi = pb[0][k], pb[1][k]
+            ulo, uhi = np.nanmin(u[:, pick, k]), np.nanmax(u[:, pick, k])
+            if math.isfinite(lo) and math.isfinite(hi):
+                span = hi - lo
+                a.set_ylim(min(lo, ulo) - 0.08 * span, max(hi, uhi) + 0.08 * span)
+
+
 def trajectories(run: RunDir, n: int = 4) -> Path | None:
     """Closed-loop rollouts of the trained policy on the first `n` vehicles of the eval fleet."""
     from e2eqp_cli.evaluate import evaluate_experiment
@@ -205,30 +233,7 @@ def trajectories(run: RunDir, n: int = 4) -> Path | None:
                 lines.append((ln, _rollout_label(int(b), batch, plant, randomized)))
     for i in range(nx):
         axes[i].set_ylabel(_label(plant.state_names[i], plant.unit(plant.state_names[i])), fontsize=8)
-    pb, pol = _bounds(exp)
-    for k in range(nu):
-        a = axes[nx + k]
-        for j, b in enumerate(pick):
-            a.step(t[:-1], u[:, b, k], where="post", lw=1, color=f"C{j}")
-        name = plant.input_names[k]
-        a.set_ylabel(_label(name, plant.unit(name)), fontsize=8)
-        for bnds, style, what in ((pb, dict(color="k", ls="--", lw=0.9), "actuator limit (plant)"),
-                                  (pol, dict(color="r", ls=":", lw=1.1), "policy bound (QP constraint)")):
-            if bnds is None:
-                continue
-            drawn = False
-            for v in (bnds[0][k], bnds[1][k]):
-                if math.isfinite(v):
-                    a.axhline(v, label=what if not drawn else None, **style)
-                    drawn = True
-            if drawn:
-                a.legend(fontsize=7, loc="upper right")
-        if pb is not None:
-            lo, hi = pb[0][k], pb[1][k]
-            ulo, uhi = np.nanmin(u[:, pick, k]), np.nanmax(u[:, pick, k])
-            if math.isfinite(lo) and math.isfinite(hi):
-                span = hi - lo
-                a.set_ylim(min(lo, ulo) - 0.08 * span, max(hi, uhi) + 0.08 * span)
+    _draw_inputs(axes[nx:nx + nu], t, u, pick, plant, exp)
     if nw:
         a = axes[-1]
         for j, b in enumerate(pick):

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from e2eqp_cli.errors import SpecError
+from e2eqp_cli.experiments.prose import num, threads
 
 NAME = "cartpole"
 TITLE = "CartPole swing-up: projection QP ≡ one-hidden-layer ReLU network (§IV-B)"
@@ -233,11 +234,22 @@ def reproduce(ctx) -> dict:
                             f"ReLU network ({int(ok5['relu'].sum())}/5 upright)": trajs["relu"]},
                            fig_dir / "cartpole_phase.png")]
     figs.append(training_curves({k: runs[k] for k in SPECS}, fig_dir / "cartpole_training.png"))
+    m = _measure(ctx, ov, exps, runs, trajs, spec0, T_eval)
+    m.update(ok5=ok5, sr={k: evals[k]["experiment"]["success_rate"] for k in SPECS},
+             n_fleet=evals["projection"]["fleet"], T_eval=T_eval, dt=dt)
+    return {"figures": figs, "claims": _claims(ctx, m, spec0), "notes": _notes(m, spec0, exps),
+            "measured": {"success_rate": m["sr"], "train_s": m["times"], "regions_5": m["regions5"],
+                         "regions_fleet": m["regions_fleet"], "equivalence": m["eq"],
+                         "trained_weight_gap": m["w_gap"], "step_s": m["step_s"]}}
+
+
+def _measure(ctx, ov, exps, runs, trajs, spec0, T_eval) -> dict:
+    """Active sets in use, the weight gap of the two trainings, the equivalence both ways, timings."""
+    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.evaluate import evaluate_experiment
 
     # distinct active sets along the five trajectories and along every evaluation rollout
     regions5 = {k: count_regions(active_patterns(exps[k].policy, trajs[k].obs)) for k in SPECS}
-    from e2eqp_cli.evaluate import evaluate_experiment
-
     regions_fleet = {}
     for k in SPECS:
         tr_f, _, _ = evaluate_experiment(exps[k], fleet=spec0.eval.fleet, seed=spec0.eval.seed, keep=True)
@@ -246,35 +258,36 @@ def reproduce(ctx) -> dict:
     # follow one path up to rounding (chaotic rollouts may amplify it)
     w_gap = max(float((exps["projection"].policy.state_dict()[n] - exps["relu"].policy.state_dict()[n]).abs().max())
                 for n in exps["projection"].policy.state_dict())
-
     # equivalence of the trained weights in the other structure, both ways (fresh experiments)
-    from e2eqp_cli.assemble import build_experiment
-
     other = {"projection": "relu", "relu": "projection"}
     eq = {}
     for k in SPECS:
         target = build_experiment(ctx.load(SPECS[other[k]], ov))
         eq[k] = equivalence(exps[k], target, FIVE_X0, T_eval)
-    gap = max(e["max_action_gap"] for e in eq.values())
-
-    times = {k: train_seconds(runs[k]) for k in SPECS}
     T_step = max(spec0.train.curriculum.horizons) if spec0.train.curriculum else spec0.objective.horizon
-    step_s = step_seconds(exps, T=T_step)
-    sr = {k: evals[k]["experiment"]["success_rate"] for k in SPECS}
-    n_fleet = evals["projection"]["fleet"]
+    return {"regions5": regions5, "regions_fleet": regions_fleet, "w_gap": w_gap, "eq": eq,
+            "gap": max(e["max_action_gap"] for e in eq.values()),
+            "times": {k: train_seconds(runs[k]) for k in SPECS}, "T_step": T_step,
+            "step_s": step_seconds(exps, T=T_step)}
+
+
+def _claims(ctx, m: dict, spec0) -> list[dict]:
+    eq, gap, sr, ok5, n_fleet = m["eq"], m["gap"], m["sr"], m["ok5"], m["n_fleet"]
+    regions5, regions_fleet = m["regions5"], m["regions_fleet"]
     budget = "quick budget (reduced training): " if ctx.quick else ""
+    t_end = num(m["T_eval"] * m["dt"])
 
     def holds(v: bool):
         return None if ctx.quick else bool(v)
 
-    claims = [
+    return [
         {"claim": "projection-QP weights copied into the ReLU network (and back) give the same actions along a whole trajectory",
          "paper": "π_QP(x) = π_ReLU(x) (eq. relu_qp_equivalence)",
-         "measured": f"max |Δu| = {gap:.1e} N over 5 × {T_eval} steps (QP→ReLU {eq['projection']['max_action_gap']:.1e}, "
+         "measured": f"max |Δu| = {gap:.1e} N over 5 × {m['T_eval']} steps (QP→ReLU {eq['projection']['max_action_gap']:.1e}, "
                      f"ReLU→QP {eq['relu']['max_action_gap']:.1e}); active sets identical: "
                      f"{eq['projection']['same_active_sets'] and eq['relu']['same_active_sets']}",
          "holds": bool(gap < 1e-8)},
-        {"claim": "the projection QP learns the swing-up (upright over the last second of 10 s)",
+        {"claim": f"the projection QP learns the swing-up (upright over the last second of {t_end} s)",
          "paper": "swing-up and stabilization from five ICs near hanging (Fig. cartpole-phase)",
          "measured": f"{budget}success {sr['projection']:.3f} of {n_fleet} ICs near hanging; "
                      f"{int(ok5['projection'].sum())}/5 phase-portrait ICs",
@@ -290,8 +303,12 @@ def reproduce(ctx) -> dict:
                      f"{regions_fleet['projection']}, ReLU {regions_fleet['relu']} (of 2^{spec0.policy.hidden} sign patterns)",
          "holds": bool(min(regions5.values()) > 1)},
     ]
-    notes = (
-        f"Training wall time on this machine (single thread): projection QP {times['projection'][0]:.0f} s, "
+
+
+def _notes(m: dict, spec0, exps) -> str:
+    times, step_s, T_step, eq = m["times"], m["step_s"], m["T_step"], m["eq"]
+    return (
+        f"Training wall time on this machine: projection QP {times['projection'][0]:.0f} s, "
         f"ReLU {times['relu'][0]:.0f} s ({times['projection'][2]} iterations each; summed step time "
         f"{times['projection'][1]:.0f} s vs {times['relu'][1]:.0f} s; the machine is shared, so these move with its "
         f"load). One training step at T = {T_step}, B = {spec0.train.rollouts}, timed interleaved: projection QP "
@@ -300,10 +317,7 @@ def reproduce(ctx) -> dict:
         f"{spec0.train.curriculum.horizons if spec0.train.curriculum else spec0.objective.horizon}, B = "
         f"{spec0.train.rollouts}, lr {spec0.train.lr} ({spec0.train.lr_schedule}), hidden {spec0.policy.hidden}, "
         f"|u| ≤ {exps['projection'].plant.params.force_max} N. Closed loops with copied weights differ by at most "
-        f"{max(e['max_state_gap'] for e in eq.values()):.1e} in the state over 10 s. "
+        f"{max(e['max_state_gap'] for e in eq.values()):.1e} in the state over {num(m['T_eval'] * m['dt'])} s. "
         f"Both trainings start from the same seeded weights; the trained weights differ by at most "
-        f"{w_gap:.1e} (max |Δθ|) between the two structures."
+        f"{m['w_gap']:.1e} (max |Δθ|) between the two structures. " + threads()
     )
-    return {"figures": figs, "claims": claims, "notes": notes,
-            "measured": {"success_rate": sr, "train_s": times, "regions_5": regions5, "regions_fleet": regions_fleet,
-                         "equivalence": eq, "trained_weight_gap": w_gap, "step_s": step_s}}

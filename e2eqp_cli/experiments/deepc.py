@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from e2eqp_cli.experiments.prose import threads
+
 NAME = "deepc"
 TITLE = "Black-box QP policy: DeePC learned end to end from input–output data (§III-C)"
 
@@ -164,7 +166,8 @@ def reproduce(ctx) -> dict:
                     f"{eq['rel_mean']:.1e} (max per rollout {eq['rel_max']:.1e}), max |Δu| {eq['u_max_diff']:.1e}",
         "holds": bool(eq["rel_max"] < EQUIV_TOL),
     })
-    notes.append(f"Exact-data DeePC (λ_g = 1e-9, λ_y = 1e6): {_fmt_data(eq['data'])}.")
+    ex = ctx.load(PLANTS["double_integrator"][0], EXACT).spec.policy  # the exact case's resolved weights
+    notes.append(f"Exact-data DeePC (λ_g = {ex.lambda_g:g}, λ_y = {ex.lambda_y:g}): {_fmt_data(eq['data'])}.")
     results = {}
     for key in PLANTS:
         r = compare(ctx, key)
@@ -192,5 +195,6 @@ def reproduce(ctx) -> dict:
         "not trained and its cost (Q, R, N, P = Q) is not the loss's cost-to-go, so it is a reference, not a lower "
         "bound: a learned DeePC (larger Q/R, i.e. a shorter effective horizon penalty) can end below it."
     )
+    notes.append(threads())
     fig = figure(results, Path(ctx.out_dir) / "figures" / "deepc_trajectories.png")
     return {"figures": [fig], "claims": claims, "notes": "\n\n".join(notes)}

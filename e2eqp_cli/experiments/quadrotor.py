@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from e2eqp_cli.experiments.prose import dist, num, threads
+
 NAME = "quadrotor"
 TITLE = "Quadrotor under wind: learned MPC costs and disturbance observer vs Bryson baselines (§IV-C)"
 
@@ -105,14 +107,30 @@ def reproduce(ctx) -> dict:
          "holds": bool(b5["effort"] > b10["effort"])},
     ]
     notes = (
-        "Simulation, not the hardware: Crazyflie-like point mass (m = 0.032 kg, k_d = 0.01 N·s/m) with "
-        "first-order attitude (τ = 0.05 s) and thrust (0.03 s) lags the MPC does not model, 2 mm mocap noise, "
-        "OU gust (0.3 m/s, 0.5 s) on a 5 m/s wind along +x; start at hover, target 1.9 m downstream. "
-        "The MPC is offset-free with a steady-state target (x_s, u_s)(ĉ), so on the linear model every "
-        "controller, baselines included, has zero steady-state error under constant wind; residual errors "
-        "here come from noise, gust, the unmodelled lags and the observer's speed. "
+        setting_notes(ctx.load(CONTROLLERS[0][1], _overrides(ctx, CONTROLLERS[0][1])).spec) + " "
         f"RMS error: {_fmt(summary, 'rms', ' m', 1.0, 3)}; runs settled within 10 cm: "
         f"{_fmt(summary, 'settled', '', 1.0, 2)}; input bounds held: {_fmt(summary, 'bounds', '', 1.0, 2)}. "
-        "torch runs single-threaded inside this experiment (restored after)."
+        + threads()
     )
     return {"figures": [fig], "claims": claims, "notes": notes}
+
+
+def setting_notes(spec) -> str:
+    """The setup sentence of the section, every number from the learned controller's resolved spec."""
+    from e2eqp_cli.plants import PLANTS
+
+    par = PLANTS[spec.plant.kind].Params.model_validate(spec.plant.params)
+    wind = spec.eval.disturbance or spec.disturbance
+    noise = getattr(spec.estimator, "measurement_noise", 0.0)
+    ref = spec.policy.reference or [0.0] * 3
+    where = spec.initial_state.operating_point or "the origin"
+    return (
+        f"Simulation, not the hardware: Crazyflie-like point mass (m = {num(par.mass)} kg, k_d = "
+        f"{num(par.drag_coefficient)} N·s/m) with first-order attitude (τ = {num(par.attitude_time_constant)} s) and "
+        f"thrust ({num(par.thrust_time_constant)} s) lags the MPC does not model, {num(noise * 1e3)} mm mocap noise, "
+        f"OU gust ({num(wind.gust_std)} m/s, {num(wind.gust_tau)} s) on a {dist(wind.speed, 'm/s')} wind at heading "
+        f"{dist(wind.direction, 'rad')} (0: along +x); start at {where}, target p* = ({', '.join(num(r) for r in ref[:3])}) m. "
+        "The MPC is offset-free with a steady-state target (x_s, u_s)(ĉ), so on the linear model every "
+        "controller, baselines included, has zero steady-state error under constant wind; residual errors "
+        "here come from noise, gust, the unmodelled lags and the observer's speed."
+    )
