@@ -14,9 +14,17 @@ from dataclasses import dataclass
 
 import torch
 
-# old homes of names the objective module owns now (kept importable for code written against them)
-from e2eqp_cli.objective import QuadraticLoss as Loss  # noqa: F401
-from e2eqp_cli.objective import finite_or_masked  # noqa: F401
+_MOVED = {"Loss": "QuadraticLoss", "finite_or_masked": "finite_or_masked"}
+
+
+def __getattr__(name: str):
+    """Old homes of names the objective module owns now (kept importable for code written against
+    them), resolved on use: the objective imports the plants, which import this module."""
+    if name in _MOVED:
+        from e2eqp_cli import objective
+
+        return getattr(objective, _MOVED[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass

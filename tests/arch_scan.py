@@ -157,8 +157,59 @@ def wide_tuple_returns(skip=("e2eqp_cli/qp/",)) -> dict[str, int]:
     return out
 
 
+def modules_that_fail_to_import_alone(names: list[str] | None = None) -> dict[str, str]:
+    """Module -> error, for package modules that cannot be imported first in a fresh process
+    (an import cycle shows up only then). The third-party libraries are imported once, and each
+    module is imported in a forked child, so the check takes seconds."""
+    import os
+    import pickle
+    import tempfile
+
+    import numpy  # noqa: F401  (shared by the children)
+    import pydantic  # noqa: F401
+    import scipy.linalg  # noqa: F401
+    import torch  # noqa: F401
+
+    if names is None:
+        names = []
+        for p in sorted(PACKAGE.rglob("*.py")):
+            parts = list(p.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__main__":
+                continue
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            names.append(".".join(parts))
+    loaded = [m for m in sys.modules if m == "e2eqp_cli" or m.startswith("e2eqp_cli.")]
+    if loaded:
+        raise RuntimeError(f"run before importing e2eqp_cli (already imported: {loaded[:3]})")
+    bad = {}
+    for name in names:
+        with tempfile.TemporaryFile() as f:
+            pid = os.fork()
+            if pid == 0:  # the child: import one module, report, exit without cleanup
+                code = 0
+                try:
+                    importlib.import_module(name)
+                except BaseException as exc:  # noqa: BLE001 - reported to the parent
+                    f.write(pickle.dumps(f"{type(exc).__name__}: {exc}"))
+                    f.flush()
+                    code = 1
+                os._exit(code)
+            _, status = os.waitpid(pid, 0)
+            if status:
+                f.seek(0)
+                data = f.read()
+                bad[name] = pickle.loads(data) if data else f"exit status {status}"
+    return bad
+
+
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
+    if sys.argv[1:2] == ["--imports"]:  # module -> error of each module that fails to import alone (JSON)
+        import json
+
+        print(json.dumps(modules_that_fail_to_import_alone(sys.argv[2:] or None)))
+        raise SystemExit(0)
     mods, funcs = oversized()
     print(f"modules over {MAX_MODULE} lines:")
     for k, v in sorted(mods.items()):

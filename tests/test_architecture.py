@@ -10,6 +10,7 @@ import ast
 import textwrap
 
 import arch_scan as scan
+import pytest
 
 #: modules over 400 lines that stay, and why (docs/architecture.md, "Large modules and functions")
 ALLOWED_MODULES = {
@@ -68,6 +69,32 @@ def test_no_positional_tuple_of_more_than_three_results_crosses_a_module_boundar
     # Strict outside qp/ (qp's NamedTuples are its item 4): QPData.as_args in policies/base.py goes
     # with QPData's move into the QP package.
     assert scan.wide_tuple_returns() == {}
+
+
+#: modules where an import cycle was found (rollout -> objective -> plants -> gym_env -> rollout;
+#: blackbox_spec -> config -> schema -> blackbox_spec), each imported first in a fresh process
+CYCLE_PRONE = ["e2eqp_cli.rollout", "e2eqp_cli.objective", "e2eqp_cli.plants.gym_env", "e2eqp_cli.blackbox_spec",
+               "e2eqp_cli.config.types", "e2eqp_cli.config", "e2eqp_cli.assemble", "e2eqp_cli.policies.mpc"]
+
+
+def _import_alone(names: list[str]) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(scan.ROOT / "tests" / "arch_scan.py"), "--imports", *names],
+                         capture_output=True, text=True, cwd=scan.ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_cycle_prone_modules_import_first_in_a_fresh_process():
+    assert _import_alone(CYCLE_PRONE) == {}
+
+
+@pytest.mark.slow
+def test_every_module_imports_first_in_a_fresh_process():
+    assert _import_alone([]) == {}
 
 
 # ----------------------------------------------------------------- the scanners find what they look for

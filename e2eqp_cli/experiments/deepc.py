@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from e2eqp_cli.experiments.prose import threads
+from e2eqp_cli.experiments.prose import num, threads
 
 NAME = "deepc"
 TITLE = "Black-box QP policy: DeePC learned end to end from input–output data (§III-C)"
@@ -167,7 +167,7 @@ def reproduce(ctx) -> dict:
         "holds": bool(eq["rel_max"] < EQUIV_TOL),
     })
     ex = ctx.load(PLANTS["double_integrator"][0], EXACT).spec.policy  # the exact case's resolved weights
-    notes.append(f"Exact-data DeePC (λ_g = {ex.lambda_g:g}, λ_y = {ex.lambda_y:g}): {_fmt_data(eq['data'])}.")
+    notes.append(f"Exact-data DeePC (λ_g = {num(ex.lambda_g)}, λ_y = {num(ex.lambda_y)}): {_fmt_data(eq['data'])}.")
     results = {}
     for key in PLANTS:
         r = compare(ctx, key)

@@ -8,8 +8,11 @@ from collections.abc import Iterable
 
 
 def num(x: float) -> str:
-    """A spec number as written in prose (−1, 0.5, 1e-3)."""
+    """A spec number as written in prose (−1, 0.5, 1e-9, 1e6)."""
     s = f"{x:g}"
+    if "e" in s:  # 1e-09 -> 1e-9, 1e+06 -> 1e6
+        m, e = s.split("e")
+        s = f"{m}e{int(e)}"
     return s.replace("-", "−")
 
 

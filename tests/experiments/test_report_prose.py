@@ -76,3 +76,4 @@ def test_prose_formatting():
     assert prose.dist(Distribution(kind="constant", args=(5.0,)), "m/s") == "5 m/s"
     assert prose.vector([1.0, 0.1]) == "diag(1, 0.1)" and prose.vector(2.0) == "2"
     assert prose.grid(3, 2) == "3×3" and prose.one_or_each({"a": 1, "b": 1}) == "1"
+    assert prose.num(1e-9) == "1e−9" and prose.num(1e6) == "1e6" and prose.num(-0.5) == "−0.5"
