@@ -18,7 +18,7 @@ import numpy as np
 
 
 def main():
-    from e2eqp_cli.assemble import build_experiment
+    from e2eqp_cli.assemble import build_experiment, load_trained
     from e2eqp_cli.evaluate import _load_target, evaluate_experiment
 
     ap = argparse.ArgumentParser()
@@ -28,12 +28,10 @@ def main():
     args = ap.parse_args()
     import torch
 
-    ls, run = _load_target(args.spec, args.out, [], args.untrained)
+    ls, run, _notes = _load_target(args.spec, args.out, [], args.untrained)
     spec = ls.spec
-    exp = build_experiment(ls)
     trained = run is not None and run.checkpoint.exists()
-    if trained:
-        exp.load_state_dict(torch.load(run.checkpoint, weights_only=False)["model"])
+    exp = load_trained(run.path, loaded=ls)[1] if trained else build_experiment(ls)  # weights_only
     sb = spec.policy.state_bounds
     if sb is None:
         print("policy.state_bounds: none in this spec")

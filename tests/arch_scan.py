@@ -203,6 +203,22 @@ def modules_that_fail_to_import_alone(names: list[str] | None = None) -> dict[st
     return bad
 
 
+def checkpoint_loads() -> dict[str, list[str]]:
+    """"torch.load" / "load_checkpoint" -> the modules that call it (calls, by AST)."""
+    out: dict[str, list[str]] = {"torch.load": [], "load_checkpoint": []}
+    for p, tree in _modules():
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            f = node.func
+            if isinstance(f, ast.Attribute) and f.attr == "load" and isinstance(f.value, ast.Name) and f.value.id == "torch":
+                out["torch.load"].append(_rel(p))
+            elif (isinstance(f, ast.Name) and f.id == "load_checkpoint") or (
+                    isinstance(f, ast.Attribute) and f.attr == "load_checkpoint"):
+                out["load_checkpoint"].append(_rel(p))
+    return {k: sorted(set(v)) for k, v in out.items()}
+
+
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
     if sys.argv[1:2] == ["--imports"]:  # module -> error of each module that fails to import alone (JSON)

@@ -71,6 +71,16 @@ def test_no_positional_tuple_of_more_than_three_results_crosses_a_module_boundar
     assert scan.wide_tuple_returns() == {}
 
 
+def test_runs_are_loaded_through_one_home():
+    """torch.load only in runs.load_checkpoint (weights_only=True); experiments and reports load a
+    trained run with assemble.load_trained, never a checkpoint themselves."""
+    calls = scan.checkpoint_loads()
+    assert calls["torch.load"] == ["e2eqp_cli/runs.py"]
+    mine = [m for m in calls["load_checkpoint"]
+            if m.startswith(("e2eqp_cli/experiments/", "e2eqp_cli/report", "e2eqp_cli/reproduce"))]
+    assert set(mine) <= {"e2eqp_cli/experiments/lander.py"}  # open this round: owner lander (docs/architecture.md)
+
+
 #: modules where an import cycle was found (rollout -> objective -> plants -> gym_env -> rollout;
 #: blackbox_spec -> config -> schema -> blackbox_spec), each imported first in a fresh process
 CYCLE_PRONE = ["e2eqp_cli.rollout", "e2eqp_cli.objective", "e2eqp_cli.plants.gym_env", "e2eqp_cli.blackbox_spec",
