@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from e2eqp_cli.experiments.prose import num, threads
+
 NAME = "deepc"
 TITLE = "Black-box QP policy: DeePC learned end to end from input–output data (§III-C)"
 
@@ -47,18 +49,16 @@ EQUIV_TOL = 1e-4
 FIG_X0 = 3  # trajectories drawn per plant
 
 
-def build(spec: str, overrides: list[str] | None = None, checkpoint: Path | None = None):
-    """Experiment from a spec in specs/ (optionally with a trained checkpoint loaded)."""
-    from e2eqp_cli.assemble import build_experiment
+def build(spec: str, overrides: list[str] | None = None, run: Path | None = None):
+    """Experiment from a spec in specs/ (optionally with a trained run's θ loaded)."""
+    from e2eqp_cli.assemble import build_experiment, load_trained
     from e2eqp_cli.config import load_spec
     from e2eqp_cli.reproduce import SPECS_DIR
 
     ls = load_spec(SPECS_DIR / spec, list(overrides or []))
-    exp = build_experiment(ls)
-    if checkpoint is not None:
-        ck = torch.load(checkpoint, weights_only=True)
-        exp.load_state_dict(ck["model"])
-    return exp
+    if run is not None:
+        return load_trained(run, loaded=ls, require=True)[1]
+    return build_experiment(ls)
 
 
 def fleet_costs(exp, fleet: int, seed: int, T: int | None = None, keep: bool = False):
@@ -97,7 +97,7 @@ def compare(ctx, key: str) -> dict:
     run = ctx.train(spec, over, label=f"deepc {key}")
     fleet = QUICK_FLEET if ctx.quick else FULL_FLEET
     hand = build(spec)
-    learned = build(spec, checkpoint=run / "checkpoint.pt")
+    learned = build(spec, run=run)
     mpc = build(mpc_spec)
     seed = hand.spec.eval.seed
     out = {"run": str(run), "fleet": fleet, "seed": seed, "data": hand.policy.data_report,
@@ -166,7 +166,8 @@ def reproduce(ctx) -> dict:
                     f"{eq['rel_mean']:.1e} (max per rollout {eq['rel_max']:.1e}), max |Δu| {eq['u_max_diff']:.1e}",
         "holds": bool(eq["rel_max"] < EQUIV_TOL),
     })
-    notes.append(f"Exact-data DeePC (λ_g = 1e-9, λ_y = 1e6): {_fmt_data(eq['data'])}.")
+    ex = ctx.load(PLANTS["double_integrator"][0], EXACT).spec.policy  # the exact case's resolved weights
+    notes.append(f"Exact-data DeePC (λ_g = {num(ex.lambda_g)}, λ_y = {num(ex.lambda_y)}): {_fmt_data(eq['data'])}.")
     results = {}
     for key in PLANTS:
         r = compare(ctx, key)
@@ -194,5 +195,6 @@ def reproduce(ctx) -> dict:
         "not trained and its cost (Q, R, N, P = Q) is not the loss's cost-to-go, so it is a reference, not a lower "
         "bound: a learned DeePC (larger Q/R, i.e. a shorter effective horizon penalty) can end below it."
     )
+    notes.append(threads())
     fig = figure(results, Path(ctx.out_dir) / "figures" / "deepc_trajectories.png")
     return {"figures": [fig], "claims": claims, "notes": "\n\n".join(notes)}
