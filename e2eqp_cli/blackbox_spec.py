@@ -58,8 +58,7 @@ class SPSAGradient(Strict):
     c: Annotated[float, Field(gt=0)] = Field(0.01, description="perturbation size c in θ units (> 0)")
 
 
-# ES first: the loader lists the first member's fields for an unknown key in a union (loader limitation)
-Gradient = Annotated[ESGradient | SPSAGradient | AnalyticGradient, Field(discriminator="kind")]
+Gradient = Annotated[AnalyticGradient | ESGradient | SPSAGradient, Field(discriminator="kind")]
 
 
 class ReturnLossSpec(Strict):

@@ -217,9 +217,11 @@ def _clean_loc(loc: tuple, raw: Any) -> tuple:
     """Drop pydantic's union-member tags (e.g. 'mpc', 'function-before[...]') from a location."""
     out: list = []
     node = raw
-    for p in loc:
+    for i, p in enumerate(loc):
         if isinstance(node, dict) and p not in node and p in (node.get("structure"), node.get("kind")):
             continue  # a discriminated union's member tag
+        if isinstance(node, dict) and p not in node and i < len(loc) - 1 and p in _member_tags():
+            continue  # the tag of a member the section defaulted to (no `kind` written)
         if isinstance(node, dict) and p in node:
             out.append(p)
             node = node[p]
@@ -250,7 +252,7 @@ def format_validation(exc: ValidationError, raw: dict, lines: _Lines, source: st
             loc = loc + err.path
             msg = err.msg
         if e["type"] == "extra_forbidden":
-            msg = f"unknown field `{loc[-1]}`" + _allowed_fields(loc, raw)
+            msg = f"unknown field `{loc[-1]}`" + _allowed_fields(loc, raw, tuple(e["loc"]))
         elif e["type"] == "missing":
             msg = f"required field `{loc[-1]}` is missing"
         elif e["type"] == "literal_error":
@@ -272,14 +274,15 @@ def format_validation(exc: ValidationError, raw: dict, lines: _Lines, source: st
     return f"{source}: invalid spec ({len(bullets)} error{'s' if len(bullets) != 1 else ''})\n" + "\n".join(bullets)
 
 
-def _allowed_fields(loc: tuple, raw: Any = None) -> str:
+def _allowed_fields(loc: tuple, raw: Any = None, given_loc: tuple = ()) -> str:
     """The known keys of the section that holds an unknown key, with a suggestion (of the union
-    member the section's `kind`/`structure` names)."""
+    member the section's `kind`/`structure` names, else the member pydantic validated against:
+    its tag in `given_loc`, pydantic's own location, e.g. a defaulted `kind`)."""
     from e2eqp_cli.errors import did_you_mean
 
     model: Any = schema.current()
     node = raw
-    for p in loc[:-1]:
+    for j, p in enumerate(loc[:-1]):
         if isinstance(p, int):
             node = node[p] if isinstance(node, list) and p < len(node) else None
             continue
@@ -289,7 +292,7 @@ def _allowed_fields(loc: tuple, raw: Any = None) -> str:
         node = node.get(p) if isinstance(node, dict) else None
         ann = fields[p].annotation
         tag = next((node[k] for k in ("kind", "structure") if isinstance(node, dict) and k in node), None)
-        model = _model_of(ann, tag)
+        model = _model_of(ann, tag if tag is not None else _loc_tag(given_loc, loc, j))
         if model is None:
             return ""
     fields = list(getattr(model, "model_fields", {}))
@@ -308,6 +311,40 @@ def _model_of(ann: Any, tag: Any = None) -> Any:
             if tag is not None and f is not None and tag in typing.get_args(f.annotation):
                 return m
     return models[0] if models else None
+
+
+def _loc_tag(given_loc: tuple, loc: tuple, j: int) -> Any:
+    """The element pydantic put after the j-th element of the cleaned `loc` in its own location
+    (a union member's tag), or None."""
+    k = 0
+    for i, p in enumerate(given_loc):
+        if k < len(loc) and p == loc[k]:
+            if k == j:
+                nxt = given_loc[i + 1] if i + 1 < len(given_loc) else None
+                return nxt if nxt != (loc[j + 1] if j + 1 < len(loc) else None) else None
+            k += 1
+    return None
+
+
+def _member_tags() -> set:
+    """Every `kind`/`structure` value of the schema's union members."""
+    import typing
+
+    tags: set = set()
+    seen: set = set()
+
+    def visit(model: Any) -> None:
+        if id(model) in seen:
+            return
+        seen.add(id(model))
+        for name, f in getattr(model, "model_fields", {}).items():
+            if name in ("kind", "structure"):
+                tags.update(a for a in typing.get_args(f.annotation) if isinstance(a, str))
+            for m in _models_of(f.annotation):
+                visit(m)
+
+    visit(schema.current())
+    return tags
 
 
 def _models_of(ann: Any) -> list:
