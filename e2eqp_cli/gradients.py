@@ -18,7 +18,8 @@ cos ≥ 0.9 needs n ≳ 4.3 (d + 1) pairs (tests/train/test_gradients.py measure
 
 The QP policy is the same module: the population is evaluated in one batched rollout of K·B
 members, and at every step the QP data of all K parameter vectors are stacked into one
-`solve_qp` call (`PopulationPolicy`). Only the policy's θ is perturbed.
+`solve_qp` call (`PopulationPolicy`). θ is everything the spec learns: the policy's parameters
+and the estimator's gains (each θ_k's observer runs on its own chunk: `PopulationEstimator`).
 """
 
 from __future__ import annotations
@@ -36,17 +37,11 @@ Tensor = torch.Tensor
 
 # ------------------------------------------------------------------------------- θ as a vector
 def policy_parameters(exp) -> dict[str, torch.nn.Parameter]:
-    """The perturbed θ: the policy's learned parameters (qualified names as `exp.parameters()`).
-    Learned estimator gains are refused: one estimator runs for the whole population."""
-    est = exp.estimator.learnable() if hasattr(exp.estimator, "learnable") else {}
-    if est:
-        raise SpecError(
-            f"train.gradient: {exp.spec.train.gradient.kind} perturbs the policy's θ only; the estimator "
-            f"learns {', '.join(est)} (set estimator.learn: false, or use train.gradient.kind: analytic)"
-        )
-    params = {f"policy.{k}": v for k, v in exp.policy.learnable().items()}
+    """The perturbed θ: the learned parameters of the policy and of the estimator (e.g. a
+    Luenberger observer's L_x, L_c), qualified names as `exp.parameters()`."""
+    params = exp.parameters()
     if not params:
-        raise SpecError(f"train.gradient: {exp.spec.train.gradient.kind}: the policy learns no parameters (policy.learn)")
+        raise SpecError(f"train.gradient: {exp.spec.train.gradient.kind}: nothing is learned (policy.learn, estimator.learn)")
     return params
 
 
@@ -163,6 +158,51 @@ class PopulationPolicy(torch.nn.Module):
         return torch.zeros(M, self.policy.nu) if u_op is None else torch.as_tensor(u_op).expand(M, -1)
 
 
+def _split(state, K: int) -> list:
+    """A state (a tensor, or a tuple/list of tensors, batch first) as K chunks."""
+    if isinstance(state, Tensor):
+        return list(state.chunk(K))
+    parts = [_split(s, K) for s in state]
+    return [type(state)(p[k] for p in parts) for k in range(K)]
+
+
+def _cat(chunks: list):
+    if isinstance(chunks[0], Tensor):
+        return torch.cat(chunks)
+    return type(chunks[0])(_cat([c[i] for c in chunks]) for i in range(len(chunks[0])))
+
+
+class PopulationEstimator:
+    """The estimator of a population rollout when it learns gains: member chunk k runs with θ_k's
+    gains (loaded by the population policy), so every θ_k is its own closed loop."""
+
+    def __init__(self, estimator, pop: PopulationPolicy):
+        self.estimator, self.pop = estimator, pop
+        self.obs_kind = getattr(estimator, "obs_kind", "state")
+
+    def __getattr__(self, name):  # noise level, kind, ... as the wrapped estimator's
+        return getattr(self.estimator, name)
+
+    def _each(self, fn, *args, **kw):
+        K = self.pop.K
+        sp = [_split(a, K) for a in args]
+        kp = {k: _split(v, K) for k, v in kw.items()}
+        out = []
+        for k in range(K):
+            self.pop._load(k)
+            out.append(fn(*(a[k] for a in sp), **{n: v[k] for n, v in kp.items()}))
+        return _cat(out)
+
+    def init(self, x0, y0):
+        return self._each(self.estimator.init, x0, y0)
+
+    def observe(self, state, x):
+        return self._each(self.estimator.observe, state, x)
+
+    def update(self, state, *, y, u, y_next, x_next):
+        return self._each(self.estimator.update, state, y=y, u=u, y_next=y_next, x_next=x_next)
+
+
 def repeat_batch(batch, K: int):
     """K copies of a batch, chunk-major (member k·B + b is copy k of rollout b)."""
     def rep(t, dim):
@@ -216,9 +256,10 @@ def population_losses(exp, thetas: Tensor, batch, T: int, params: dict | None = 
     params = params if params is not None else policy_parameters(exp)
     K, B = thetas.shape[0], batch.size
     pop = PopulationPolicy(exp.policy, params, thetas, B)
+    est = PopulationEstimator(exp.estimator, pop) if any(k.startswith("estimator.") for k in params) else exp.estimator
     pbatch = repeat_batch(batch, K)
     with torch.no_grad(), _restoring(list(params.values()), exp.policy):
-        traj = rollout(exp.plant, pop, exp.estimator, pbatch, T)
+        traj = rollout(exp.plant, pop, est, pbatch, T)
         J = exp.loss(traj).reshape(K, B)
         failed = traj.failed.reshape(K, B)
         obj = exp.spec.objective
@@ -309,6 +350,6 @@ def estimate_gradient(exp, batch, T: int, gen: torch.Generator, cfg=None) -> Gra
 
 
 __all__ = [
-    "PopulationPolicy", "population_losses", "estimate_gradient", "GradientEstimate", "shape_losses",
+    "PopulationPolicy", "PopulationEstimator", "population_losses", "estimate_gradient", "GradientEstimate", "shape_losses",
     "policy_parameters", "repeat_batch", "slice_trajectory", "flat", "unflat",
 ]

@@ -174,12 +174,43 @@ def test_rank_shaping_matches_scipy_rankdata():
     assert torch.equal(shape_losses(L, "none"), L)
 
 
-def test_learned_estimator_gains_are_refused():
-    ls = load_spec(text=PENDULUM_PROJECTION, overrides=["train.gradient.kind=es"])
-    exp = build_experiment(ls)
-    exp.estimator.learnable = lambda: {"L_x": torch.nn.Parameter(torch.zeros(1))}
-    with pytest.raises(SpecError, match=r"perturbs the policy's θ only; the estimator learns L_x"):
-        policy_parameters(exp)
+def _di_observer(learn_policy: bool):
+    """The double-integrator MPC with a learned Luenberger observer under measurement noise and
+    process noise (θ = L_x (2×2), L_c (1×2), and Q, R, P when the policy learns too)."""
+    over = ["objective.horizon=15", "policy.cost={Q: [1.0, 1.0], R: 0.1, P: [1.0, 1.0]}",
+            "estimator={kind: luenberger, L_x: 0.5, L_c: 1.0, measurement_noise: 0.05}",
+            "disturbance={kind: gaussian, std: 0.2}"]
+    return load_spec(DI_MPC, over + ([] if learn_policy else ["policy.learn=[]"]))
+
+
+def test_es_perturbs_learned_estimator_gains():
+    """θ = the observer's gains only (d = 6): the ES estimate of ∇L agrees with backpropagation
+    through the closed loop (observer included) at n = 8(d + 1) = 56 pairs."""
+    exp, batch = _setup(_di_observer(False), B=8, T=15)
+    params = policy_parameters(exp)
+    assert list(params) == ["estimator.L_x", "estimator.L_c"]
+    g = _analytic(exp, batch, 15)
+    cos = cosine(_estimate(exp, batch, 15, {"kind": "es", "pairs": 56, "sigma": 1e-4, "shaping": "none"}), g)
+    assert cos >= 0.9, cos
+
+
+def test_population_with_observer_gains_matches_per_theta_rollouts():
+    """Each θ_k (policy costs and observer gains) in the population scores what it scores alone."""
+    exp, batch = _setup(_di_observer(True), B=4, T=10)
+    params = policy_parameters(exp)
+    theta = flat(params)
+    gen = torch.Generator().manual_seed(5)
+    thetas = theta + 0.2 * torch.randn(3, theta.numel(), generator=gen, dtype=theta.dtype)
+    pop = population_losses(exp, thetas, batch, 10)
+    from e2eqp_cli.gradients import unflat
+
+    for k in range(3):
+        with torch.no_grad():
+            for p, v in zip(params.values(), unflat(thetas[k], params).values()):
+                p.copy_(v)
+            L, J, _, _ = batch_loss(exp, batch, 10)
+        assert torch.allclose(pop.L[k], L, rtol=1e-10, atol=1e-12), (k, pop.L[k], L)
+        assert torch.allclose(pop.J[k], J, rtol=1e-10, atol=1e-12)
 
 
 def test_validate_refuses_analytic_gradients_through_a_black_box():
