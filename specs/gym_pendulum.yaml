@@ -21,12 +21,14 @@ objective:
   loss: {kind: return, scale: 0.001}
   over_disturbances: mean
   over_plants: mean
-# 250 iterations × (1 + 2·24) θ × 3 episodes × 100 steps = 3.7 M environment steps, about 5 min
-# of one core. A first setting (200-step episodes, 16 pairs, σ 0.05, lr 0.03, 150 iterations,
-# 4 episodes) reached only −668 (bench/blackbox.md).
+# 250 iterations × (1 + 2·24) θ × 8 episodes × 100 steps = 9.8 M environment steps, about 5 min
+# of one core. With 3 episodes per θ, training seed 2 learned to pump one way only (episodes
+# starting on the other side took a swing more: −210); 8 episodes make every ranking see both
+# sides (bench/blackbox.md). A first setting (200-step episodes, 16 pairs, σ 0.05, lr 0.03,
+# 150 iterations, 4 episodes) reached only −668.
 train:
   iterations: 250
-  rollouts: 3                  # episodes per perturbed θ (the same 3 reset seeds for all of them)
+  rollouts: 8                  # episodes per perturbed θ (the same 8 reset seeds for all of them)
   optimizer: adam
   lr: 0.05
   grad_clip: null
