@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from e2eqp_cli.config import schema
 from e2eqp_cli.config.types import PathError
+from e2eqp_cli.config.unions import loc_tag, member_tags, model_of
 from e2eqp_cli.errors import SpecError
 
 #: a YAML document that expands (through aliases) to more nodes than this is refused: a spec is
@@ -220,7 +221,7 @@ def _clean_loc(loc: tuple, raw: Any) -> tuple:
     for i, p in enumerate(loc):
         if isinstance(node, dict) and p not in node and p in (node.get("structure"), node.get("kind")):
             continue  # a discriminated union's member tag
-        if isinstance(node, dict) and p not in node and i < len(loc) - 1 and p in _member_tags():
+        if isinstance(node, dict) and p not in node and i < len(loc) - 1 and p in member_tags():
             continue  # the tag of a member the section defaulted to (no `kind` written)
         if isinstance(node, dict) and p in node:
             out.append(p)
@@ -292,67 +293,13 @@ def _allowed_fields(loc: tuple, raw: Any = None, given_loc: tuple = ()) -> str:
         node = node.get(p) if isinstance(node, dict) else None
         ann = fields[p].annotation
         tag = next((node[k] for k in ("kind", "structure") if isinstance(node, dict) and k in node), None)
-        model = _model_of(ann, tag if tag is not None else _loc_tag(given_loc, loc, j))
+        model = model_of(ann, tag if tag is not None else loc_tag(given_loc, loc, j))
         if model is None:
             return ""
     fields = list(getattr(model, "model_fields", {}))
     if not fields:
         return ""
     return f"; allowed: {', '.join(fields)}.{did_you_mean(str(loc[-1]), fields)}"
-
-
-def _model_of(ann: Any, tag: Any = None) -> Any:
-    import typing
-
-    models = _models_of(ann)
-    for m in models:
-        for key in ("kind", "structure"):
-            f = m.model_fields.get(key)
-            if tag is not None and f is not None and tag in typing.get_args(f.annotation):
-                return m
-    return models[0] if models else None
-
-
-def _loc_tag(given_loc: tuple, loc: tuple, j: int) -> Any:
-    """The element pydantic put after the j-th element of the cleaned `loc` in its own location
-    (a union member's tag), or None."""
-    k = 0
-    for i, p in enumerate(given_loc):
-        if k < len(loc) and p == loc[k]:
-            if k == j:
-                nxt = given_loc[i + 1] if i + 1 < len(given_loc) else None
-                return nxt if nxt != (loc[j + 1] if j + 1 < len(loc) else None) else None
-            k += 1
-    return None
-
-
-def _member_tags() -> set:
-    """Every `kind`/`structure` value of the schema's union members."""
-    import typing
-
-    tags: set = set()
-    seen: set = set()
-
-    def visit(model: Any) -> None:
-        if id(model) in seen:
-            return
-        seen.add(id(model))
-        for name, f in getattr(model, "model_fields", {}).items():
-            if name in ("kind", "structure"):
-                tags.update(a for a in typing.get_args(f.annotation) if isinstance(a, str))
-            for m in _models_of(f.annotation):
-                visit(m)
-
-    visit(schema.current())
-    return tags
-
-
-def _models_of(ann: Any) -> list:
-    import typing
-
-    if isinstance(ann, type) and hasattr(ann, "model_fields"):
-        return [ann]
-    return [m for a in typing.get_args(ann) for m in _models_of(a)]
 
 
 def load_spec(path: str | Path | None = None, overrides: list[str] | None = None, *, text: str | None = None) -> LoadedSpec:
