@@ -1,9 +1,11 @@
-"""Run an `e2eqp export --to json|npz` policy with numpy alone (no e2eqp, no torch).
+"""Run an `e2eqp export --to json|npz` policy with numpy alone: `python read_policy.py policy.json OBS...`
 
-    python read_policy.py policy.json 0.1 0.0 ...      # u for one observation
-
-    φ = features(obs);  z = argmin ½zᵀHz + qᵀz s.t. Gz ≤ h, Ez = b  with q, h, b = v0 + F φ;
-    u = clip(C z + d (+ Fd φ), lo, hi);  `Policy.init(meas)` / `Policy.step(meas)`: with the estimator.
+The solve form (the trained QP, with the change of variables the exporter made so that H = I):
+    φ = features(obs)      φ_i = obs[j], sin obs[j] or cos obs[j]   (j = features.index[i])
+    w = argmin |w - (w0 + Fw φ)|²  s.t.  M w ≤ c0 + Fc φ       (projection onto a polyhedron)
+    u = clip(R w + r0 + Fr φ, lo, hi)
+The estimator, a linear system from the measurement y to obs (sizes 0 when there is none):
+    s = S0 y + s0 at the first measurement;  each step: obs = Os s + Oy y, then s ← As s + Ay y + Au u + a
 """
 import json
 import sys
@@ -19,78 +21,53 @@ def load(path):
     return doc["meta"], {k: np.asarray(v["data"], float).reshape(v["shape"]) for k, v in doc["arrays"].items()}
 
 
-def qp(H, q, G, h, E, b, tol=1e-12):
-    """Dual active-set method (Goldfarb–Idnani) on exact KKT solves; H positive definite."""
-    n, act = len(q), []
-
-    def kkt(top, bot):
-        N = np.vstack([E, G[act]])
-        K, r = np.block([[H, N.T], [N, np.zeros((len(N), len(N)))]]), np.concatenate([top, bot])
-        s = np.linalg.solve(K, r)
-        s += np.linalg.solve(K, r - K @ s)  # one step of iterative refinement
-        return s[:n], s[n:]
-
-    z, mu = kkt(-q, b)
-    for _ in range(4 * (n + len(h)) + 10):
-        v = (G @ z - h) / (1 + np.abs(h))
+def project(w0, M, c, tol=1e-12):
+    """argmin |w - w0|² s.t. M w ≤ c (rows of M of unit norm), exactly: the dual active-set method of
+    Goldfarb and Idnani for H = I. Take the most violated constraint p and raise its multiplier
+    until it holds, keeping the active ones tight and dropping one whose multiplier reaches 0."""
+    w, act, lam = w0.copy(), [], np.zeros(0)
+    for _ in range(10 * len(c) + 10):
+        v = (M @ w - c) / (1 + np.abs(c))
         v[act] = -np.inf
-        if len(v) == 0 or v.max() <= tol:
-            return z
-        p, lam = int(np.argmax(v)), 0.0
-        gHg = G[p] @ np.linalg.solve(H, G[p])
-        while True:  # raise λ_p; drop an active constraint whose multiplier reaches 0 first
-            dz, dmu = kkt(-G[p], np.zeros(len(mu)))
-            gd = G[p] @ dz
-            t2 = (h[p] - G[p] @ z) / gd if gd < -1e-13 * gHg else np.inf
-            blk = [(-mu[len(b) + j] / dmu[len(b) + j], j) for j in range(len(act)) if dmu[len(b) + j] < 0]
-            t1, j1 = min(blk) if blk else (np.inf, -1)
-            if min(t1, t2) == np.inf:
+        if len(c) == 0 or v.max() <= tol:  # done: the exact KKT point of the final active set
+            Ma = M[act]
+            return w0 - np.linalg.lstsq(Ma, Ma @ w0 - c[act], rcond=None)[0] if act else w0
+        p, lp = int(np.argmax(v)), 0.0
+        while True:
+            r = np.linalg.lstsq(M[act].T, M[p], rcond=None)[0] if act else np.zeros(0)
+            dw = M[act].T @ r - M[p]  # decreases m_p·w, keeps the active constraints tight
+            t2 = (c[p] - M[p] @ w) / (M[p] @ dw) if dw @ dw > 1e-24 else np.inf  # p becomes tight
+            t1, j = min([(lam[i] / r[i], i) for i in range(len(act)) if r[i] > 0], default=(np.inf, -1))
+            if t1 == t2 == np.inf:
                 raise RuntimeError("infeasible QP")
             t = min(t1, t2)
-            z, mu, lam = z + t * dz, mu + t * dmu, lam + t
+            w, lam, lp = w + t * dw, lam - t * r, lp + t
             if t2 <= t1:
-                act, mu = act + [p], np.append(mu, lam)
+                act, lam = act + [p], np.append(lam, lp)
                 break
-            del act[j1]
-            mu = np.delete(mu, len(b) + j1)
+            del act[j]  # its multiplier reached 0 first
+            lam = np.delete(lam, j)
     raise RuntimeError("QP: iteration limit reached")
 
 
 class Policy:
     def __init__(self, path):
         self.meta, self.a = load(path)
-        n = self.a["H"].shape[0]
-        self.G, self.E = self.a.get("G", np.zeros((0, n))), self.a.get("E", np.zeros((0, n)))
 
     def __call__(self, obs):
         a, f = self.a, self.meta["features"]
         x, k = np.asarray(obs, float)[f["index"]], np.array(f["kind"])
         phi = np.where(k == "sin", np.sin(x), np.where(k == "cos", np.cos(x), x))
-        h = a["h0"] + a["Fh"] @ phi if "G" in a else np.zeros(0)
-        b = a["b0"] + a["Fb"] @ phi if "E" in a else np.zeros(0)
-        z = qp(a["H"], a["q0"] + a["Fq"] @ phi, self.G, h, self.E, b)
-        d = a["d"] + a["Fd"] @ phi if "Fd" in a else a["d"]
-        return np.clip(a["C"] @ z + d, a["lo"], a["hi"])
+        w = project(a["w0"] + a["Fw"] @ phi, a["M"], a["c0"] + a["Fc"] @ phi)
+        return np.clip(a["R"] @ w + a["r0"] + a["Fr"] @ phi, a["lo"], a["hi"])
 
-    def init(self, meas):  # the first measurement: the plant state (no estimator) or y₀
-        a, e = self.a, self.meta["estimator"]
-        if e["kind"] == "luenberger":
-            self.s = a["est_K0"] @ (meas - a["est_y_op"])
-        elif e["kind"] == "history":
-            self.s = [np.tile(a["est_u_init"], (e["T_ini"], 1)), np.tile(meas, (e["T_ini"], 1))]
+    def init(self, y):  # the first measurement (the plant state when the run has no estimator)
+        self.s = self.a["S0"] @ y + self.a["s0"]
 
-    def step(self, meas):  # u_t from the measurement at t, then the estimator update
-        a, kind = self.a, self.meta["estimator"]["kind"]
-        if kind == "none":
-            return self(meas)
-        if kind == "luenberger":
-            u = self(self.s)
-            innov = meas - a["est_y_op"] - a["est_C"] @ self.s
-            self.s = a["est_A"] @ self.s + a["est_B"] @ (u - a["est_u_op"]) + a["est_L"] @ innov
-            return u
-        self.s[1] = np.vstack([self.s[1][1:], meas])
-        u = self(np.concatenate([self.s[0].ravel(), self.s[1].ravel()]))
-        self.s[0] = np.vstack([self.s[0][1:], u])
+    def step(self, y):  # u_t from the measurement y_t; then the estimator's update
+        a = self.a
+        u = self(a["Os"] @ self.s + a["Oy"] @ y)
+        self.s = a["As"] @ self.s + a["Ay"] @ y + a["Au"] @ u + a["a"]
         return u
 
 

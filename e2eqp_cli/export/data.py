@@ -5,9 +5,10 @@ written as the strings "inf" / "-inf" (JSON has no infinity). NPZ: the same arra
 as a JSON string. Both hold exactly the float64 values (JSON floats are written with repr, which
 round-trips).
 
-`NumpyPolicy` evaluates a loaded export with a dense dual active-set QP solver (Goldfarb–Idnani
-steps on exact KKT solves): the reference the C code and `examples/read_policy.py` are checked
-against, and what `check.json` reports for the json/npz targets.
+`NumpyPolicy` evaluates a loaded export on its solve form (`project`, the algorithm of
+`examples/read_policy.py`): what `check.json` reports for the json/npz targets.
+`dual_active_set` solves the QP as trained (H, G, E) with Goldfarb–Idnani steps on exact KKT
+solves (a second numpy solver, checked against Clarabel in the tests).
 """
 
 from __future__ import annotations
@@ -114,17 +115,50 @@ def dual_active_set(H, q, G=None, h=None, E=None, b=None, *, Hinv=None, tol=1e-1
             mu = np.delete(mu, p_eq + k1)
 
 
+def project(w0, M, c, *, tol=1e-12, max_iter=None):
+    """argmin |w − w0|² s.t. M w ≤ c (rows of M of unit norm): `dual_active_set` for H = I, as in
+    `examples/read_policy.py` (the solve form), with a status instead of an exception; the answer
+    is the exact projection onto the final active set. Returns (w, status, iterations)."""
+    m = c.shape[0]
+    w, act, lam = w0.copy(), [], np.zeros(0)
+    max_iter = max_iter or 10 * m + 10
+    it = 0
+    while True:
+        v = (M @ w - c) / (1 + np.abs(c))
+        v[act] = -np.inf
+        if m == 0 or v.max() <= tol:
+            if not act:
+                return w0.copy(), SOLVED, it
+            Ma = M[act]
+            return w0 - np.linalg.lstsq(Ma, Ma @ w0 - c[act], rcond=None)[0], SOLVED, it
+        p, lp = int(np.argmax(v)), 0.0
+        while True:
+            it += 1
+            if it > max_iter:
+                return w, MAX_ITER, it
+            r = np.linalg.lstsq(M[act].T, M[p], rcond=None)[0] if act else np.zeros(0)
+            dw = M[act].T @ r - M[p]
+            t2 = (c[p] - M[p] @ w) / (M[p] @ dw) if dw @ dw > 1e-24 else math.inf
+            t1, j = min([(lam[i] / r[i], i) for i in range(len(act)) if r[i] > 0], default=(math.inf, -1))
+            if math.isinf(t1) and math.isinf(t2):
+                return w, INFEASIBLE, it
+            t = min(t1, t2)
+            w, lam, lp = w + t * dw, lam - t * r, lp + t
+            if t2 <= t1:
+                act, lam = act + [p], np.append(lam, lp)
+                break
+            del act[j]
+            lam = np.delete(lam, j)
+
+
 class NumpyPolicy:
-    """An exported policy evaluated in numpy: `policy(obs)`, and `init(meas)` / `step(meas)` for the
-    controller with its estimator (measurement in, input out)."""
+    """An exported policy evaluated in numpy on its solve form (`project`): `policy(obs)`, and
+    `init(meas)` / `step(meas)` for the controller with its estimator (measurement in, input out)."""
 
     def __init__(self, export: dict):
-        self.meta, a = export["meta"], export["arrays"]
-        self.a = a
+        self.meta, self.a = export["meta"], export["arrays"]
         self.kind = np.array(self.meta["features"]["kind"])
         self.idx = np.array(self.meta["features"]["index"], dtype=int)
-        self.Hinv = np.linalg.inv(a["H"])
-        self.est = self.meta["estimator"]
         self.state = None
 
     def features(self, obs):
@@ -132,44 +166,25 @@ class NumpyPolicy:
         return np.where(self.kind == "sin", np.sin(v), np.where(self.kind == "cos", np.cos(v), v))
 
     def solve(self, obs):
+        """(w, status, iterations, φ) of the solve form at an observation."""
         a = self.a
         phi = self.features(np.asarray(obs, float))
-        q = a["q0"] + a["Fq"] @ phi
-        h = a["h0"] + a["Fh"] @ phi if "G" in a else None
-        b = a["b0"] + a["Fb"] @ phi if "E" in a else None
-        return (*dual_active_set(a["H"], q, a.get("G"), h, a.get("E"), b, Hinv=self.Hinv), phi)
+        return (*project(a["w0"] + a["Fw"] @ phi, a["M"], a["c0"] + a["Fc"] @ phi), phi)
 
     def policy(self, obs):
         """(u, status): on a failed QP, u is the readout of z = 0 (as the torch rollout's fallback)."""
         a = self.a
-        z, status, _, phi = self.solve(obs)
+        w, status, _, phi = self.solve(obs)
         if status != SOLVED:
             return a["u_fallback"].copy(), status
-        d = a["d"] + a["Fd"] @ phi if "Fd" in a else a["d"]
-        return np.clip(a["C"] @ z + d, a["lo"], a["hi"]), status
+        return np.clip(a["R"] @ w + a["r0"] + a["Fr"] @ phi, a["lo"], a["hi"]), status
 
     def init(self, meas):
-        a, e = self.a, self.est
-        meas = np.asarray(meas, float)
-        if e["kind"] == "luenberger":
-            self.state = a["est_K0"] @ (meas - a["est_y_op"])
-        elif e["kind"] == "history":
-            self.state = (np.tile(a["est_u_init"], (e["T_ini"], 1)), np.tile(meas, (e["T_ini"], 1)))
+        self.state = self.a["S0"] @ np.asarray(meas, float) + self.a["s0"]
 
     def step(self, meas):
         """u_t from the measurement at t (the plant state when the run has no estimator, else y_t)."""
-        a, e = self.a, self.est
-        meas = np.asarray(meas, float)
-        if e["kind"] == "none":
-            return self.policy(meas)
-        if e["kind"] == "luenberger":
-            xi = self.state
-            u, st = self.policy(xi)
-            innov = meas - a["est_y_op"] - a["est_C"] @ xi
-            self.state = a["est_A"] @ xi + a["est_B"] @ (u - a["est_u_op"]) + a["est_L"] @ innov
-            return u, st
-        U, Y = self.state
-        Y = np.vstack([Y[1:], meas])
-        u, st = self.policy(np.concatenate([U.reshape(-1), Y.reshape(-1)]))
-        self.state = (np.vstack([U[1:], u]), Y)
+        a, y = self.a, np.asarray(meas, float)
+        u, st = self.policy(a["Os"] @ self.state + a["Oy"] @ y)
+        self.state = a["As"] @ self.state + a["Ay"] @ y + a["Au"] @ u + a["a"]
         return u, st
