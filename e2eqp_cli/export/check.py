@@ -154,7 +154,8 @@ def run_harness(exe: Path, obs: np.ndarray, nu: int, work: Path) -> tuple[np.nda
 
 
 class CController:
-    """The compiled library through ctypes: init(meas), step(meas) -> (u, status), policy(obs)."""
+    """The compiled library through ctypes: init(meas), step(meas) -> (u, status), policy(obs); each
+    controller owns its workspace (the library is reentrant), so several may share one library."""
 
     def __init__(self, so: Path, prefix: str, nu: int, n_meas: int, n_obs: int, float32: bool):
         self.lib = ctypes.CDLL(str(so))
@@ -166,9 +167,9 @@ class CController:
         self.f_pol = getattr(self.lib, f"{prefix}_policy")
         self.f_step.restype = ctypes.c_int
         self.f_pol.restype = ctypes.c_int
-        size = getattr(self.lib, f"{prefix}_state_size")
+        size = getattr(self.lib, f"{prefix}_workspace_size")
         size.restype = ctypes.c_ulong
-        self.state = ctypes.create_string_buffer(int(size()))
+        self.state = (ctypes.c_double * (int(size()) // 8 + 1))()  # the workspace, 8-byte aligned
 
     def _ptr(self, a):
         return a.ctypes.data_as(ctypes.POINTER(self.real))
@@ -187,5 +188,5 @@ class CController:
         o = np.ascontiguousarray(obs, dtype=self.npr)
         u = np.zeros(self.nu, dtype=self.npr)
         it = ctypes.c_int(0)
-        st = self.f_pol(self._ptr(o), self._ptr(u), ctypes.byref(it))
+        st = self.f_pol(self.state, self._ptr(o), self._ptr(u), ctypes.byref(it))
         return u.astype(np.float64), st
