@@ -83,6 +83,7 @@ class RunDir:
         run.write_json(run.origin, origin_record(loaded, overrides))
         if loaded is not None:
             copy_user_code(run, loaded)
+            localize_references(run, loaded)
         return run
 
     # ------------------------------------------------------------------ one writer
@@ -374,6 +375,51 @@ def copy_user_code(run: RunDir, loaded) -> None:
     run.write_json(run.origin, rec)
 
 
+def localize_references(run: RunDir, loaded) -> None:
+    """Make the run directory self-contained: the files a spec references (a cvxpy policy's
+    `problem` file, copied by `copy_user_code`; a MuJoCo plant's `model`, copied to models/) live in
+    the run directory, and resolved.yaml names them by paths relative to it (a run loads against
+    its own directory), so the run evaluates and exports after it is moved or the originals are gone.
+    A MuJoCo model's own includes (meshes, <include> files) are not copied."""
+    spec = loaded.spec.model_copy(deep=True)
+    changed = False
+    ref = user_code_ref(spec)
+    rec = json.loads(run.origin.read_text()).get("user_code") if ref is not None and run.origin.exists() else None
+    if rec and Path(rec["copy"]).as_posix() != ref[0]:
+        spec.policy.problem = f"{Path(rec['copy']).as_posix()}:{ref[1]}"
+        changed = True
+    model = spec.plant.params.get("model") if spec.plant.kind == "mujoco" else None
+    if isinstance(model, str) and model:
+        src = Path(model) if Path(model).is_absolute() else loaded.base_dir / model
+        if src.is_file():
+            rel = (Path("models") / src.name).as_posix()
+            (run.path / "models").mkdir(exist_ok=True)
+            (run.path / rel).write_bytes(src.read_bytes())
+            if model != rel:
+                spec.plant.params = {**spec.plant.params, "model": rel}
+                changed = True
+    if changed:
+        from e2eqp_cli.config import resolved_yaml
+
+        atomic_write_text(run.resolved, resolved_yaml(spec))
+
+
+def _same_file_ref(key: tuple, va, vb, base: Path | None) -> bool:
+    """Two values of a file reference (plant.model, policy.problem `file:function`) that name files
+    of the same content (relative paths against the run directory `base`): not a difference."""
+    if base is None or key not in (("plant", "params", "model"), ("plant", "model"), ("policy", "problem")):
+        return False
+    if not (isinstance(va, str) and isinstance(vb, str)):
+        return False
+    if key == ("policy", "problem"):
+        (fa, _, na), (fb, _, nb) = va.rpartition(":"), vb.rpartition(":")
+        if na != nb:
+            return False
+        va, vb = fa, fb
+    pa, pb = (Path(v) if Path(v).is_absolute() else Path(base) / v for v in (va, vb))
+    return pa.is_file() and pb.is_file() and pa.read_bytes() == pb.read_bytes()
+
+
 def run_user_code(run: RunDir) -> Path | None:
     """The copied user Python a run directory executes (hash checked), or None."""
     if not run.origin.exists():
@@ -452,9 +498,10 @@ def _flatten(d, prefix=()):
     return {prefix: d}
 
 
-def resume_differences(old_resolved: str, new_resolved: str) -> tuple[list[str], dict | None]:
+def resume_differences(old_resolved: str, new_resolved: str, base: Path | None = None) -> tuple[list[str], dict | None]:
     """Compare two resolved specs: (fields that differ other than an extension of
-    train.iterations, {"from": n, "to": m} when train.iterations grows)."""
+    train.iterations, {"from": n, "to": m} when train.iterations grows). A file reference whose two
+    values name identical files (relative ones against the run directory `base`) does not differ."""
     import yaml
 
     a = _flatten(yaml.safe_load(old_resolved) or {})
@@ -462,7 +509,7 @@ def resume_differences(old_resolved: str, new_resolved: str) -> tuple[list[str],
     diffs, ext = [], None
     for k in sorted(set(a) | set(b), key=str):
         va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
-        if va == vb:
+        if va == vb or _same_file_ref(k, va, vb, base):
             continue
         if k == ("train", "iterations") and isinstance(va, int) and isinstance(vb, int) and vb > va:
             ext = {"from": va, "to": vb}
@@ -473,7 +520,7 @@ def resume_differences(old_resolved: str, new_resolved: str) -> tuple[list[str],
 
 def check_resume(old_resolved: str, new_resolved: str, run_path: Path) -> dict | None:
     """Refuse a resume whose spec differs from the run's in anything but a larger train.iterations."""
-    diffs, ext = resume_differences(old_resolved, new_resolved)
+    diffs, ext = resume_differences(old_resolved, new_resolved, run_path)
     if diffs:
         raise SpecError(f"--resume {run_path}: the spec differs from the run's in {len(diffs)} field"
                         f"{'s' if len(diffs) != 1 else ''} (only a larger train.iterations may change):\n"

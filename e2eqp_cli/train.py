@@ -232,6 +232,7 @@ def run_training(loaded, out_root: Path, *, resume: Path | None = None, progress
         notes.append(f"resumed at iteration {start}")
     else:
         run = RunDir.create(out_root, spec.name, loaded.text, resolved, loaded.overrides, loaded=loaded)
+        resolved = run.resolved.read_text()  # the referenced files' paths point at the run's copies
     if exp.data_report:
         run.append_metrics({"event": "data", "report": exp.data_report})
     from e2eqp_cli.runs import provenance_metadata
