@@ -43,8 +43,10 @@ def test_reader_reproduces_the_torch_policy(trained, tmp_path, name, fmt):
     assert (st == 0).all()
     P = reader().Policy(path)
     U = np.stack([P(o) for o in obs])
-    # DeePC's H (Hankel data, λ_g-regularized) has cond ≈ 1e6: both solvers are then good to ~1e-10
-    # relative, so the comparison of two exact solutions is held to 1e-9 there (measured 1.6e-10)
+    # DeePC's H (Hankel data, λ_g-regularized) has cond ≈ 1e6, and torch's solve_qp is off the exact
+    # solution by up to ~1e-9 there (test_deepc_reader_is_exact holds the reader to 1e-10 of a
+    # 40-digit solution). INTEGRATOR: once qp's iterative refinement of solve_qp is merged, tighten
+    # the next line to `assert rel(U, u_ref) <= 1e-10` for every structure.
     assert rel(U, u_ref) <= (1e-9 if name == "deepc" else 1e-10), rel(U, u_ref)
     # the observations exercise the inequalities: some QPs with active ones, some without
     if name in ("lander", "quadrotor", "projection", "deepc", "cvxpy"):
@@ -77,8 +79,72 @@ def test_reader_closed_loop_with_the_estimator(trained, tmp_path, name):
     assert r["max_rel_dx"] <= 1e-9 and r["max_rel_du"] <= 1e-9, r
 
 
-def test_numpy_dual_active_set_matches_clarabel():
+def _exact_u(a, phi, act):
+    """u at the exact (40-digit) KKT point of the QP as trained (H, G, E; not the solve form) with the
+    inequalities `act` held as equalities; also the multipliers of `act` and the slacks G z − h."""
+    import mpmath as mp
+
+    mp.mp.dps = 40
+    f = lambda x: mp.matrix(np.asarray(x, float).tolist())  # exact: every float64 is a 40-digit number
+    H, n = f(a["H"]), a["H"].shape[0]
+    rows = [a["E"]] if "E" in a else []
+    rhs = [f(a["b0"]) + f(a["Fb"]) * f(phi)] if "E" in a else []
+    h = f(a["h0"]) + f(a["Fh"]) * f(phi) if "G" in a else None
+    if act:
+        rows.append(a["G"][act])
+        rhs.append(mp.matrix([h[i] for i in act]))
+    N = np.vstack(rows) if rows else np.zeros((0, n))
+    k = N.shape[0]
+    K = mp.zeros(n + k, n + k)
+    K[:n, :n] = H
+    if k:
+        K[n:, :n], K[:n, n:] = f(N), f(N.T)
+    r = mp.matrix(n + k, 1)
+    r[:n, 0] = -(f(a["q0"]) + f(a["Fq"]) * f(phi))
+    for i, v in enumerate([x for blk in rhs for x in blk]):
+        r[n + i] = v
+    s = mp.lu_solve(K, r)
+    z = s[:n, 0]
+    d = f(a["d"]) + (f(a["Fd"]) * f(phi) if "Fd" in a else 0)
+    u = f(a["C"]) * z + d
+    lam = [float(s[n + k - len(act) + i]) for i in range(len(act))]
+    slack = [float(v) for v in (f(a["G"]) * z - h)] if "G" in a else []
+    return np.array([float(v) for v in u]), lam, slack
+
+
+def test_deepc_reader_is_exact(trained, tmp_path):
+    """The reader against an independent exact reference: the 40-digit KKT solution (mpmath) of the
+    QP as trained, on the reader's final active set, certified optimal (multipliers ≥ 0, the other
+    inequalities satisfied). DeePC is the ill-conditioned structure (cond H ≈ 1e6)."""
+    exp, ck, rd = load_run(trained("deepc"))
+    ex = extract(exp)
+    a = ex["arrays"]
+    path = data.write_json(ex, tmp_path / "policy.json")
+    obs = observations(exp, 120, seed=3)
+    u_ref, _ = torch_actions(exp.policy, obs)
+    R = reader()
+    P = R.Policy(path)
+    U = np.stack([P(o) for o in obs])
+    worst = np.argsort((np.abs(U - u_ref) / (1 + np.abs(u_ref))).max(1))[-2:]
+    n_act = []
+    for i in worst:
+        phi = obs[i][ex["meta"]["features"]["index"]]  # deepc: identity features
+        w = R.project(a["w0"] + a["Fw"] @ phi, a["M"], a["c0"] + a["Fc"] @ phi)
+        c = a["c0"] + a["Fc"] @ phi
+        act = [j for j in range(c.shape[0]) if a["M"][j] @ w - c[j] > -1e-9 * (1 + abs(c[j]))]
+        ue, lam, slack = _exact_u(a, phi, act)
+        assert min(lam, default=0) >= -1e-12 and max(slack, default=0) <= 1e-12, (lam, slack)
+        assert rel(U[i], ue) <= 1e-10, (rel(U[i], ue), rel(u_ref[i], ue))
+        n_act.append(len(act))
+    assert max(n_act) > 0  # an observation with an active input bound among those checked
+
+
+def test_reader_and_numpy_solvers_match_clarabel():
+    """The reader's projection (on the exporter's solve form) and `dual_active_set` (on the QP as
+    given) against Clarabel at tight tolerances, on random QPs with equalities and inequalities."""
     import cvxpy as cp
+
+    from e2eqp_cli.export.extract import solve_form
 
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -93,8 +159,12 @@ def test_numpy_dual_active_set_matches_clarabel():
         cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, H) + q @ x), [G @ x <= h, E @ x == b]).solve(
             solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
         assert status == 0 and np.abs(z - x.value).max() < 1e-7, np.abs(z - x.value).max()
-        zr = reader().qp(H, q, G, h, E, b)
-        assert np.abs(zr - z).max() < 1e-10
+        # the solve form with the readout u = z (C = I): z = R w + r0 at φ = 0
+        zero = lambda k: np.zeros((k, 1))  # noqa: E731
+        sf = solve_form({"H": H, "q0": q, "Fq": zero(n), "G": G, "h0": h, "Fh": zero(m), "E": E, "b0": b,
+                         "Fb": zero(p)}, {"C": np.eye(n), "d": np.zeros(n)})
+        zr = sf["R"] @ reader().project(sf["w0"], sf["M"], sf["c0"]) + sf["r0"]
+        assert np.abs(zr - x.value).max() < 1e-7 and np.abs(zr - z).max() < 1e-10, np.abs(zr - z).max()
 
 
 needs_cc = pytest.mark.skipif(find_cc() is None, reason="no C compiler (cc, gcc or clang) on PATH: the C export cannot be built")
@@ -166,3 +236,53 @@ def test_extracted_maps_rebuild_the_torch_qp(trained):
     d = exp.policy.build(obs)
     np.testing.assert_allclose(a["q0"] + obs.numpy() @ a["Fq"].T, d.q.detach().numpy(), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(a["H"], d.H.detach().numpy(), rtol=0, atol=1e-12 * np.abs(a["H"]).max())
+
+
+@needs_cc
+def test_c_library_is_reentrant(trained, tmp_path):
+    """Two controllers (two workspaces) on one library, fed different measurement streams, give the
+    same inputs interleaved step by step, and run at once in two threads, as each run alone."""
+    import threading
+
+    from e2eqp_cli.export import export_run
+    from e2eqp_cli.export.check import CController, compile_c
+
+    run = trained("quadrotor")  # MPC + Luenberger: the estimator's state lives in the workspace too
+    export_run(run, "c", tmp_path, check=False)
+    exp, _, _ = load_run(run)
+    so = compile_c(tmp_path, "e2eqp", False)["so"]
+    ny, T = exp.estimator.C.shape[0], 1500
+    rng = np.random.default_rng(0)
+    streams = [rng.standard_normal((T, ny)) * s for s in (0.3, 2.0)]  # the second drives the bounds active
+
+    def make():
+        return CController(so, "e2eqp", exp.plant.nu, ny, exp.policy.n_obs, False)
+
+    def alone(y):
+        c = make()
+        c.init(y[0])
+        return np.array([c.step(m)[0] for m in y])
+
+    ref = [alone(y) for y in streams]
+    assert np.abs(ref[0] - ref[1]).max() > 1e-3  # the two streams really differ
+    a, b = make(), make()
+    a.init(streams[0][0])
+    b.init(streams[1][0])
+    inter = [[], []]
+    for t in range(T):
+        inter[0].append(a.step(streams[0][t])[0])
+        inter[1].append(b.step(streams[1][t])[0])
+    for k in range(2):
+        np.testing.assert_array_equal(np.array(inter[k]), ref[k])
+    out = [None, None]
+
+    def work(k):
+        out[k] = alone(streams[k])
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for k in range(2):
+        np.testing.assert_array_equal(out[k], ref[k])
