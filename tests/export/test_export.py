@@ -125,17 +125,19 @@ def test_deepc_reader_is_exact(trained, tmp_path):
     R = reader()
     P = R.Policy(path)
     U = np.stack([P(o) for o in obs])
-    worst = np.argsort((np.abs(U - u_ref) / (1 + np.abs(u_ref))).max(1))[-2:]
+    c_all = [a["c0"] + a["Fc"] @ o[ex["meta"]["features"]["index"]] for o in obs]  # deepc: identity features
+    w_all = [R.project(a["w0"] + a["Fw"] @ o, a["M"], c) for o, c in zip(obs, c_all)]
+    active = [[j for j in range(c.shape[0]) if a["M"][j] @ w - c[j] > -1e-9 * (1 + abs(c[j]))] for w, c in zip(w_all, c_all)]
+    gap = (np.abs(U - u_ref) / (1 + np.abs(u_ref))).max(1)
+    with_bound = [i for i in range(len(obs)) if active[i]]
+    assert with_bound and len(with_bound) < len(obs)  # some observations hit the input bounds, some do not
+    worst = {*np.argsort(gap)[-2:].tolist(), max(with_bound, key=lambda i: gap[i])}  # + the worst with a bound active
     n_act = []
     for i in worst:
-        phi = obs[i][ex["meta"]["features"]["index"]]  # deepc: identity features
-        w = R.project(a["w0"] + a["Fw"] @ phi, a["M"], a["c0"] + a["Fc"] @ phi)
-        c = a["c0"] + a["Fc"] @ phi
-        act = [j for j in range(c.shape[0]) if a["M"][j] @ w - c[j] > -1e-9 * (1 + abs(c[j]))]
-        ue, lam, slack = _exact_u(a, phi, act)
+        ue, lam, slack = _exact_u(a, obs[i], active[i])
         assert min(lam, default=0) >= -1e-12 and max(slack, default=0) <= 1e-12, (lam, slack)
         assert rel(U[i], ue) <= 1e-10, (rel(U[i], ue), rel(u_ref[i], ue))
-        n_act.append(len(act))
+        n_act.append(len(active[i]))
     assert max(n_act) > 0  # an observation with an active input bound among those checked
 
 

@@ -73,5 +73,8 @@ def test_moved_mujoco_run_evaluates_and_exports(tmp_path):
     rep = _eval_and_export(moved, tmp_path, "json")
     assert rep["numpy_vs_torch"]["max_rel_du"] <= 1e-10
     # a resume of the moved run finds its own copies (the checkpoint's spec names them too)
+    from e2eqp_cli.runs import release_locks
+
+    release_locks()  # this process trained the run (and holds its lock); resume it as a new writer would
     r = CliRunner().invoke(app, ["train", "--resume", str(moved), "--set", "train.iterations=2", "-q"])
     assert r.exit_code == 0, r.output
