@@ -130,8 +130,8 @@ def test_one_es_iteration_through_mujoco(tmp_path):
 
 
 def test_eval_of_a_run_directory_finds_the_model(tmp_path, monkeypatch):
-    """The resolved spec of a run names the model file by an absolute path: `e2eqp eval RUN` works
-    from anywhere, after the run directory was moved."""
+    """The resolved spec of a run names the run's own copy of the model file (relative to the run
+    directory): `e2eqp eval RUN` works from anywhere, after the run directory was moved."""
     import shutil
 
     from typer.testing import CliRunner
@@ -144,7 +144,7 @@ def test_eval_of_a_run_directory_finds_the_model(tmp_path, monkeypatch):
     res = run_training(ls, tmp_path / "runs")
     monkeypatch.chdir(tmp_path)
     model = [ln for ln in (res.run_dir / "resolved.yaml").read_text().splitlines() if "model:" in ln][0]
-    assert Path(model.split("model:")[1].strip()).is_absolute()
+    assert model.split("model:")[1].strip() == "models/cartpole.xml" and (res.run_dir / "models" / "cartpole.xml").is_file()  # the run's copy (#17)
     moved = shutil.copytree(res.run_dir, tmp_path / "moved")
     out = CliRunner().invoke(app, ["eval", str(moved), "--fleet", "4"])
     assert out.exit_code == 0, out.output
