@@ -2,7 +2,7 @@
 10,000 seeded observations; prints the raw median / p99 / max over all calls and, per observation,
 the minimum over the repetitions (what remains when preemption by other processes drops out).
 
-    timeout 900 /work/tools/bench-lock python bench/export_timing.py RUN CDIR [REPS]
+    python bench/export_timing.py RUN CDIR [REPS]
 
 RUN: the run directory; CDIR: its `e2eqp export --to c` directory after a check (it holds the
 compiled harness_f64 / harness_f32, e.g. OUT/<run>_c of bench/export_targets.py).
