@@ -43,11 +43,10 @@ def test_reader_reproduces_the_torch_policy(trained, tmp_path, name, fmt):
     assert (st == 0).all()
     P = reader().Policy(path)
     U = np.stack([P(o) for o in obs])
-    # DeePC's H (Hankel data, λ_g-regularized) has cond ≈ 1e6, and torch's solve_qp is off the exact
-    # solution by up to ~1e-9 there (test_deepc_reader_is_exact holds the reader to 1e-10 of a
-    # 40-digit solution). INTEGRATOR: once qp's iterative refinement of solve_qp is merged, tighten
-    # the next line to `assert rel(U, u_ref) <= 1e-10` for every structure.
-    assert rel(U, u_ref) <= (1e-9 if name == "deepc" else 1e-10), rel(U, u_ref)
+    # DeePC's H (Hankel data, λ_g-regularized) has cond ≈ 1e6; with solve_qp's refinement step
+    # (qp/_refine.py) torch meets 1e-10 on this run (test_deepc_reader_is_exact holds the reader to
+    # 1e-10 of a 40-digit solution independently of torch).
+    assert rel(U, u_ref) <= 1e-10, rel(U, u_ref)
     # the observations exercise the inequalities: some QPs with active ones, some without
     if name in ("lander", "quadrotor", "projection", "deepc", "cvxpy"):
         with torch.no_grad():
