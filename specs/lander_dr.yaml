@@ -1,7 +1,7 @@
 # The paper's §IV-A (Fig. "landing success"): a constrained MPC on the lander's rigid body
 # (y, z, φ), tuned end to end on the full plant with a fuel-slosh pendulum ψ. This spec is the
 # DOMAIN-RANDOMIZED controller: trained over a distribution of slosh mass, pendulum length and
-# damping ratio. `lander_nominal.yaml` is the same file except `plant.randomize` (and the name).
+# damping ratio. `lander_nominal.yaml` extends this file and only empties `plant.randomize` (and the name).
 #
 # Scenario (reusable lunar lander, propellant fraction 0.5 at touchdown): terminal descent from
 # 30–50 m CoM altitude, up to ±20 m off target, with dispersed velocities and attitude. The plant

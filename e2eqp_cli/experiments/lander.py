@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from e2eqp_cli.runs import load_checkpoint
 
 NAME = "lander"
 TITLE = "Lunar lander with fuel slosh: nominal vs domain-randomized MPC (§IV-A)"
@@ -25,8 +24,10 @@ SPECS = {"nominal": "lander_nominal.yaml", "dr": "lander_dr.yaml"}
 QUICK_TRAIN = ["train.iterations=2", "train.plants=8", "train.rollouts=1", "log.every=1"]
 QUICK_FLEET = 200
 PAPER_RATIO = 1.0 / 3.0
-EXTRA_FLEET_SEEDS = (1, 2, 3)  # besides eval.seed: the worst case over 1000 vehicles moves by ±30 % between fleets
+EXTRA_FLEET_SEEDS = (1, 2, 3, 4, 5, 6, 7)  # besides eval.seed: the worst case over 1000 vehicles moves by ±30 % between fleets
 TOTAL_MASS_VARIANT = ["plant.params.fixed_total_mass=false"]
+# convergence is judged on fixed data (validation_curve): a held-out batch and a small fixed fleet
+VAL_PLANTS, VAL_SEED, VAL_FLEET, VAL_FLEET_SEED, VAL_EVERY = 64, 99, 200, 7, 10
 
 
 def fraction_within(errors: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -50,17 +51,11 @@ def fleet_metrics(run: Path, fleet: int, seed: int, overrides: list[str] | None 
 
     import torch
 
-    from e2eqp_cli.assemble import build_experiment
-    from e2eqp_cli.config import load_spec
+    from e2eqp_cli.assemble import load_trained
     from e2eqp_cli.evaluate import evaluate_experiment, landing_metrics
     from e2eqp_cli.rollout import rollout
-    from e2eqp_cli.runs import RunDir
 
-    rd = RunDir(Path(run))
-    ls = load_spec(rd.resolved, list(overrides or []))
-    exp = build_experiment(ls)
-    if rd.checkpoint.exists():
-        exp.load_state_dict(load_checkpoint(rd.checkpoint)["model"])  # weights_only
+    ls, exp = load_trained(run, overrides)  # the checkpoint's θ, weights_only
     traj, _, batch = evaluate_experiment(exp, fleet=fleet, seed=seed)
     if slosh_nominal:
         nominal = {k: torch.full_like(v, float(getattr(exp.plant.params, k))) for k, v in batch.p.items()}
@@ -72,20 +67,94 @@ def fleet_metrics(run: Path, fleet: int, seed: int, overrides: list[str] | None 
     return per
 
 
-def free_flight_miss(run: Path, fleet: int, seed: int) -> dict[str, np.ndarray]:
-    """The metric this experiment reported before the plant had a ground: |y(T)| at the fixed final
-    time on the free-flight plant (ground_contact: false), with the CoM altitude at T beside it."""
-
-    from e2eqp_cli.assemble import build_experiment
-    from e2eqp_cli.config import load_spec
-    from e2eqp_cli.evaluate import evaluate_experiment
+def theta_history(run: Path) -> dict[int, dict[str, list]]:
+    """θ after each number of training iterations of a run: {i: {name: flat values}}. Row i of
+    metrics.jsonl holds θ before step i (= after i steps); the checkpoint holds θ after the last."""
+    from e2eqp_cli.assemble import load_checkpoint
     from e2eqp_cli.runs import RunDir
 
     rd = RunDir(Path(run))
-    ls = load_spec(rd.resolved, ["plant.params.ground_contact=false", "objective.loss={kind: quadratic}"])
-    exp = build_experiment(ls)
+    out = {int(r["iteration"]): r["params"] for r in rd.read_metrics() if "params" in r and "iteration" in r}
     if rd.checkpoint.exists():
-        exp.load_state_dict(load_checkpoint(rd.checkpoint)["model"])  # weights_only
+        ck = load_checkpoint(rd.checkpoint)  # weights_only
+        out[int(ck["iteration"])] = {k: v.reshape(-1).tolist() for k, v in ck["params"].items()}
+    return out
+
+
+def validation_curve(run: Path, iterations: list[int], *, plants: int = VAL_PLANTS, seed: int = VAL_SEED,
+                     fleet: int = VAL_FLEET, fleet_seed: int = VAL_FLEET_SEED) -> list[dict]:
+    """Convergence on FIXED data, not the training batch: for each iteration count i in
+    `iterations` (that the run reached), θ after i steps scored on (1) the training loss over one
+    fixed batch of `plants` plants drawn from the run's own training distribution with `seed`
+    (held out: training draws its batches from the generator of `spec.seed`), and (2) the
+    touchdown landing error over a fixed fleet of `fleet` vehicles of the evaluation dispersion
+    (`fleet_seed`). Rows {iteration, val_loss, fleet_mean, fleet_p99, fleet_max}."""
+    import torch
+
+    from e2eqp_cli.assemble import load_trained
+    from e2eqp_cli.evaluate import evaluate_experiment, landing_metrics
+    from e2eqp_cli.objective import batch_loss
+    from e2eqp_cli.sampling import rollouts_per_plant, sample_batch
+
+    ls, exp = load_trained(run)
+    hist = theta_history(run)
+    params = exp.parameters()
+    T = ls.spec.objective.horizon
+    batch = sample_batch(ls.spec, exp.plant, n_plants=plants, n_rollouts=rollouts_per_plant(ls.spec), T=T,
+                         gen=torch.Generator().manual_seed(seed), dtype=exp.dtype)
+    rows = []
+    for i in iterations:
+        if i not in hist:
+            continue
+        with torch.no_grad():
+            for k, v in hist[i].items():
+                params[k].copy_(torch.as_tensor(v, dtype=params[k].dtype).reshape(params[k].shape))
+            L = float(batch_loss(exp, batch, T)[0])
+            traj, _, _ = evaluate_experiment(exp, fleet=fleet, seed=fleet_seed)
+        e = np.asarray(landing_metrics(exp, traj, ls.spec)[0]["landing_error"], dtype=np.float64)
+        rows.append({"iteration": int(i), "val_loss": L, "fleet_mean": float(e.mean()),
+                     "fleet_p99": float(np.percentile(e, 99)), "fleet_max": float(e.max())})
+    return rows
+
+
+def plot_validation(curves: dict[str, list[dict]], path: Path, budget: int | None = None) -> Path:
+    """The validation curves of `validation_curve`: loss on the fixed batch (left), worst and p99
+    landing error on the fixed fleet (right), per controller; the chosen budget as a vertical line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"nominal": "tab:red", "DR": "tab:blue", "DR, total mass dispersed": "tab:green"}
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    for k, rows in curves.items():
+        it = [r["iteration"] for r in rows]
+        axes[0].plot(it, [r["val_loss"] for r in rows], "o-", ms=3, color=colors.get(k), label=k)
+        axes[1].plot(it, [r["fleet_max"] for r in rows], "o-", ms=3, color=colors.get(k), label=f"{k}: max")
+        axes[1].plot(it, [r["fleet_p99"] for r in rows], "s--", ms=2, color=colors.get(k), alpha=0.6, label=f"{k}: p99")
+    axes[0].set_ylabel(f"loss on a fixed batch ({VAL_PLANTS} plants, own training distribution)", fontsize=7)
+    axes[1].set_ylabel(f"landing error on a fixed fleet of {VAL_FLEET} (m)", fontsize=7)
+    for ax in axes:
+        ax.set_yscale("log")
+        ax.set_xlabel("training iterations")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=6)
+        if budget:
+            ax.axvline(budget, color="k", ls=":", lw=1)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def free_flight_miss(run: Path, fleet: int, seed: int) -> dict[str, np.ndarray]:
+    """The metric this experiment reported before the plant had a ground: |y(T)| at the fixed final
+    time on the free-flight plant (ground_contact: false), with the CoM altitude at T beside it."""
+    from e2eqp_cli.assemble import load_trained
+    from e2eqp_cli.evaluate import evaluate_experiment
+
+    _, exp = load_trained(run, ["plant.params.ground_contact=false", "objective.loss={kind: quadratic}"])
     traj, _, _ = evaluate_experiment(exp, fleet=fleet, seed=seed)
     xT = traj.x[-1].cpu().numpy()
     return {"miss_at_T": np.abs(xT[:, 0]), "z_T": xT[:, 1], "contact_height_T": exp.plant.contact_height(traj.x[-1]).cpu().numpy()}
@@ -257,6 +326,13 @@ def reproduce(ctx) -> dict:
     curves = {k: RunDir(runs[k]).read_metrics() for k in runs}
     figs.append(plot_training({"nominal": curves["nominal"], "DR": curves["dr"], "DR, total mass dispersed": curves["dr_total"]},
                               out / "lander_training.png"))
+    # convergence on fixed data (a held-out batch, a small fixed fleet), not the noisy training batch
+    n_it = ctx.load(SPECS["dr"], train_over).spec.train.iterations
+    val_its = sorted({*range(0, n_it + 1, 1 if ctx.quick else VAL_EVERY), n_it})
+    vk = {"plants": 4, "fleet": 20} if ctx.quick else {}
+    val = {k: _timed(ctx, "lander validation curves", validation_curve, runs[k], val_its, **vk) for k in runs}
+    figs.append(plot_validation({"nominal": val["nominal"], "DR": val["dr"], "DR, total mass dispersed": val["dr_total"]},
+                                out / "lander_validation.png", budget=n_it))
     # more fleets: the worst case over 1000 vehicles is decided by a handful of them
     seeds = [seed0, *extra_seeds]
     by_seed = {seed0: err}
@@ -354,6 +430,12 @@ def reproduce(ctx) -> dict:
     budget = {k: plateau(curves[k]) for k in runs}
     btxt = "; ".join(f"{k}: {b['iterations']} iterations, last-20 mean loss {b['last']:.4g}, change vs the 20 before {b['change']:+.1%}"
                      for k, b in budget.items())
+
+    def vtxt(rows):
+        return ", ".join(f"{r['iteration']}: {r['val_loss']:.3g} / {r['fleet_max']:.3g} m" for r in rows)
+
+    valtxt = "; ".join(f"**{k}** {vtxt(v)}" for k, v in val.items())
+    sr = np.array(list(seed_ratios.values()))
     ls = ctx.load(SPECS["dr"], train_over).spec
     notes = (
         "Scenario: terminal descent of a reusable lunar lander (2000 kg at touchdown, of which 1000 kg sloshing "
@@ -371,7 +453,12 @@ def reproduce(ctx) -> dict:
         "and the footpad altitude² at T for a vehicle still flying. No tilt limit in the MPC (the measured peak tilt "
         "is in the table). Training budget (the same for both): "
         f"{ls.train.iterations} iterations × {ls.train.plants} plants × {ls.train.rollouts} rollout, Adam lr {ls.train.lr}; "
-        f"plateau check: {btxt}.\n\n"
+        f"batch-loss windows (noisy: 16 fresh plants per iteration): {btxt}. **Convergence on fixed data** "
+        f"(figure lander_validation.png; iteration: loss on a fixed held-out batch of {vk.get('plants', VAL_PLANTS)} plants of the "
+        f"controller's own training distribution / worst landing error on a fixed fleet of {vk.get('fleet', VAL_FLEET)} vehicles "
+        f"of the evaluation dispersion, seed {VAL_FLEET_SEED}): {valtxt}.\n\n"
+        f"Worst-case ratio per fleet seed ({len(seeds)} fleets of {fleet}): min {sr.min():.3g}, median {np.median(sr):.3g}, "
+        f"max {sr.max():.3g}; pooled {pooled_ratio:.3g}.\n\n"
         f"Touchdown metrics on the same seeded fleet ({fleet} vehicles, seed {seed0}):\n\n" + "\n".join(rows)
         + "\n\nWhere the tails come from (each controller's worst 1 % of the vehicles, mean error and median parameters; the counterfactual "
         "flies the same vehicles with the slosh parameters at nominal):\n\n" + "\n".join(tail)

@@ -268,3 +268,28 @@ def test_nominal_slosh_counterfactual(tmp_path):
     with torch.no_grad():
         tr = rollout(exp.plant, exp.policy, exp.estimator, b2, 15)
     np.testing.assert_allclose(e0, tr.x[-1, :, 0].abs().numpy(), rtol=0, atol=1e-9)
+
+
+def test_validation_curve_replays_the_trained_theta(tmp_path):
+    """θ after i steps, replayed from a longer run's metrics rows, scores on the fixed validation
+    data exactly as the checkpoint of a run trained for i iterations (constant lr: a prefix)."""
+    from e2eqp_cli.assemble import load_trained
+    from e2eqp_cli.evaluate import evaluate_experiment, landing_metrics
+    from e2eqp_cli.objective import batch_loss
+    from e2eqp_cli.train import run_training
+
+    over = ["objective.horizon=12", "policy.horizon=4", "train.plants=2", "log.rollouts=0", "train.checkpoint_every=1"]
+    long = run_training(_load("lander_dr.yaml", over + ["train.iterations=3"]), tmp_path / "a").run_dir
+    short = run_training(_load("lander_dr.yaml", over + ["train.iterations=1"]), tmp_path / "b").run_dir
+    assert sorted(lx.theta_history(long)) == [0, 1, 2, 3]
+    rows = lx.validation_curve(long, [0, 1, 3, 7], plants=3, fleet=5)
+    assert [r["iteration"] for r in rows] == [0, 1, 3]  # 7 was never reached
+    ls, exp = load_trained(short)
+    batch = sample_batch(ls.spec, exp.plant, n_plants=3, n_rollouts=1, T=12, gen=torch.Generator().manual_seed(lx.VAL_SEED))
+    with torch.no_grad():
+        L = float(batch_loss(exp, batch, 12)[0])
+        traj, _, _ = evaluate_experiment(exp, fleet=5, seed=lx.VAL_FLEET_SEED)
+    e = landing_metrics(exp, traj, ls.spec)[0]["landing_error"]
+    assert rows[1]["val_loss"] == pytest.approx(L, rel=1e-12)
+    assert rows[1]["fleet_max"] == pytest.approx(float(np.max(e)), rel=1e-12)
+    assert rows[0]["val_loss"] != pytest.approx(L, rel=1e-3)  # θ did move
