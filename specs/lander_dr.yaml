@@ -80,11 +80,12 @@ objective:
     input_reference: operating_point
   over_disturbances: mean
   over_plants: mean
-train:
-  iterations: 40              # the same for both (the shared machine's budget, not a plateau: see results/REPORT.md)
-  plants: 16
-  rollouts: 1
-  lr: 0.1
+train:                          # the same for both controllers
+  iterations: 100             # from the validation curves (results/REPORT.md, lander_validation.png): at a constant
+  plants: 16                  # lr 0.1 the fixed-batch loss stops falling by ~60-90 iterations and then only
+  rollouts: 1                 # fluctuates (θ random-walks on the batch noise, worst fleet error 0.2-0.7 m);
+  lr: 0.1                     # the cosine decay over 100 iterations settles it (nominal: fixed-batch loss
+  lr_schedule: cosine         # 0.488, 0.492, 0.467, 0.493, 0.467 at 60..100)
   checkpoint_every: 20
 eval:
   fleet: 1000
