@@ -258,7 +258,7 @@ def test_touchdown_loss_needs_a_ground():
     from e2eqp_cli.assemble import build_experiment
     from e2eqp_cli.config import load_spec
 
-    ls = load_spec(SPECS / "lander_nominal.yaml", ["plant.params.ground_contact=false"])
+    ls = load_spec(SPECS / "lander_dr.yaml", ["plant.params.ground_contact=false"])
     with pytest.raises(SpecError, match=r"objective.loss.kind \(line \d+\): touchdown: needs a plant with ground contact"):
         build_experiment(ls)
     ls = load_spec(SPECS / "di_h2.yaml", ["objective.loss={kind: touchdown}"])
