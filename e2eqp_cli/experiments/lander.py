@@ -346,6 +346,13 @@ def reproduce(ctx) -> dict:
            "dr": _timed(ctx, "lander total-mass variant", fleet_metrics, runs["dr_total"], fleet, seed0, TOTAL_MASS_VARIANT)}
     var_err = {k: v["landing_error"] for k, v in var.items()}
     var_ratio = worst_ratio(var_err["dr"], var_err["nominal"])
+    var_by_seed = {seed0: var_err}
+    for sd in extra_seeds:  # the variant over the same fleet seeds as the main claim
+        var_by_seed[sd] = {k: _timed(ctx, "lander total-mass variant", fleet_metrics, runs[r], fleet, sd, TOTAL_MASS_VARIANT)["landing_error"]
+                           for k, r in (("nominal", "nominal"), ("dr", "dr_total"))}
+    var_seed_ratios = [worst_ratio(e["dr"], e["nominal"]) for e in var_by_seed.values()]
+    var_pooled = {k: np.concatenate([e[k] for e in var_by_seed.values()]) for k in SPECS}
+    var_pooled_ratio = worst_ratio(var_pooled["dr"], var_pooled["nominal"])
     figs.append(plot_landing(var_err, out / "lander_landing_radius_total_mass.png",
                              f"variant: total mass dispersed with the slosh mass (±25 %), fleet {fleet} (seed {seed0})"))
     # where each tail comes from: the same fleet with the slosh parameters at nominal
@@ -383,8 +390,10 @@ def reproduce(ctx) -> dict:
             "claim": "the same, with the total mass dispersed by the slosh-mass draw (dry mass fixed; the MPC assumes 2000 kg)",
             "paper": "max_DR / max_nominal < 1/3",
             "measured": (f"max_DR / max_nominal = {var_ratio:.3g} ({_g(var_err['dr'].max())} m vs {_g(var_err['nominal'].max())} m, "
-                         f"fleet {fleet}, seed {seed0}; DR retrained on this mass model)"),
-            "holds": bool(var_ratio < PAPER_RATIO),
+                         f"fleet {fleet}, seed {seed0}; DR retrained on this mass model); pooled over fleet seeds "
+                         f"{', '.join(map(str, seeds))}: {var_pooled_ratio:.3g} ({_g(var_pooled['dr'].max())} m vs "
+                         f"{_g(var_pooled['nominal'].max())} m); per seed " + ", ".join(f"{r:.3g}" for r in var_seed_ratios)),
+            "holds": bool(var_ratio < PAPER_RATIO and var_pooled_ratio < PAPER_RATIO),
         },
         {
             "claim": "every vehicle touches down within T = 20 s",
