@@ -1,7 +1,7 @@
 # The paper's §IV-A (Fig. "landing success"): a constrained MPC on the lander's rigid body
 # (y, z, φ), tuned end to end on the full plant with a fuel-slosh pendulum ψ. This spec is the
 # DOMAIN-RANDOMIZED controller: trained over a distribution of slosh mass, pendulum length and
-# damping ratio. `lander_nominal.yaml` is the same file except `plant.randomize` (and the name).
+# damping ratio. `lander_nominal.yaml` extends this file and only empties `plant.randomize` (and the name).
 #
 # Scenario (reusable lunar lander, propellant fraction 0.5 at touchdown): terminal descent from
 # 30–50 m CoM altitude, up to ±20 m off target, with dispersed velocities and attitude. The plant
@@ -80,11 +80,12 @@ objective:
     input_reference: operating_point
   over_disturbances: mean
   over_plants: mean
-train:
-  iterations: 40              # the same for both (the shared machine's budget, not a plateau: see results/REPORT.md)
-  plants: 16
-  rollouts: 1
-  lr: 0.1
+train:                          # the same for both controllers
+  iterations: 100             # from the validation curves (results/REPORT.md, lander_validation.png): at a constant
+  plants: 16                  # lr 0.1 the fixed-batch loss stops falling by ~60-90 iterations and then only
+  rollouts: 1                 # fluctuates (θ random-walks on the batch noise, worst fleet error 0.2-0.7 m);
+  lr: 0.1                     # the cosine decay over 100 iterations settles it (nominal: fixed-batch loss
+  lr_schedule: cosine         # 0.488, 0.492, 0.467, 0.493, 0.467 at 60..100)
   checkpoint_every: 20
 eval:
   fleet: 1000
