@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 NAME = "lander"
 TITLE = "Lunar lander with fuel slosh: nominal vs domain-randomized MPC (§IV-A)"
 
