@@ -352,16 +352,22 @@ def eval_(
     out_dir: OutOpt = Path("runs"),
     untrained: Annotated[bool, typer.Option("--untrained", help="Evaluate the initial policy of the spec (or of the run's spec), not the trained one.")] = False,
     trust_code: TrustOpt = False,
+    shard: Annotated[int | None, typer.Option("--shard", min=1, help="Vehicles per seeded shard of the fleet (default 10000; part of the fleet's definition: a fleet of one shard is the single-batch fleet).")] = None,
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (the `ray` extra): the shards run as Ray tasks, the same numbers as here; `local` starts Ray on this machine.")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="CPUs of the Ray instance that `--address local` starts.")] = 2,
 ) -> None:
     """Evaluate a policy on a fresh seeded fleet; writes eval-<trained|untrained>-fleet<n>-seed<s>.json
-    (never overwriting another evaluation) and prints a summary table."""
+    (never overwriting another evaluation) and prints a summary table. The fleet is a sequence of
+    seeded shards (--shard vehicles each), one after another here or over Ray workers (--address);
+    statistics are computed from the gathered per-vehicle values."""
     from e2eqp_cli.evaluate import run_evaluation
 
     _edge_defaults()
     overrides = list(set_ or []) + ([f"eval.seed={seed}"] if seed is not None else [])
     if Path(target).is_file():
         _load(target, set_, None, trust_code)  # file checks, run name, user code
-    res = run_evaluation(target, out_dir, overrides=overrides, fleet=fleet, untrained=untrained, trust_code=trust_code)
+    res = run_evaluation(target, out_dir, overrides=overrides, fleet=fleet, untrained=untrained, trust_code=trust_code,
+                         shard=shard, address=address, workers=workers)
     _print_eval(res)
 
 

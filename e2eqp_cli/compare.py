@@ -60,7 +60,7 @@ def write_per_vehicle(path: Path, per: dict[str, np.ndarray], batch=None, state_
         for k, v in sorted(batch.p.items()):
             a = np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, dtype=float).reshape(-1)
             cols[f"p.{k}"] = np.broadcast_to(a, (n,)) if a.size == 1 else a
-        x0 = batch.x0.detach().cpu().numpy()
+        x0 = np.asarray(batch.x0.detach().cpu().numpy() if hasattr(batch.x0, "detach") else batch.x0)
         for i in range(x0.shape[1]):
             name = state_names[i] if i < len(state_names) else f"x{i}"
             cols[f"x0.{name}"] = x0[:, i]

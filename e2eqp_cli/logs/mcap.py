@@ -240,30 +240,24 @@ def log_worst_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, k: 
     """Log the k rollouts of the fleet with the largest J (non-finite first) as `<label>/0` (the
     worst), `<label>/1`, …; each one's /vehicle/rollout message names its fleet vehicle index.
     Returns [{"rank", "vehicle", "J"}]."""
-    import dataclasses
-
     import torch
 
-    from e2eqp_cli.logs.rollouts import log_rollouts
+    from e2eqp_cli.evaluate import take_rollouts, worst_order
 
     Jn = J.detach().double().cpu().numpy().reshape(-1)
-    key = np.where(np.isfinite(Jn), Jn, np.inf)
-    order = np.argsort(-key, kind="stable")[: min(k, len(Jn))]
-    idx = torch.as_tensor(order, dtype=torch.long)
-    sub = {}
-    for f in dataclasses.fields(traj):
-        v = getattr(traj, f.name)
-        if v is None:
-            sub[f.name] = None
-        elif f.name == "failed":
-            sub[f.name] = v[idx]
-        elif isinstance(v, dict):  # per-rollout plant parameters (B,) by name
-            sub[f.name] = {k: (t[idx] if torch.is_tensor(t) and t.dim() > 0 else t) for k, t in v.items()}
-        else:
-            sub[f.name] = v[:, idx]
-    t2 = dataclasses.replace(traj, **sub)
-    log = log_rollouts(exp, t2, J.reshape(-1)[idx], Path(path), metadata, label, len(order))
-    picked = [{"rank": r, "vehicle": int(v), "J": _finite(float(Jn[v]))} for r, v in enumerate(order)]
+    order = worst_order(Jn, k)
+    t2 = take_rollouts(traj, torch.as_tensor(order, dtype=torch.long))
+    return log_selected_rollouts(exp, t2, Jn[order], order, path, metadata, label)
+
+
+def log_selected_rollouts(exp, traj, J, vehicles, path: Path, metadata: dict, label: str) -> list[dict]:
+    """Log every rollout of `traj` (already the chosen ones, worst first) as `<label>/<rank>`;
+    `vehicles` are their indices in the fleet, named in each /vehicle/rollout message."""
+    from e2eqp_cli.logs.rollouts import log_rollouts
+
+    Jn = np.asarray(J, dtype=np.float64).reshape(-1)
+    log = log_rollouts(exp, traj, Jn, Path(path), metadata, label, len(Jn))
+    picked = [{"rank": r, "vehicle": int(v), "J": _finite(float(j))} for r, (v, j) in enumerate(zip(vehicles, Jn))]
     for r, p in zip(log.rollouts, picked):
         r.info = {"vehicle": p["vehicle"], "rank": p["rank"]}
     log.flush()

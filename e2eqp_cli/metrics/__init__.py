@@ -1,6 +1,9 @@
 """Evaluation metrics an experiment names in `eval.metrics`, registered by name in `METRICS`.
 
 A metric is `fn(exp, traj, spec) -> (per_rollout: {name: array (B,)}, summary: {name: float})`;
+its optional `summary(per, spec) -> summary` recomputes the summary from per-vehicle values (the
+gathered ones of a fleet evaluated in shards, `evaluate.evaluate_fleet`), so it is exact over a
+whole fleet;
 one module per metric (the physical event it measures and its thresholds live there, never in
 the generic evaluation).
 """
@@ -19,6 +22,7 @@ class Metric:
     name: str
     fn: Callable
     description: str = ""
+    summary: Callable | None = None  # (per: {name: (n,)}, spec) -> the same summary as fn's
 
 
 METRICS: dict[str, Metric] = {}
@@ -26,8 +30,8 @@ METRICS: dict[str, Metric] = {}
 BUILTIN = ("landing", "cartpole", "tracking", "episode_return")
 
 
-def register_metric(name: str, fn: Callable, description: str = "") -> None:
-    METRICS[name] = Metric(name, fn, description or (fn.__doc__ or "").strip().splitlines()[0])
+def register_metric(name: str, fn: Callable, description: str = "", summary: Callable | None = None) -> None:
+    METRICS[name] = Metric(name, fn, description or (fn.__doc__ or "").strip().splitlines()[0], summary)
     from e2eqp_cli.config import registry
 
     registry.changed()

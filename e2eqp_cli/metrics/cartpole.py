@@ -21,4 +21,9 @@ def cartpole_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
     return per, {"success_rate": float(ok.mean())}
 
 
-register_metric("cartpole_upright", cartpole_metrics)
+def cartpole_summary(per, spec) -> dict:
+    """`cartpole_metrics`' fleet summary from per-vehicle values (a fleet evaluated in shards)."""
+    return {"success_rate": float((np.asarray(per["upright"]) > 0.5).mean())}
+
+
+register_metric("cartpole_upright", cartpole_metrics, summary=cartpole_summary)

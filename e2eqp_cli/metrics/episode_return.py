@@ -12,4 +12,13 @@ def return_metrics(exp, traj, spec):
     return f(exp, traj, spec)
 
 
-register_metric("return", return_metrics)
+def return_summary(per, spec) -> dict:
+    """`return_metrics`' fleet summary from per-vehicle values (a fleet evaluated in shards)."""
+    import numpy as np
+
+    ret = np.asarray(per["return"])
+    return {"return_min": float(ret.min()), "return_p05": float(np.percentile(ret, 5)), "return_std": float(ret.std()),
+            "episodes": int(ret.size)}
+
+
+register_metric("return", return_metrics, summary=return_summary)

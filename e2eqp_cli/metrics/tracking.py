@@ -33,4 +33,9 @@ def tracking_metrics(exp, traj, spec) -> tuple[dict[str, np.ndarray], dict]:
     return per, {"fraction_settled_10cm": float(np.isfinite(settle).mean())}
 
 
-register_metric("tracking", tracking_metrics)
+def tracking_summary(per, spec) -> dict:
+    """`tracking_metrics`' fleet summary from per-vehicle values (a fleet evaluated in shards)."""
+    return {"fraction_settled_10cm": float(np.isfinite(np.asarray(per["time_to_10cm"])).mean())}
+
+
+register_metric("tracking", tracking_metrics, summary=tracking_summary)
