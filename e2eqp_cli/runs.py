@@ -77,6 +77,10 @@ class RunDir:
         run = cls(path)
         run.lock()
         header = "".join(f"# --set {o}\n" for o in overrides)
+        if loaded is not None and getattr(loaded, "path", None) is not None:  # `extends` resolved: the run reads no parent file
+            from e2eqp_cli.spec_compose import self_contained_text
+
+            spec_text = self_contained_text(spec_text, loaded.path)
         run.spec.write_text(header + spec_text)
         run.resolved.write_text(resolved_text)
         run.figures.mkdir(exist_ok=True)

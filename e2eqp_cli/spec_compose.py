@@ -177,3 +177,19 @@ def extends_chain(path: str | Path) -> list[Path]:
     if isinstance(raw, dict) and "extends" in raw:
         _compose(raw, p, (p,), chain)
     return chain
+
+
+def self_contained_text(text: str, path: str | Path | None, source: str | None = None) -> str:
+    """The spec text with every `extends` resolved into one YAML document (before any `--set`),
+    headed by a comment naming the chain; a spec that extends nothing is returned unchanged. This
+    is what a run directory keeps as spec.yaml and what a Ray worker gets instead of a file path,
+    so that neither needs the parent files."""
+    raw = _parse(text, source or str(path or "<spec>"))
+    if not (isinstance(raw, dict) and "extends" in raw):
+        return text
+    p = Path(path).resolve() if path is not None else None
+    chain: list[Path] = []
+    merged = _compose(raw, p, (p,) if p is not None else (), chain)
+    names = " <- ".join([p.name if p is not None else "<spec>"] + [c.name for c in chain])
+    head = (f"# composed: {names} (`extends` resolved by e2eqp; the merged spec before --set, loadable on its own)\n")
+    return head + yaml.safe_dump(merged, sort_keys=False, default_flow_style=None, width=100)

@@ -24,10 +24,10 @@ def _point(args: tuple[str, list[str], str, str]) -> dict:
     from e2eqp_cli.config import load_spec
     from e2eqp_cli.train import run_training
 
-    spec_path, overrides, out_root, label = args
+    spec_path, overrides, out_root, label, *text = args
     torch.set_num_threads(1)  # one point per core: threads would only contend
     torch.set_default_dtype(torch.float64)
-    ls = load_spec(spec_path, overrides)
+    ls = load_spec(spec_path, overrides, text=text[0] if text else None)
     res = run_training(ls, Path(out_root))
     return {"point": label, "run": str(res.run_dir), "final_loss": res.final_loss, "wall_s": res.wall_s}
 
@@ -36,19 +36,21 @@ def _fmt(v) -> str:
     return yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
 
 
-def _point_gathered(args: tuple[str, list[str], str, str]) -> dict:
+def _point_gathered(args: tuple) -> dict:
     """A Ray task: train one point into a node-local scratch directory and return the run
     directory as a gzipped tar (bytes), so that the driver writes it into its own `--out`,
-    whatever node ran the point."""
+    whatever node ran the point. args = (spec path, overrides, out, label[, spec text]): with the
+    text (the driver sends the self-contained one, `extends` resolved) no spec file is read on
+    the worker's node."""
     import io
     import shutil
     import tarfile
     import tempfile
 
-    spec_path, overrides, _out_root, label = args
+    spec_path, overrides, _out_root, label, *text = args
     scratch = tempfile.mkdtemp(prefix="e2eqp-point-")
     try:
-        res = _point((spec_path, overrides, scratch, label))
+        res = _point((spec_path, overrides, scratch, label, *text))
         run = Path(res["run"])
         buf = io.BytesIO()
         with tarfile.open(fileobj=buf, mode="w:gz") as tar:
@@ -208,8 +210,11 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
             ray.init(num_cpus=max(1, workers), include_dashboard=False, ignore_reinit_error=True)
         else:
             ray.init(address=address, ignore_reinit_error=True)
+        from e2eqp_cli.spec_compose import self_contained_text
+
+        text = self_contained_text(loaded.text, loaded.path)  # the workers read no file of the driver
         remote = ray.remote(_point_gathered)
-        refs = [remote.remote(j) for j in jobs]
+        refs = [remote.remote((*j, text)) for j in jobs]
         results = []
         for ref in refs:  # one archive in driver memory at a time
             results.append(gather(ray.get(ref), Path(out_root)))

@@ -73,6 +73,7 @@ class LoggedRollout:
     label: str = ""
     start_ns: int | None = None  # the rollout's time window starts here (assigned on flush)
     info: dict = field(default_factory=dict)  # extra fields of its /vehicle/rollout message
+    params: dict = field(default_factory=dict)  # this rollout's plant parameters (name -> value): the 3D scene's geometry
 
     @property
     def steps(self) -> int:
@@ -128,14 +129,21 @@ class RolloutLog:
             else:
                 names = [k for k in rec if k not in ("t", "log_time")]
                 r.series[group] = _Series(names, np.stack([rec[k] for k in names], axis=1))
+        meta = back["topics"].get("/vehicle/rollout", {})
+        for prefix, params in zip(meta.get("topic_prefix", ()), meta.get("params", ())):
+            head, idx = prefix.rsplit("/", 1)
+            r = found.get((head.removeprefix("/rollout").strip("/"), int(idx)))
+            if r is not None and isinstance(params, dict):
+                r.params = {k: float(v) for k, v in params.items()}
         log.rollouts = sorted(found.values(), key=lambda r: (r.start_ns or 0))
         if log.rollouts:
             log.start_ns = min(r.start_ns or log.start_ns for r in log.rollouts)
         return log
 
     def add(self, index: int, dt: float, signals: dict[str, tuple[list[str], np.ndarray]], *,
-            loss: float | None = None, pose: np.ndarray | None = None, label: str = "") -> None:
-        r = LoggedRollout(index=index, dt=float(dt), loss=loss, pose=pose, label=label)
+            loss: float | None = None, pose: np.ndarray | None = None, label: str = "", params: dict | None = None) -> None:
+        r = LoggedRollout(index=index, dt=float(dt), loss=loss, pose=pose, label=label,
+                          params={k: float(v) for k, v in (params or {}).items()})
         # a resumed run logs again what it logged before the kill: replace, never duplicate channels
         self.rollouts = [o for o in self.rollouts if (o.label, o.index) != (label, index)]
         for group, (names, arr) in signals.items():
@@ -194,7 +202,7 @@ class RolloutLog:
                 log_json("/vehicle/rollout", "e2eqp.rollout", ROLLOUT_SCHEMA,
                          {"t": 0.0, "label": r.label, "index": r.index, "topic_prefix": prefix,
                           "J": None if r.loss is None else _finite(r.loss),
-                          "duration_s": (r.steps - 1) * r.dt, **r.info}, t_ns(0))
+                          "duration_s": (r.steps - 1) * r.dt, "params": r.params, **r.info}, t_ns(0))
                 if r.loss is not None:
                     T = r.steps
                     log_json(f"{prefix}/loss", "e2eqp.loss", _schema("e2eqp.loss", ["J"]),
@@ -212,7 +220,7 @@ class RolloutLog:
                 if vehicle is not None and "state" in r.series:
                     ser = r.series["state"]
                     u = r.series.get("input")
-                    vehicle.log(ctx, channels, ser.names, ser.data, None if u is None else u.data,
+                    vehicle.for_rollout(r.params).log(ctx, channels, ser.names, ser.data, None if u is None else u.data,
                                 [t_ns(t) for t in range(ser.data.shape[0])])
             if self.metadata:
                 writer.write_metadata("e2eqp", self.metadata)
@@ -232,6 +240,8 @@ ROLLOUT_SCHEMA = {
         "topic_prefix": {"type": "string"}, "J": {"type": ["number", "null"]}, "duration_s": {"type": "number"},
         "vehicle": {"type": "integer", "description": "index of the vehicle in the evaluation fleet (eval.csv)"},
         "rank": {"type": "integer", "description": "0 = the fleet's worst J"},
+        "params": {"type": "object", "description": "the rollout's plant parameters (randomized ones at their drawn value)",
+                   "additionalProperties": {"type": "number"}},
     },
 }
 

@@ -8,6 +8,19 @@ from pathlib import Path
 import numpy as np
 
 
+def _rollout_params(traj, i: int) -> dict[str, float]:
+    """Rollout i's plant parameters from the trajectory's per-rollout `p` (a scalar applies to all)."""
+    import torch
+
+    out = {}
+    for k, v in (getattr(traj, "p", None) or {}).items():
+        if torch.is_tensor(v):
+            out[k] = float(v.reshape(-1)[i] if v.numel() > 1 else v.reshape(-1)[0])
+        elif np.ndim(v) == 0:
+            out[k] = float(v)
+    return out
+
+
 def log_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, n: int, log: object | None = None):
     """Append the first n rollouts of a trajectory to the MCAP log at `path` (rewritten atomically);
     returns the log, to be passed back in for the next append."""
@@ -31,6 +44,7 @@ def log_rollouts(exp, traj, J, path: Path, metadata: dict, label: str, n: int, l
         pose = None
         if "pose" in sig and hasattr(plant, "pose"):
             pose = plant.pose(traj.x[:, i].detach()).cpu().numpy()
-        log.add(i, plant.dt, s, loss=float(J[i]) if "loss" in sig else None, pose=pose, label=label)
+        log.add(i, plant.dt, s, loss=float(J[i]) if "loss" in sig else None, pose=pose, label=label,
+                params=_rollout_params(traj, i))
     log.flush()
     return log

@@ -11,8 +11,9 @@ the world x–z plane. Frames and entities per plant:
   −l₂ turned to the absolute slosh angle ψ, the fuel mass at −l₃ on its −z; ground and target pad.
 - quadrotor: `body` at (p_x, p_y, p_z) with roll/pitch (Z-Y-X, yaw 0), frame arms, thrust arrow.
 
-The plant kind and its nominal parameters come from the resolved spec in the log's metadata (a
-randomized parameter is drawn at its nominal value).
+The plant kind and its nominal parameters come from the resolved spec in the log's metadata; each
+rollout's own parameters (a randomized pole or slosh length, thrust arm, …, as drawn for that
+rollout) override them in its scene (`Vehicle.for_rollout`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,12 @@ class Vehicle:
 
     def __init__(self, kind: str, params: dict, reference=None):
         self.kind, self.params, self.reference = kind, params, reference
+
+    def for_rollout(self, params: dict | None) -> Vehicle:
+        """This vehicle with one rollout's own plant parameters over the spec's nominal ones."""
+        if not params:
+            return self
+        return Vehicle(self.kind, {**self.params, **params}, self.reference)
 
     # ------------------------------------------------------------------ geometry
     def frames(self, names, X, U):

@@ -149,3 +149,31 @@ def test_eval_logs_the_worst_vehicles_worst_first(tmp_path):
         assert back["topics"][f"/rollout/eval/{p['rank']}/loss"]["J"][0] == pytest.approx(v["J"][p["vehicle"]])
     msgs = back["topics"]["/vehicle/rollout"]
     assert msgs["vehicle"].tolist() == worst.tolist()
+
+
+def test_each_rollouts_scene_has_its_own_plant_parameters(tmp_path):
+    """The 3D scene of each logged rollout is drawn with that vehicle's drawn slosh length (the
+    fuel pendulum's line and mass sit at −l3 of its own plant), read back with the foxglove schemas."""
+    from e2eqp_cli.compare import read_per_vehicle
+
+    res = run_evaluation(SPECS / "lander_nominal.yaml", tmp_path, untrained=True, fleet=6,
+                         overrides=["eval.horizon=5", "log.rollouts=3"])
+    v = read_per_vehicle(Path(res.path).with_suffix(".csv"))
+    back = read_mcap(res.summary["mcap"])
+    picked = res.summary["mcap_rollouts"]
+    windows = []
+    for p in picked:
+        t = back["topics"][f"/rollout/eval/{p['rank']}/state"]["log_time"]
+        windows.append((int(t[0]), int(t[-1]), v["p.slosh_length"][p["vehicle"]]))
+    assert len({round(w[2], 9) for w in windows}) == 3, "three different drawn slosh lengths"
+    meta = back["topics"]["/vehicle/rollout"]
+    for p, params in zip(picked, meta["params"]):  # the rollout message names the parameters too
+        assert params["slosh_length"] == pytest.approx(v["p.slosh_length"][p["vehicle"]], rel=1e-12)
+    seen = 0
+    for _, ns, msg in _decoded(res.summary["mcap"])["/vehicle/scene"]:
+        fuel = next(e for e in msg.entities if e.id == "fuel")
+        l3 = next(w[2] for w in windows if w[0] <= ns <= w[1])
+        assert fuel.spheres[0].pose.position.z == pytest.approx(-l3, rel=1e-12)
+        assert fuel.lines[0].points[1].z == pytest.approx(-l3, rel=1e-12)
+        seen += 1
+    assert seen >= 3

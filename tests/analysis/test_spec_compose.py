@@ -73,3 +73,34 @@ def test_validate_names_the_chain_and_show_prints_the_merged_spec():
     res = runner.invoke(app, ["show", str(ASSETS / "di_mpc_tight.yaml")])
     assert res.exit_code == 0, res.output
     assert "di_mpc_tight" in res.output and "horizon: 10" in res.output
+
+
+def test_a_run_of_an_extends_spec_is_self_contained(tmp_path):
+    """spec.yaml of the run is the merged spec (it loads alone, equal to resolved.yaml's spec);
+    eval, report and analyze work from the run directory alone after moving it, with the spec
+    files gone."""
+    import shutil
+
+    from e2eqp_cli.config import load_spec, resolved_yaml
+
+    src = tmp_path / "specs"
+    src.mkdir()
+    for f in ("di_mpc.yaml", "di_mpc_tight.yaml"):
+        shutil.copy(ASSETS / f, src / f)
+    res = runner.invoke(app, ["train", str(src / "di_mpc_tight.yaml"), "--out", str(tmp_path / "runs"), "-q",
+                              "--set", "train.iterations=2"])
+    assert res.exit_code == 0, res.output
+    run = next((tmp_path / "runs" / "di_mpc_tight").iterdir())
+    text = (run / "spec.yaml").read_text()
+    assert not any(ln.startswith("extends") for ln in text.splitlines()) and "di_mpc_tight.yaml <- di_mpc.yaml" in text
+    shutil.rmtree(src)  # neither the child nor its parent exists any more
+    moved = tmp_path / "elsewhere" / "myrun"
+    shutil.move(str(run), moved)
+    alone = load_spec(moved / "spec.yaml", ["train.iterations=2"])
+    assert resolved_yaml(alone.spec) == (moved / "resolved.yaml").read_text()
+    for cmd in (["eval", str(moved), "--out", str(tmp_path / "o")], ["report", str(moved), "--out", str(tmp_path / "o")],
+                ["analyze", str(moved), "--out", str(tmp_path / "o")]):
+        r = runner.invoke(app, cmd)
+        assert r.exit_code == 0, (cmd, r.output)
+    assert list(moved.glob("eval-trained-*.json")) and (moved / "analysis.json").exists()
+    assert list((moved / "figures").glob("*.png"))
