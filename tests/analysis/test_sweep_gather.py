@@ -29,6 +29,29 @@ def test_a_point_trained_in_scratch_comes_back_whole(tmp_path):
     assert Path(again["run"]) != run and Path(again["run"], "checkpoint.pt").exists()
 
 
+def test_a_point_from_the_shipped_spec_text_reads_no_spec_file(tmp_path):
+    """The driver ships the self-contained text (extends resolved): the worker trains the point
+    though neither the spec nor its parent exists at the path it names."""
+    import shutil
+
+    from e2eqp_cli.spec_compose import self_contained_text
+
+    src = tmp_path / "specs"
+    src.mkdir()
+    for f in ("di_mpc.yaml", "di_mpc_tight.yaml"):
+        shutil.copy(ROOT / "tests" / "assets" / f, src / f)
+    child = src / "di_mpc_tight.yaml"
+    text = self_contained_text(child.read_text(), child)
+    shutil.rmtree(src)
+    res = _point_gathered((str(child), ["train.iterations=2", "sweep=null"], "/nonexistent", "p", text))
+    back = gather(res, tmp_path / "out")
+    run = Path(back["run"])
+    assert run.parent.name == "di_mpc_tight" and (run / "checkpoint.pt").exists()
+    assert "input_bounds" in (run / "resolved.yaml").read_text()  # the child's key, merged over the parent
+    with pytest.raises(SpecError, match="no such file"):  # without the text the worker would need the file
+        _point_gathered((str(child), ["train.iterations=2"], "/nonexistent", "p"))
+
+
 def test_gather_refuses_archives_that_escape(tmp_path):
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz") as tar:
