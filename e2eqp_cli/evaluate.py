@@ -1,6 +1,16 @@
 """Fleet evaluation: rollouts of a trained (or untrained) policy on a fresh seeded fleet, without
-gradients, in one batch; `eval.json` with per-metric mean, median, p95, p99, max plus the
-experiment's own metrics."""
+gradients; `eval.json` with per-metric mean, median, p95, p99, max, min, std plus the experiment's
+own metrics, and a per-vehicle CSV.
+
+The fleet of n vehicles seeded with s is the sequence of shards of `shard` vehicles (whole plants;
+default DEFAULT_SHARD): shard k is one batch drawn from its own generator seeded with
+`shard_seed(s, k)` (shard 0: s itself, so a fleet of one shard is the single-batch fleet of
+`evaluate_experiment`). Shards run one after another here or as Ray tasks (`--address`); the
+driver gathers per-vehicle arrays only (never a whole trajectory) and computes every statistic,
+every metric summary (the metric's registered `summary`) and the worst-k rollouts for the MCAP
+log over the whole fleet. `evaluate_fleet` is the shared entry point that returns the per-vehicle
+arrays (metrics, plant parameters, x0).
+"""
 
 from __future__ import annotations
 

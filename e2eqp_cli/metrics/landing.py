@@ -8,7 +8,6 @@ from e2eqp_cli.metrics import register_metric
 from e2eqp_cli.plants.touchdown import landing_metrics
 
 
-
 def landing_summary(per, spec) -> dict:
     """`landing_metrics`' fleet summary from per-vehicle values (a fleet evaluated in shards)."""
     import numpy as np
