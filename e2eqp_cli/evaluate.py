@@ -405,9 +405,9 @@ def evaluate_fleet(exp, *, fleet: int, seed: int, shard: int = DEFAULT_SHARD, T:
                        wall_s=merger.wall, worst=c, notes=notes, nodes=len(merger.nodes))
 
 
-def _ray_connect(address: str, workers: int) -> None:
-    """The sweep's Ray connection: `local` starts a Ray instance on this machine, anything else is
-    a cluster address."""
+def ray_connect(address: str, workers: int) -> None:
+    """Connect to Ray (sweeps and sharded evaluations): `local` starts a Ray instance of `workers`
+    CPUs on this machine, anything else is a cluster address."""
     try:
         import ray
     except ImportError:
@@ -443,7 +443,7 @@ def _shard_task(resolved: str, source: str, state: dict | None, seed: int, k: in
 def _ray_shards(exp, ranges, merger: _Merger, *, seed, T, worst, address, state, workers, source) -> None:
     from e2eqp_cli.config import resolved_yaml
 
-    _ray_connect(address, workers)
+    ray_connect(address, workers)
     import ray
 
     resolved = resolved_yaml(exp.spec)

@@ -202,14 +202,11 @@ def run_sweep(loaded, out_root: Path, *, workers: int = 2, address: str | None =
     params = sweep_params(loaded.spec.sweep)
     jobs = [(str(loaded.path), ov, str(out_root), label) for label, ov in pts]
     if address is not None:
-        try:
-            import ray
-        except ImportError:
-            raise SpecError("--address needs Ray: pip install -e '.[ray]'") from None
-        if address == "local":
-            ray.init(num_cpus=max(1, workers), include_dashboard=False, ignore_reinit_error=True)
-        else:
-            ray.init(address=address, ignore_reinit_error=True)
+        from e2eqp_cli.evaluate import ray_connect
+
+        ray_connect(address, workers)
+        import ray
+
         from e2eqp_cli.spec_compose import self_contained_text
 
         text = self_contained_text(loaded.text, loaded.path)  # the workers read no file of the driver
