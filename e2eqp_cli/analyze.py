@@ -496,12 +496,14 @@ def render(rep: dict, console) -> None:
     """Print the analysis as rich tables (the CLI's job; the library only computes)."""
     from rich.table import Table
 
+    from e2eqp_cli.compare import print_table
+
     t = Table(title=f"{rep['spec']}: learned parameters ({rep['policy']} policy)", title_justify="left")
     for c in ("parameter", "value", "status"):
         t.add_column(c)
     for row in parameter_rows(rep):
         t.add_row(*row)
-    console.print(t)
+    print_table(console, t)
     lin = rep["linear"]
     if not lin["applicable"]:
         console.print(f"no linear analysis: {lin['reason']}", highlight=False)
@@ -519,7 +521,7 @@ def render(rep: dict, console) -> None:
             t.add_column(c, justify="left" if c in ("controller", "K", "at") else "right")
         for r in rows:
             t.add_row(*r)
-        console.print(t)
+        print_table(console, t)
         for c in lin["controllers"].values():
             eig = ", ".join(f"{re:.4g}{im:+.4g}j" if abs(im) > 1e-12 else f"{re:.4g}" for re, im in c["eigenvalues"])
             console.print(f"  eig(A − B K) of {c['label']}: {eig}", highlight=False)

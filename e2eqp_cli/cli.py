@@ -387,7 +387,9 @@ def _print_eval(res) -> None:
     for name, st in res.summary["metrics"].items():
         if isinstance(st, dict) and "mean" in st:
             t.add_row(name, units.get(name, ""), *(f"{st[k]:.4g}" if k in st else "—" for k in cols))
-    out.print(t)
+    from e2eqp_cli.compare import print_table
+
+    print_table(out, t)
     n, fl = res.summary.get("diverged_rollouts", 0), res.summary["fleet"]
     if n or res.summary.get("failed_rollouts", 0):
         err.print(f"[yellow]warning[/]: {n} of {fl} rollouts diverged and {res.summary.get('failed_rollouts', 0)} failed "

@@ -45,6 +45,23 @@ MAIN_METRICS = ("landing_error", "rms_error", "final_angle_error", "J")
 STATS = ("mean", "median", "p95", "p99", "max", "min", "std")
 
 
+def print_table(console, table) -> None:
+    """Print a rich table; to a file or a pipe (no terminal width) at its natural width, so that
+    no number is cut to `0.92…` by the 80-column default."""
+    if console.is_terminal:
+        console.print(table)
+        return
+    from rich.measure import Measurement
+
+    need = Measurement.get(console, console.options.update(width=10_000), table).maximum
+    width = console.width
+    console.width = max(width, need)  # print(width=) is capped at the console's width
+    try:
+        console.print(table)
+    finally:
+        console.width = width
+
+
 def unit_of(metric: str) -> str:
     return METRIC_UNITS.get(metric, "")
 
@@ -278,7 +295,7 @@ def render(cmp: dict, console) -> None:
             t.add_row(name, label, *(f"{st[k]:.4g}" if k in st else "—" for k in STATS),
                       str(st.get("worst_vehicle", "—")))
         t.add_section()
-    console.print(t)
+    print_table(console, t)
     for label, fr in cmp["fractions"].items():
         console.print(f"  {label}: " + ", ".join(f"{k.removeprefix('fraction_within_')}: {v:.3f}" for k, v in fr.items()),
                       highlight=False)

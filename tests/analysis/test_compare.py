@@ -98,3 +98,24 @@ def test_compare_warns_on_different_fleets(evals, tmp_path):
     assert res.exit_code == 0, res.output
     cmp = compare([run, RunDir(tmp_path / "di_projection").eval_json])
     assert any("different fleets" in w for w in cmp["warnings"])
+
+
+def test_tables_to_a_pipe_keep_every_digit():
+    import io
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from e2eqp_cli.compare import print_table
+
+    t = Table()
+    for c in ("controller", "K", "‖T‖₂", "‖T‖∞", "ρ"):
+        t.add_column(c)
+    row = ("K_θ (learned controller)", "[0.924677685474, 1.640356081076]", "0.434772908560", "1.585411035635", "0.916835743369")
+    t.add_row(*row)
+    buf = io.StringIO()
+    con = Console(file=buf, width=80)  # a file: not a terminal, 80 columns
+    print_table(con, t)
+    text = buf.getvalue()
+    assert all(v in text for v in row), text
+    assert con.width == 80
