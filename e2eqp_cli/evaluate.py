@@ -389,6 +389,8 @@ def evaluate_fleet(exp, *, fleet: int, seed: int, shard: int = DEFAULT_SHARD, T:
     either way. Returns per-vehicle arrays (metrics, plant parameters, x0): the shared evaluation
     an experiment can call instead of its own rollout loop."""
     n_roll = eval_rollouts_per_plant(exp.spec)
+    if fleet % n_roll:
+        raise SpecError(f"fleet {fleet}: each plant carries a whole bank of {n_roll} rollouts; give a multiple of {n_roll}")
     ranges = shard_ranges(fleet, n_roll, shard)
     merger = _Merger(fleet, worst)
     if address is None:
@@ -419,13 +421,15 @@ def ray_connect(address: str, workers: int) -> None:
 
 
 def _shard_task(resolved: str, source: str, state: dict | None, seed: int, k: int, start: int, stop: int,
-                T: int | None, worst: int) -> dict:
+                T: int | None, worst: int, threads: int = 1) -> dict:
     """A Ray task: rebuild the experiment from the resolved spec text (no file of the driver is
-    read), load θ, evaluate shard k; returns numpy arrays and the shard's worst rollouts."""
+    read), load θ, evaluate shard k with the driver's intra-op thread count (a reduction split
+    over another number of threads may round differently); returns numpy arrays and the shard's
+    worst rollouts."""
     from e2eqp_cli.assemble import build_experiment
     from e2eqp_cli.config import load_spec
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(max(1, int(threads)))
     torch.set_default_dtype(torch.float64)  # what the CLI sets at its edge
     exp = build_experiment(load_spec(source, [], text=resolved))
     if state is not None:
@@ -449,7 +453,8 @@ def _ray_shards(exp, ranges, merger: _Merger, *, seed, T, worst, address, state,
     resolved = resolved_yaml(exp.spec)
     remote = ray.remote(_shard_task)
     state_ref = ray.put(state)
-    pending = {remote.remote(resolved, source or "<resolved spec>", state_ref, seed, k, a, b, T, worst): k
+    threads = torch.get_num_threads()
+    pending = {remote.remote(resolved, source or "<resolved spec>", state_ref, seed, k, a, b, T, worst, threads): k
                for k, (a, b) in enumerate(ranges)}
     while pending:  # merged as they finish: one shard's values in driver memory at a time
         done, _ = ray.wait(list(pending), num_returns=1)
