@@ -380,6 +380,21 @@ def fleet_summaries(spec, per: dict[str, np.ndarray], shard_summaries: list[dict
     return out, notes
 
 
+def check_driver_memory(exp, fleet: int) -> None:
+    """Refuse (SpecError) a fleet whose per-vehicle arrays do not fit the driver's memory: the
+    number of values per vehicle is counted on a probe of one plant (a few rollouts)."""
+    from e2eqp_cli.assemble import _gib, machine_memory
+
+    n_roll = eval_rollouts_per_plant(exp.spec)
+    probe = evaluate_shard(exp, seed=0, k=0, start=0, stop=n_roll)
+    cols = len(probe["per"]) + len(probe["params"]) + probe["x0"].shape[1] + 2
+    need = int(fleet) * cols * 8 * 3 // 2  # float64 arrays plus the gather's and the CSV writer's working room
+    avail = machine_memory()
+    if need > avail:
+        raise SpecError(f"--fleet {fleet}: keeping its {cols} values per vehicle on the driver needs about {_gib(need)}, "
+                        f"more than this machine's {_gib(avail)} (lower --fleet)")
+
+
 def evaluate_fleet(exp, *, fleet: int, seed: int, shard: int = DEFAULT_SHARD, T: int | None = None, worst: int = 0,
                    address: str | None = None, state: dict | None = None, workers: int = 1,
                    source: str | None = None) -> FleetResult:
@@ -497,6 +512,8 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
             check_memory(spec, exp.plant, fleet=one)
         except SpecError as exc:
             raise SpecError(f"--fleet {n} (shards of {one}): {exc}") from None
+        if n > one:
+            check_driver_memory(exp, n)
     trained = False
     if run is not None and not untrained:
         if not run.checkpoint.exists():
