@@ -20,6 +20,9 @@ ALLOWED_MODULES = {
     "e2eqp_cli/export/cgen.py": "export",
     "e2eqp_cli/plants/lander.py": "lander",
     "e2eqp_cli/runs.py": "export (the run-directory hunk)",
+    "e2eqp_cli/evaluate.py": "fleet (sharded eval, round 3)",
+    "e2eqp_cli/export/extract.py": "export (the solve form of format v2, round 3)",
+    "e2eqp_cli/experiments/lander.py": "lander (validation curve, 8 fleet seeds, round 3)",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
