@@ -45,9 +45,8 @@ from qp_peers import set_threads  # noqa: E402
 
 
 def problem(name, M, box, vbox=None, seed=0):
-    import torch
-
     import qp_families as fam
+    import torch
 
     f64 = torch.float64
     N = 20
