@@ -195,8 +195,6 @@ def main():
     import torch
 
     torch.set_num_threads(1)
-    import e2eqp_cli
-
     rows = []
     for name in args.problems:
         box = args.box if name == "chain_hard" else 1.0
@@ -257,7 +255,7 @@ def main():
               file=sys.stderr, flush=True)
     meta = {"machine": f"{platform.machine()} {os.cpu_count()} logical CPUs", "python": platform.python_version(),
             "torch": torch.__version__, "moreau": moreau.__version__, "threads": 1, "dtype": "float64",
-            "reps": args.reps, "e2eqp": e2eqp_cli.__file__}
+            "reps": args.reps}
     Path(args.out).write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
     print(f"torch {torch.__version__}, moreau {moreau.__version__}, float64, 1 thread, M = {args.M}, T = {args.T}, "
           f"medians of {args.reps} interleaved steps after a warm-up")
