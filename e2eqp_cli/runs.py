@@ -13,10 +13,22 @@ import json
 import math
 import os
 import stat
-import sys
 from pathlib import Path
 
 from e2eqp_cli.errors import E2EQPError, SpecError
+
+# re-exported: their homes are provenance.py, run_code.py and resume.py
+from e2eqp_cli.provenance import git_commit, origin_record, package_version, provenance_metadata  # noqa: F401
+from e2eqp_cli.resume import check_resume, resume_differences  # noqa: F401
+from e2eqp_cli.run_code import (  # noqa: F401
+    check_user_code,
+    copy_user_code,
+    localize_references,
+    run_user_code,
+    sha256_file,
+    user_code_path,
+    user_code_ref,
+)
 
 #: a spec is a small text file; anything larger is refused before it is read (`/dev/zero`, a log)
 MAX_SPEC_BYTES = 4 << 20
@@ -320,209 +332,3 @@ def load_checkpoint(path: Path) -> dict:
         raise SpecError(f"{path}: not an e2eqp checkpoint (no `model` entry)")
     return ck
 
-
-# ---------------------------------------------------------------------- user code
-def user_code_ref(spec) -> tuple[str, str] | None:
-    """(file, function) of the spec's user Python (a cvxpy policy's `problem:`), or None."""
-    ref = getattr(spec.policy, "problem", None)
-    if spec.policy.structure != "cvxpy" or not isinstance(ref, str) or ":" not in ref:
-        return None
-    f, fn = ref.rsplit(":", 1)
-    return f, fn
-
-
-def user_code_path(loaded) -> Path | None:
-    ref = user_code_ref(loaded.spec)
-    if ref is None:
-        return None
-    p = Path(ref[0])
-    return p if p.is_absolute() else loaded.base_dir / p
-
-
-def check_user_code(loaded, trust_code: bool) -> Path | None:
-    """User Python runs only from a file under the spec's own folder, unless --trust-code."""
-    p = user_code_path(loaded)
-    if p is None or trust_code:
-        return p
-    base = loaded.base_dir.resolve()
-    try:
-        p.resolve().relative_to(base)
-    except ValueError:
-        raise _field_error(loaded, ("policy", "problem"), f"`{p}` is outside the spec's folder {base}; e2eqp runs "
-                           "user Python only from under the spec's own folder (pass --trust-code to run it anyway)") from None
-    return p
-
-
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def copy_user_code(run: RunDir, loaded) -> None:
-    """Copy the spec's user Python into the run directory at the same relative path (so that the
-    run's resolved.yaml finds it there) and record its hash in run.json."""
-    src = user_code_path(loaded)
-    if src is None or not src.is_file():
-        return
-    ref = user_code_ref(loaded.spec)[0]
-    rel = Path(ref)
-    if rel.is_absolute() or ".." in rel.parts:
-        rel = Path("code") / src.name  # only with --trust-code; eval of the run reads this copy
-    dst = run.path / rel
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    dst.write_bytes(src.read_bytes())
-    rec = json.loads(run.origin.read_text()) if run.origin.exists() else {}
-    rec["user_code"] = {"ref": ref, "source": str(src.resolve()), "copy": str(rel), "sha256": sha256_file(dst)}
-    run.write_json(run.origin, rec)
-
-
-def localize_references(run: RunDir, loaded) -> None:
-    """Make the run directory self-contained: the files a spec references (a cvxpy policy's
-    `problem` file, copied by `copy_user_code`; a MuJoCo plant's `model`, copied to models/) live in
-    the run directory, and resolved.yaml names them by paths relative to it (a run loads against
-    its own directory), so the run evaluates and exports after it is moved or the originals are gone.
-    A MuJoCo model's own includes (meshes, <include> files) are not copied."""
-    spec = loaded.spec.model_copy(deep=True)
-    changed = False
-    ref = user_code_ref(spec)
-    rec = json.loads(run.origin.read_text()).get("user_code") if ref is not None and run.origin.exists() else None
-    if rec and Path(rec["copy"]).as_posix() != ref[0]:
-        spec.policy.problem = f"{Path(rec['copy']).as_posix()}:{ref[1]}"
-        changed = True
-    model = spec.plant.params.get("model") if spec.plant.kind == "mujoco" else None
-    if isinstance(model, str) and model:
-        src = Path(model) if Path(model).is_absolute() else loaded.base_dir / model
-        if src.is_file():
-            rel = (Path("models") / src.name).as_posix()
-            (run.path / "models").mkdir(exist_ok=True)
-            (run.path / rel).write_bytes(src.read_bytes())
-            if model != rel:
-                spec.plant.params = {**spec.plant.params, "model": rel}
-                changed = True
-    if changed:
-        from e2eqp_cli.config import resolved_yaml
-
-        atomic_write_text(run.resolved, resolved_yaml(spec))
-
-
-def _same_file_ref(key: tuple, va, vb, base: Path | None) -> bool:
-    """Two values of a file reference (plant.model, policy.problem `file:function`) that name files
-    of the same content (relative paths against the run directory `base`): not a difference."""
-    if base is None or key not in (("plant", "params", "model"), ("plant", "model"), ("policy", "problem")):
-        return False
-    if not (isinstance(va, str) and isinstance(vb, str)):
-        return False
-    if key == ("policy", "problem"):
-        (fa, _, na), (fb, _, nb) = va.rpartition(":"), vb.rpartition(":")
-        if na != nb:
-            return False
-        va, vb = fa, fb
-    pa, pb = (Path(v) if Path(v).is_absolute() else Path(base) / v for v in (va, vb))
-    return pa.is_file() and pb.is_file() and pa.read_bytes() == pb.read_bytes()
-
-
-def run_user_code(run: RunDir) -> Path | None:
-    """The copied user Python a run directory executes (hash checked), or None."""
-    if not run.origin.exists():
-        return None
-    try:
-        rec = json.loads(run.origin.read_text()).get("user_code")
-    except ValueError:
-        return None
-    if not rec:
-        return None
-    p = run.path / rec["copy"]
-    if not p.is_file() or sha256_file(p) != rec["sha256"]:
-        raise SpecError(f"{p}: the run's copy of its user code is missing or changed since training "
-                        f"(sha256 recorded in {run.origin}); refusing to execute it")
-    return p
-
-
-# ---------------------------------------------------------------------- provenance
-def git_commit() -> str | None:
-    import subprocess
-
-    root = Path(__file__).resolve().parent.parent
-    if not (root / ".git").exists():
-        return None
-    try:
-        r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if r.returncode != 0:
-        return None
-    commit = r.stdout.strip()
-    try:
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        dirty = ""
-    return commit + ("-dirty" if dirty else "")
-
-
-def package_version() -> str:
-    from e2eqp_cli import __version__
-
-    try:
-        import importlib.metadata as md
-
-        return md.version("e2eqp-cli")
-    except Exception:  # noqa: BLE001 - not installed: the source tree's version
-        return __version__
-
-
-def origin_record(loaded=None, overrides: list[str] | None = None) -> dict:
-    """What made a run: the command line, package version, git commit, the spec's path."""
-    return {
-        "command": list(sys.argv), "cwd": os.getcwd(), "e2eqp_version": package_version(), "git_commit": git_commit(),
-        "python": sys.version.split()[0],
-        "spec_path": str(Path(loaded.path).resolve()) if loaded is not None and loaded.path is not None else None,
-        "overrides": list(overrides or []),
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(),
-    }
-
-
-def provenance_metadata() -> dict[str, str]:
-    """MCAP metadata for a log written now: command line, version, commit."""
-    return {"command": " ".join(sys.argv), "e2eqp_version": package_version(), "git_commit": git_commit() or "none"}
-
-
-# ---------------------------------------------------------------------- resume
-def _flatten(d, prefix=()):
-    if isinstance(d, dict):
-        out = {}
-        for k, v in d.items():
-            out.update(_flatten(v, prefix + (k,)))
-        if not d:
-            out[prefix] = {}
-        return out
-    return {prefix: d}
-
-
-def resume_differences(old_resolved: str, new_resolved: str, base: Path | None = None) -> tuple[list[str], dict | None]:
-    """Compare two resolved specs: (fields that differ other than an extension of
-    train.iterations, {"from": n, "to": m} when train.iterations grows). A file reference whose two
-    values name identical files (relative ones against the run directory `base`) does not differ."""
-    import yaml
-
-    a = _flatten(yaml.safe_load(old_resolved) or {})
-    b = _flatten(yaml.safe_load(new_resolved) or {})
-    diffs, ext = [], None
-    for k in sorted(set(a) | set(b), key=str):
-        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
-        if va == vb or _same_file_ref(k, va, vb, base):
-            continue
-        if k == ("train", "iterations") and isinstance(va, int) and isinstance(vb, int) and vb > va:
-            ext = {"from": va, "to": vb}
-            continue
-        diffs.append(f"{'.'.join(map(str, k))}: {va!r} in the run, {vb!r} now")
-    return diffs, ext
-
-
-def check_resume(old_resolved: str, new_resolved: str, run_path: Path) -> dict | None:
-    """Refuse a resume whose spec differs from the run's in anything but a larger train.iterations."""
-    diffs, ext = resume_differences(old_resolved, new_resolved, run_path)
-    if diffs:
-        raise SpecError(f"--resume {run_path}: the spec differs from the run's in {len(diffs)} field"
-                        f"{'s' if len(diffs) != 1 else ''} (only a larger train.iterations may change):\n"
-                        + "\n".join(f"  • {d}" for d in diffs))
-    return ext
