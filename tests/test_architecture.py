@@ -18,7 +18,6 @@ ALLOWED_MODULES = {
     "e2eqp_cli/analyze.py": "fleet",
     "e2eqp_cli/cli.py": "fleet (eval --address) / everyone adds a command",
     "e2eqp_cli/export/cgen.py": "export",
-    "e2eqp_cli/plants/lander.py": "lander",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
