@@ -17,7 +17,6 @@ ALLOWED_MODULES = {
     # open this round, owned by another engineer (must not be split under them while they edit):
     "e2eqp_cli/analyze.py": "fleet",
     "e2eqp_cli/cli.py": "fleet (eval --address) / everyone adds a command",
-    "e2eqp_cli/export/cgen.py": "export",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
@@ -36,7 +35,6 @@ ALLOWED_FUNCTIONS = {
     "e2eqp_cli/analyze.py:linear_analysis": "fleet",
     "e2eqp_cli/evaluate.py:run_evaluation": "fleet",
     "e2eqp_cli/experiments/lander.py:reproduce": "lander",
-    "e2eqp_cli/export/cgen.py:generate": "export",
 }
 
 #: module-level names of the package that tests may set, and why
