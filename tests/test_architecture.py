@@ -34,7 +34,6 @@ ALLOWED_FUNCTIONS = {
     "e2eqp_cli/qp/layer.py:solve_qp": "qp",
     "e2eqp_cli/analyze.py:linear_analysis": "fleet",
     "e2eqp_cli/evaluate.py:run_evaluation": "fleet",
-    "e2eqp_cli/experiments/lander.py:reproduce": "lander",
 }
 
 #: module-level names of the package that tests may set, and why

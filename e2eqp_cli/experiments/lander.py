@@ -16,6 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from e2eqp_cli.experiments.lander_figures import (  # noqa: F401 - re-exported
+    fraction_within,
+    plot_landing,
+    plot_touchdown_speed,
+    plot_training,
+    plot_validation,
+    tables,
+)
+
 NAME = "lander"
 TITLE = "Lunar lander with fuel slosh: nominal vs domain-randomized MPC (§IV-A)"
 
@@ -27,12 +36,6 @@ EXTRA_FLEET_SEEDS = (1, 2, 3, 4, 5, 6, 7)  # besides eval.seed: the worst case o
 TOTAL_MASS_VARIANT = ["plant.params.fixed_total_mass=false"]
 # convergence is judged on fixed data (validation_curve): a held-out batch and a small fixed fleet
 VAL_PLANTS, VAL_SEED, VAL_FLEET, VAL_FLEET_SEED, VAL_EVERY = 64, 99, 200, 7, 10
-
-
-def fraction_within(errors: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Fraction of the fleet with landing error ≤ r, for each r: errors (F,), radii (R,) -> (R,)."""
-    e = np.sort(np.asarray(errors, dtype=np.float64))
-    return np.searchsorted(e, np.asarray(radii, dtype=np.float64), side="right") / e.size
 
 
 def worst_ratio(err_dr: np.ndarray, err_nom: np.ndarray) -> float:
@@ -116,37 +119,6 @@ def validation_curve(run: Path, iterations: list[int], *, plants: int = VAL_PLAN
     return rows
 
 
-def plot_validation(curves: dict[str, list[dict]], path: Path, budget: int | None = None) -> Path:
-    """The validation curves of `validation_curve`: loss on the fixed batch (left), worst and p99
-    landing error on the fixed fleet (right), per controller; the chosen budget as a vertical line."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colors = {"nominal": "tab:red", "DR": "tab:blue", "DR, total mass dispersed": "tab:green"}
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
-    for k, rows in curves.items():
-        it = [r["iteration"] for r in rows]
-        axes[0].plot(it, [r["val_loss"] for r in rows], "o-", ms=3, color=colors.get(k), label=k)
-        axes[1].plot(it, [r["fleet_max"] for r in rows], "o-", ms=3, color=colors.get(k), label=f"{k}: max")
-        axes[1].plot(it, [r["fleet_p99"] for r in rows], "s--", ms=2, color=colors.get(k), alpha=0.6, label=f"{k}: p99")
-    axes[0].set_ylabel(f"loss on a fixed batch ({VAL_PLANTS} plants, own training distribution)", fontsize=7)
-    axes[1].set_ylabel(f"landing error on a fixed fleet of {VAL_FLEET} (m)", fontsize=7)
-    for ax in axes:
-        ax.set_yscale("log")
-        ax.set_xlabel("training iterations")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=6)
-        if budget:
-            ax.axvline(budget, color="k", ls=":", lw=1)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
-
-
 def free_flight_miss(run: Path, fleet: int, seed: int) -> dict[str, np.ndarray]:
     """The metric this experiment reported before the plant had a ground: |y(T)| at the fixed final
     time on the free-flight plant (ground_contact: false), with the CoM altitude at T beside it."""
@@ -171,105 +143,6 @@ def nominal_slosh_counterfactual(run: Path, fleet: int) -> tuple[np.ndarray, np.
     e = fleet_metrics(run, fleet, seed)["landing_error"]
     e0 = fleet_metrics(run, fleet, seed, slosh_nominal=True)["landing_error"]
     return np.asarray(e, dtype=np.float64), np.asarray(e0, dtype=np.float64)
-
-
-def plot_landing(errors: dict[str, np.ndarray], path: Path, title: str = "") -> Path:
-    """Fraction of the fleet within radius r (log r), one curve per controller, with an inset on
-    the upper tail (the last 5 % of the fleet up to the largest error)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colors = {"nominal": "tab:red", "dr": "tab:blue"}
-    labels = {"nominal": "nominal (fixed slosh model)", "dr": "domain randomized"}
-    allv = np.concatenate([np.asarray(v) for v in errors.values()])
-    lo = max(float(np.min(allv[allv > 0])) if np.any(allv > 0) else 1e-3, 1e-4)
-    hi = float(np.max(allv))
-    r = np.geomspace(lo * 0.8, hi * 1.25, 400)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for k, e in errors.items():
-        ax.plot(r, 100 * fraction_within(e, r), color=colors.get(k), label=f"{labels.get(k, k)} (max {np.max(e):.3g} m)")
-    ax.set_xscale("log")
-    ax.set_xlabel("landing radius r (m)")
-    ax.set_ylabel("vehicles landing within r (%)")
-    ax.set_ylim(0, 101)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=9)
-    ins = ax.inset_axes([0.08, 0.45, 0.4, 0.42])
-    p95 = min(float(np.percentile(e, 95)) for e in errors.values())
-    rt = np.linspace(p95, hi * 1.05, 400)
-    for k, e in errors.items():
-        ins.plot(rt, 100 * fraction_within(e, rt), color=colors.get(k))
-        ins.axvline(float(np.max(e)), color=colors.get(k), ls=":", lw=1)
-    ins.set_ylim(95, 100.2)
-    ins.set_title("upper tail", fontsize=7)
-    ins.tick_params(labelsize=6)
-    ins.grid(True, alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
-
-
-def plot_touchdown_speed(per: dict[str, dict[str, np.ndarray]], path: Path, title: str = "") -> Path:
-    """Distribution (histogram) of the touchdown speed and of its vertical part, one colour per controller."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colors = {"nominal": "tab:red", "dr": "tab:blue"}
-    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
-    for ax, key, lab in ((axes[0], "touchdown_speed", "touchdown speed |v| (m/s)"),
-                         (axes[1], "touchdown_vertical_speed", "descent rate at touchdown (m/s)")):
-        allv = np.concatenate([m[key] for m in per.values()])
-        bins = np.linspace(min(0.0, float(allv.min())), float(allv.max()) * 1.02 + 1e-9, 40)
-        for k, m in per.items():
-            ax.hist(m[key], bins=bins, histtype="step", lw=1.5, color=colors.get(k),
-                    label=f"{k} (median {np.median(m[key]):.2f}, max {np.max(m[key]):.2f})")
-        ax.set_xlabel(lab)
-        ax.set_ylabel("vehicles")
-        ax.legend(fontsize=7)
-        ax.grid(True, alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
-
-
-def plot_training(curves: dict[str, list[dict]], path: Path, window: int = 10) -> Path:
-    """Training loss per iteration (thin) and its running mean over `window` iterations (thick)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    colors = ["tab:red", "tab:blue", "tab:green", "tab:purple"]
-    for c, (k, rows) in zip(colors, curves.items()):
-        rows = [r for r in rows if "loss" in r and r.get("skipped") is None]
-        it = np.array([r["iteration"] for r in rows])
-        L = np.array([r["loss"] for r in rows])
-        ax.plot(it, L, color=c, alpha=0.3, lw=0.8, label=None if L.size >= window else k)
-        if L.size >= window:
-            ax.plot(it[window - 1:], np.convolve(L, np.ones(window) / window, "valid"), color=c, lw=2, label=k)
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("training loss (mean over the batch)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
 
 
 def plateau(rows: list[dict], window: int = 20) -> dict:
@@ -303,35 +176,49 @@ def _g(x: float) -> str:
 
 
 def reproduce(ctx) -> dict:
-    from e2eqp_cli.runs import RunDir
+    """Train the nominal, DR and DR total-mass controllers, measure them on the same seeded fleets,
+    then the claims, the notes and the figures."""
+    m = _budget(ctx)
+    m["runs"] = _train(ctx, m)
+    m.update(_measure(ctx, m))
+    m.update(_measure_variants(ctx, m))
+    figs = _figures(m)
+    return {"figures": figs, "claims": _claims(m), "notes": _notes(ctx, m)}
 
+
+def _budget(ctx) -> dict:
     train_over = QUICK_TRAIN if ctx.quick else []
     fleet = QUICK_FLEET if ctx.quick else 1000
     extra_seeds = EXTRA_FLEET_SEEDS[:1] if ctx.quick else EXTRA_FLEET_SEEDS
     out = Path(ctx.out_dir) / "figures"
+    return {"train_over": train_over, "fleet": fleet, "extra_seeds": extra_seeds, "out": out}
+
+
+def _train(ctx, m: dict) -> dict[str, Path]:
+    train_over = m["train_over"]
     runs = {k: ctx.train(spec, train_over, label=f"lander_{k}") for k, spec in SPECS.items()}
     # the total-mass variant: only DR's training sees it (the nominal controller trains at the nominal
     # slosh mass, where both mass models are the same plant, bit for bit), so its run is reused
     runs["dr_total"] = ctx.train(SPECS["dr"], train_over + TOTAL_MASS_VARIANT, label="lander_dr_total_mass")
+    return runs
+
+
+def _measure(ctx, m: dict) -> dict:
+    """The main fleet of each controller, training and validation curves, the extra fleet seeds."""
+    from e2eqp_cli.runs import RunDir
+
+    runs, fleet, extra_seeds, train_over = m["runs"], m["fleet"], m["extra_seeds"], m["train_over"]
     res = {k: _evaluate(ctx, runs[k], fleet, f"lander_{k}") for k in SPECS}
     per = {k: r.per_rollout for k, r in res.items()}
     seed0 = res["nominal"].summary["seed"]
     err = {k: per[k]["landing_error"] for k in SPECS}
     ratio = worst_ratio(err["dr"], err["nominal"])
-    figs = [plot_landing(err, out / "lander_landing_radius.png",
-                         f"lunar lander with slosh: landing error at touchdown, same fleet of {fleet} (seed {seed0})")]
-    figs.append(plot_touchdown_speed({k: per[k] for k in SPECS}, out / "lander_touchdown_speed.png",
-                                     f"touchdown speed, same fleet of {fleet} (seed {seed0})"))
     curves = {k: RunDir(runs[k]).read_metrics() for k in runs}
-    figs.append(plot_training({"nominal": curves["nominal"], "DR": curves["dr"], "DR, total mass dispersed": curves["dr_total"]},
-                              out / "lander_training.png"))
     # convergence on fixed data (a held-out batch, a small fixed fleet), not the noisy training batch
     n_it = ctx.load(SPECS["dr"], train_over).spec.train.iterations
     val_its = sorted({*range(0, n_it + 1, 1 if ctx.quick else VAL_EVERY), n_it})
     vk = {"plants": 4, "fleet": 20} if ctx.quick else {}
     val = {k: _timed(ctx, "lander validation curves", validation_curve, runs[k], val_its, **vk) for k in runs}
-    figs.append(plot_validation({"nominal": val["nominal"], "DR": val["dr"], "DR, total mass dispersed": val["dr_total"]},
-                                out / "lander_validation.png", budget=n_it))
     # more fleets: the worst case over 1000 vehicles is decided by a handful of them
     seeds = [seed0, *extra_seeds]
     by_seed = {seed0: err}
@@ -340,6 +227,13 @@ def reproduce(ctx) -> dict:
     seed_ratios = {sd: worst_ratio(e["dr"], e["nominal"]) for sd, e in by_seed.items()}
     pooled = {k: np.concatenate([by_seed[sd][k] for sd in seeds]) for k in SPECS}
     pooled_ratio = worst_ratio(pooled["dr"], pooled["nominal"])
+    return {"res": res, "per": per, "seed0": seed0, "err": err, "ratio": ratio, "curves": curves, "n_it": n_it, "vk": vk, "val": val, "seeds": seeds, "seed_ratios": seed_ratios, "pooled": pooled, "pooled_ratio": pooled_ratio}
+
+
+def _measure_variants(ctx, m: dict) -> dict:
+    """The total-mass variant over the same fleet seeds, the slosh-at-nominal counterfactual, and the
+    old fixed-time metric on the free-flight plant."""
+    runs, fleet, extra_seeds, seed0 = m["runs"], m["fleet"], m["extra_seeds"], m["seed0"]
     # the other mass model on the same fleet: total mass dispersed with the slosh mass
     var = {"nominal": _timed(ctx, "lander total-mass variant", fleet_metrics, runs["nominal"], fleet, seed0, TOTAL_MASS_VARIANT),
            "dr": _timed(ctx, "lander total-mass variant", fleet_metrics, runs["dr_total"], fleet, seed0, TOTAL_MASS_VARIANT)}
@@ -352,14 +246,32 @@ def reproduce(ctx) -> dict:
     var_seed_ratios = [worst_ratio(e["dr"], e["nominal"]) for e in var_by_seed.values()]
     var_pooled = {k: np.concatenate([e[k] for e in var_by_seed.values()]) for k in SPECS}
     var_pooled_ratio = worst_ratio(var_pooled["dr"], var_pooled["nominal"])
-    figs.append(plot_landing(var_err, out / "lander_landing_radius_total_mass.png",
-                             f"variant: total mass dispersed with the slosh mass (±25 %), fleet {fleet} (seed {seed0})"))
     # where each tail comes from: the same fleet with the slosh parameters at nominal
     cf = {k: _timed(ctx, "lander slosh counterfactual", fleet_metrics, runs[k], fleet, seed0, slosh_nominal=True) for k in SPECS}
     # the metric reported before the plant had a ground, and why it was replaced
     old = {k: _timed(ctx, "lander old fixed-time metric", free_flight_miss, runs[k], fleet, seed0) for k in SPECS}
     old_ratio = worst_ratio(old["dr"]["miss_at_T"], old["nominal"]["miss_at_T"])
 
+    return {"var_err": var_err, "var_ratio": var_ratio, "var_seed_ratios": var_seed_ratios, "var_pooled": var_pooled, "var_pooled_ratio": var_pooled_ratio, "cf": cf, "old": old, "old_ratio": old_ratio}
+
+
+def _figures(m: dict) -> list[Path]:
+    fleet, out, per, seed0, err, curves, val, n_it, var_err = m["fleet"], m["out"], m["per"], m["seed0"], m["err"], m["curves"], m["val"], m["n_it"], m["var_err"]
+    figs = [plot_landing(err, out / "lander_landing_radius.png",
+                         f"lunar lander with slosh: landing error at touchdown, same fleet of {fleet} (seed {seed0})")]
+    figs.append(plot_touchdown_speed({k: per[k] for k in SPECS}, out / "lander_touchdown_speed.png",
+                                     f"touchdown speed, same fleet of {fleet} (seed {seed0})"))
+    figs.append(plot_training({"nominal": curves["nominal"], "DR": curves["dr"], "DR, total mass dispersed": curves["dr_total"]},
+                              out / "lander_training.png"))
+    figs.append(plot_validation({"nominal": val["nominal"], "DR": val["dr"], "DR, total mass dispersed": val["dr_total"]},
+                                out / "lander_validation.png", budget=n_it))
+    figs.append(plot_landing(var_err, out / "lander_landing_radius_total_mass.png",
+                             f"variant: total mass dispersed with the slosh mass (±25 %), fleet {fleet} (seed {seed0})"))
+    return figs
+
+
+def _claims(m: dict) -> list[dict]:
+    res, per, err, cf, fleet, seed0, ratio, seeds, pooled_ratio, pooled, seed_ratios, var_ratio, var_err, var_pooled_ratio, var_pooled, var_seed_ratios = m["res"], m["per"], m["err"], m["cf"], m["fleet"], m["seed0"], m["ratio"], m["seeds"], m["pooled_ratio"], m["pooled"], m["seed_ratios"], m["var_ratio"], m["var_err"], m["var_pooled_ratio"], m["var_pooled"], m["var_seed_ratios"]
     s = {k: r.summary for k, r in res.items()}
     held = {k: s[k]["experiment"].get("constraints_held_fraction") for k in SPECS}
     landed = {k: float(np.mean(per[k]["landed"])) for k in SPECS}
@@ -413,28 +325,12 @@ def reproduce(ctx) -> dict:
             "holds": bool(max(s["nominal"]["wall_s"], s["dr"]["wall_s"]) < 60.0),
         },
     ]
-    cols = ("landing_error", "touchdown_speed", "touchdown_vertical_speed", "touchdown_horizontal_speed",
-            "touchdown_tilt", "touchdown_tilt_rate", "touchdown_time", "peak_tilt")
-    rows = ["| controller | metric | mean | median | p95 | p99 | max |", "|---|---|---|---|---|---|---|"]
-    for k in SPECS:
-        for c in cols:
-            m = s[k]["metrics"][c]
-            rows.append(f"| {k} | {c} | {_g(m['mean'])} | {_g(m['median'])} | {_g(m['p95'])} | {_g(m['p99'])} | {_g(m['max'])} |")
-    oldrows = ["| controller | max miss at T (free flight) | CoM altitude at T: min … max (m) | below the pad at T | footpad > 1 m off the pad at T |",
-               "|---|---|---|---|---|"]
-    for k in SPECS:
-        o = old[k]
-        oldrows.append(f"| {k} | {_g(o['miss_at_T'].max())} m | {_g(o['z_T'].min())} … {_g(o['z_T'].max())} | "
-                       f"{np.mean(o['contact_height_T'] < 0):.1%} | {np.mean(np.abs(o['contact_height_T']) > 1):.1%} |")
-    tail = [r"| controller | its worst 1 % of the fleet: mean error (m) | same vehicles, slosh at nominal (m) | their m_f (kg) | l₃ (m) | ζ | \|y₀\| (m) | fleet median m_f, l₃, ζ, \|y₀\| |",
-            "|---|---|---|---|---|---|---|---|"]
-    for k in SPECS:
-        c = cf[k]
-        top = np.argsort(err[k])[-max(1, fleet // 100):]
-        med = lambda a: float(np.median(a))  # noqa: E731
-        tail.append(f"| {k} | {_g(err[k][top].mean())} | {_g(c['landing_error'][top].mean())} | {med(c['p_slosh_mass'][top]):.0f} | "
-                    f"{med(c['p_slosh_length'][top]):.2f} | {med(c['p_slosh_damping_ratio'][top]):.3f} | {med(np.abs(c['x0_y'][top])):.1f} | "
-                    f"{med(c['p_slosh_mass']):.0f}, {med(c['p_slosh_length']):.2f}, {med(c['p_slosh_damping_ratio']):.3f}, {med(np.abs(c['x0_y'])):.1f} |")
+    return claims
+
+
+def _notes(ctx, m: dict) -> str:
+    runs, curves, val, seed_ratios, train_over, vk, seeds, fleet, pooled_ratio, seed0, old_ratio = m["runs"], m["curves"], m["val"], m["seed_ratios"], m["train_over"], m["vk"], m["seeds"], m["fleet"], m["pooled_ratio"], m["seed0"], m["old_ratio"]
+    rows, oldrows, tail = tables(m)
     budget = {k: plateau(curves[k]) for k in runs}
     btxt = "; ".join(f"{k}: {b['iterations']} iterations, last-20 mean loss {b['last']:.4g}, change vs the 20 before {b['change']:+.1%}"
                      for k, b in budget.items())
@@ -477,4 +373,4 @@ def reproduce(ctx) -> dict:
         f"free-flight plant (ground off), same fleet: max_DR / max_nominal = {old_ratio:.3g}.\n\n" + "\n".join(oldrows)
         + ("\n\nQuick budget: 2 training iterations, fleet 200; the ratio is not the paper-scale one." if ctx.quick else "")
     )
-    return {"figures": figs, "claims": claims, "notes": notes}
+    return notes
