@@ -45,6 +45,23 @@ MAIN_METRICS = ("landing_error", "rms_error", "final_angle_error", "J")
 STATS = ("mean", "median", "p95", "p99", "max", "min", "std")
 
 
+def print_table(console, table) -> None:
+    """Print a rich table; to a file or a pipe (no terminal width) at its natural width, so that
+    no number is cut to `0.92…` by the 80-column default."""
+    if console.is_terminal:
+        console.print(table)
+        return
+    from rich.measure import Measurement
+
+    need = Measurement.get(console, console.options.update(width=10_000), table).maximum
+    width = console.width
+    console.width = max(width, need)  # print(width=) is capped at the console's width
+    try:
+        console.print(table)
+    finally:
+        console.width = width
+
+
 def unit_of(metric: str) -> str:
     return METRIC_UNITS.get(metric, "")
 
@@ -60,7 +77,7 @@ def write_per_vehicle(path: Path, per: dict[str, np.ndarray], batch=None, state_
         for k, v in sorted(batch.p.items()):
             a = np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, dtype=float).reshape(-1)
             cols[f"p.{k}"] = np.broadcast_to(a, (n,)) if a.size == 1 else a
-        x0 = batch.x0.detach().cpu().numpy()
+        x0 = np.asarray(batch.x0.detach().cpu().numpy() if hasattr(batch.x0, "detach") else batch.x0)
         for i in range(x0.shape[1]):
             name = state_names[i] if i < len(state_names) else f"x{i}"
             cols[f"x0.{name}"] = x0[:, i]
@@ -278,7 +295,7 @@ def render(cmp: dict, console) -> None:
             t.add_row(name, label, *(f"{st[k]:.4g}" if k in st else "—" for k in STATS),
                       str(st.get("worst_vehicle", "—")))
         t.add_section()
-    console.print(t)
+    print_table(console, t)
     for label, fr in cmp["fractions"].items():
         console.print(f"  {label}: " + ", ".join(f"{k.removeprefix('fraction_within_')}: {v:.3f}" for k, v in fr.items()),
                       highlight=False)
