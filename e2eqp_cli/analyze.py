@@ -286,22 +286,11 @@ def family_worst_hinf(gains: dict[str, np.ndarray], plant, x_op, u_op, randomize
 def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
     """The linear-law analysis of an experiment at its current θ (see the module docstring).
     Returns {"applicable": False, "reason": ...} when the plant or the policy is not linear."""
-    from e2eqp_cli import baselines
-
     spec, plant, policy = exp.spec, exp.plant, exp.policy
     op, x_op, u_op = operating_point(plant)
-    if spec.estimator.kind != "none":
-        return {"applicable": False,
-                "reason": f"the policy acts on an estimate (estimator `{spec.estimator.kind}`), not the state: "
-                          "the closed loop includes the observer"}
-    if getattr(policy, "n_obs", plant.nx) != plant.nx:
-        return {"applicable": False, "reason": f"the policy observes {policy.n_obs} values, not the {plant.nx} states"}
-    nominal_p = None
-    linear, res = plant_is_linear(plant, x_op, u_op, nominal_p)
-    if not linear:
-        return {"applicable": False,
-                "reason": f"plant `{plant.name}` is not linear (relative residual of its linearization "
-                          f"at `{op}`: {res:.2g}); closed-loop H2/H∞ norms need a linear plant"}
+    refused = _not_applicable(spec, plant, policy, op, x_op, u_op)
+    if refused is not None:
+        return refused
     u_pol, K = local_gain(policy, x_op, exp.dtype)
     lin = linear_radius(policy, x_op, u_pol, K, dtype=exp.dtype)
     A, B, Bw = (t.numpy() for t in plant.linearize(torch.as_tensor(x_op), torch.as_tensor(u_op)))
@@ -327,6 +316,58 @@ def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
     ctrl["learned"] = {"label": "K_θ (learned)", **gain_numbers(K, A, B, Bw, Qe, Re)}
     notes = []
     gains = {"learned": K}
+    R_pd = _baseline_gains(ctrl, gains, notes, A, B, Bw, Qe, Re)
+    randomize = spec.plant.randomize
+    if randomize:
+        rep["family"] = {k: list(map(float, v.support)) for k, v in randomize.items()}
+        if R_pd:
+            try:
+                from e2eqp_cli import baselines
+                from e2eqp_cli.policies.context import family_vertices
+
+                verts = family_vertices(plant, randomize)
+                Kl, gc = baselines.lmi_hinf_family(verts, Bw, Qe, Re)
+                ctrl["LMI"] = {"label": "K_LMI (common Lyapunov)", "gamma_cert": float(gc),
+                               **gain_numbers(Kl, A, B, Bw, Qe, Re)}
+                gains["LMI"] = Kl
+                notes.append(f"the LMI certificate covers the convex hull of the {len(verts)} vertex plants; "
+                             "it bounds the family when (A, B) is affine in the randomized parameters")
+            except Exception as exc:  # noqa: BLE001
+                notes.append(f"K_LMI: {exc}")
+        wc, grid = family_worst_hinf(gains, plant, x_op, u_op, randomize, Bw, Qe, Re, n=family_points)
+        rep["family_grid"] = grid
+        for k, v in wc.items():
+            ctrl[k]["worst_case_hinf"] = v
+    _relative_numbers(ctrl)
+    if lin["radius"] == 0.0:
+        notes.append("the policy is not linear on the smallest tested neighbourhood of the operating point "
+                     f"(relative error {lin['relative_error'][0]:.2g} at ‖δx‖∞ = {lin['scales'][0]:g}): "
+                     "K_θ is its derivative there, the norms are those of that linearization")
+    rep["notes"] = notes
+    return rep
+
+
+def _not_applicable(spec, plant, policy, op: str, x_op, u_op) -> dict | None:
+    """Why the linear analysis does not apply (an estimator, a partial observation, a nonlinear plant),
+    or None."""
+    if spec.estimator.kind != "none":
+        return {"applicable": False,
+                "reason": f"the policy acts on an estimate (estimator `{spec.estimator.kind}`), not the state: "
+                          "the closed loop includes the observer"}
+    if getattr(policy, "n_obs", plant.nx) != plant.nx:
+        return {"applicable": False, "reason": f"the policy observes {policy.n_obs} values, not the {plant.nx} states"}
+    linear, res = plant_is_linear(plant, x_op, u_op, None)
+    if not linear:
+        return {"applicable": False,
+                "reason": f"plant `{plant.name}` is not linear (relative residual of its linearization "
+                          f"at `{op}`: {res:.2g}); closed-loop H2/H∞ norms need a linear plant"}
+    return None
+
+
+def _baseline_gains(ctrl: dict, gains: dict, notes: list, A, B, Bw, Qe, Re) -> bool:
+    """K_H2 and K_H∞ of the linearization, into `ctrl` and `gains` (or a note why not); whether R ≻ 0."""
+    from e2eqp_cli import baselines
+
     R_pd = np.linalg.eigvalsh(0.5 * (Re + Re.T)).min() > 0
     if R_pd:
         try:
@@ -344,26 +385,11 @@ def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
             notes.append(f"K_H∞: {exc}")
     else:
         notes.append("the input weight is singular (R = 0): no LQR or H∞ baseline (they need R ≻ 0)")
-    randomize = spec.plant.randomize
-    if randomize:
-        rep["family"] = {k: list(map(float, v.support)) for k, v in randomize.items()}
-        if R_pd:
-            try:
-                from e2eqp_cli.policies.context import family_vertices
+    return R_pd
 
-                verts = family_vertices(plant, randomize)
-                Kl, gc = baselines.lmi_hinf_family(verts, Bw, Qe, Re)
-                ctrl["LMI"] = {"label": "K_LMI (common Lyapunov)", "gamma_cert": float(gc),
-                               **gain_numbers(Kl, A, B, Bw, Qe, Re)}
-                gains["LMI"] = Kl
-                notes.append(f"the LMI certificate covers the convex hull of the {len(verts)} vertex plants; "
-                             "it bounds the family when (A, B) is affine in the randomized parameters")
-            except Exception as exc:  # noqa: BLE001
-                notes.append(f"K_LMI: {exc}")
-        wc, grid = family_worst_hinf(gains, plant, x_op, u_op, randomize, Bw, Qe, Re, n=family_points)
-        rep["family_grid"] = grid
-        for k, v in wc.items():
-            ctrl[k]["worst_case_hinf"] = v
+
+def _relative_numbers(ctrl: dict) -> None:
+    """Each controller's H2 and H∞ norms relative to the optimum, its worst case relative to K_LMI's."""
     opt2 = ctrl.get("H2", {}).get("h2_norm")
     optinf = ctrl.get("Hinf", {}).get("gamma_min")
     for c in ctrl.values():
@@ -375,12 +401,6 @@ def linear_analysis(exp, family_points: int = FAMILY_POINTS) -> dict:
         ref = ctrl["LMI"]["worst_case_hinf"]["value"]
         for c in ctrl.values():
             c["worst_vs_lmi"] = c["worst_case_hinf"]["value"] / ref - 1.0
-    if lin["radius"] == 0.0:
-        notes.append("the policy is not linear on the smallest tested neighbourhood of the operating point "
-                     f"(relative error {lin['relative_error'][0]:.2g} at ‖δx‖∞ = {lin['scales'][0]:g}): "
-                     "K_θ is its derivative there, the norms are those of that linearization")
-    rep["notes"] = notes
-    return rep
 
 
 def analyze_run(run_dir: Path) -> dict:
