@@ -490,6 +490,33 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     overrides = list(overrides or [])
     ls, run, notes = _load_target(target, out_root, overrides, untrained, trust_code)
     spec = ls.spec
+    n, n_roll, shard_n = _fleet_and_shard(ls, fleet, shard, address, notes)
+    exp = build_experiment(ls)
+    if fleet or shard is not None:  # the spec's own eval.fleet was checked at load; a shard is checked here, before allocating
+        _check_shard_memory(exp, spec, n, n_roll, shard_n)
+    trained = False
+    if run is not None and not untrained:
+        if not run.checkpoint.exists():
+            raise SpecError(f"{run.path}: no checkpoint.pt (the run has not saved a policy yet); use --untrained for the initial policy")
+        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])
+        trained = True
+    t0 = time.perf_counter()
+    fr = evaluate_fleet(exp, fleet=n, seed=spec.eval.seed, shard=shard_n, worst=spec.log.rollouts, address=address,
+                        workers=workers, source=str(ls.path) if ls.path is not None else None)
+    wall = time.perf_counter() - t0
+    notes += fr.notes or []
+    per = fr.per
+    what = (f"trained policy of run {run.path}" if trained else
+            f"untrained (initial) policy of {'run ' + str(run.path) if run is not None else 'spec ' + str(ls.path)}")
+    summary = _summary(spec, fr, run, trained, what, overrides, fleet, notes, wall, address)
+    path = _write_evaluation(exp, spec, ls, fr, run, out_root, summary, what, trained, overrides, shard_n)
+    return EvalResult(name=spec.name, summary=summary, path=path, per_rollout=per, policy=what, notes=notes)
+
+
+def _fleet_and_shard(ls, fleet: int | None, shard: int | None, address: str | None, notes: list[str]) -> tuple[int, int, int]:
+    """(fleet size, rollouts per plant, vehicles per shard), refusing a fleet that is not whole banks,
+    a shard < 1, and user code with --address."""
+    spec = ls.spec
     n = fleet or spec.eval.fleet
     n_roll = eval_rollouts_per_plant(spec)
     if n_roll > 1 and n % n_roll:
@@ -503,28 +530,25 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     if address is not None and any(nt.startswith("executes user code") for nt in notes):
         raise SpecError(f"--address: {ls.path} executes user code, which Ray workers on other nodes do not have; "
                         "evaluate it without --address")
-    exp = build_experiment(ls)
-    if fleet or shard is not None:  # the spec's own eval.fleet was checked at load; a shard is checked here, before allocating
-        from e2eqp_cli.assemble import check_memory
+    return n, n_roll, shard_n
 
-        one = min(n, max(1, shard_n // n_roll) * n_roll)
-        try:
-            check_memory(spec, exp.plant, fleet=one)
-        except SpecError as exc:
-            raise SpecError(f"--fleet {n} (shards of {one}): {exc}") from None
-        if n > one:
-            check_driver_memory(exp, n)
-    trained = False
-    if run is not None and not untrained:
-        if not run.checkpoint.exists():
-            raise SpecError(f"{run.path}: no checkpoint.pt (the run has not saved a policy yet); use --untrained for the initial policy")
-        exp.load_state_dict(load_checkpoint(run.checkpoint)["model"])
-        trained = True
-    t0 = time.perf_counter()
-    fr = evaluate_fleet(exp, fleet=n, seed=spec.eval.seed, shard=shard_n, worst=spec.log.rollouts, address=address,
-                        workers=workers, source=str(ls.path) if ls.path is not None else None)
-    wall = time.perf_counter() - t0
-    notes += fr.notes or []
+
+def _check_shard_memory(exp, spec, n: int, n_roll: int, shard_n: int) -> None:
+    """--fleet/--shard: one shard must fit the memory check, and the per-vehicle arrays the driver."""
+    from e2eqp_cli.assemble import check_memory
+
+    one = min(n, max(1, shard_n // n_roll) * n_roll)
+    try:
+        check_memory(spec, exp.plant, fleet=one)
+    except SpecError as exc:
+        raise SpecError(f"--fleet {n} (shards of {one}): {exc}") from None
+    if n > one:
+        check_driver_memory(exp, n)
+
+
+def _summary(spec, fr, run, trained: bool, what: str, overrides: list[str], fleet: int | None, notes: list[str],
+             wall: float, address: str | None) -> dict:
+    """The eval-*.json summary of a fleet result (before its files are written)."""
     per = fr.per
     experiment: dict = {}
     if "input_bound_violation" in per:
@@ -532,8 +556,6 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     for e in fr.summaries.values():
         experiment.update(e)
     div = per["diverged"] > 0.5
-    what = (f"trained policy of run {run.path}" if trained else
-            f"untrained (initial) policy of {'run ' + str(run.path) if run is not None else 'spec ' + str(ls.path)}")
     summary = {
         "name": spec.name, "fleet": int(fr.n), "seed": spec.eval.seed, "trained": trained, "policy": what,
         "run": str(run.path) if run is not None else None, "horizon": fr.horizon,
@@ -546,6 +568,14 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
         "shards": {"size": fr.shard, "count": fr.shards, "ray": address, "nodes": fr.nodes,
                    "rollout_s": fr.wall_s},
     }
+    return summary
+
+
+def _write_evaluation(exp, spec, ls, fr, run, out_root: Path, summary: dict, what: str, trained: bool,
+                      overrides: list[str], shard_n: int) -> Path:
+    """Write eval-*.json (and its worst-rollout MCAP and per-vehicle CSV) into the run's folder, or
+    --out/<name>/ for a spec; returns the JSON's path."""
+    per = fr.per
     from e2eqp_cli.runs import runs_base
 
     folder = run.path if run is not None else runs_base(out_root, spec.name, ls)
@@ -579,4 +609,4 @@ def run_evaluation(target: Path, out_root: Path, *, overrides: list[str] | None 
     summary["per_vehicle"] = str(write_per_vehicle(path.with_suffix(".csv"), per, SimpleNamespace(p=fr.params, x0=fr.x0),
                                                    exp.plant.state_names))
     RunDir(path.parent).write_json(path, summary)
-    return EvalResult(name=spec.name, summary=summary, path=path, per_rollout=per, policy=what, notes=notes)
+    return path

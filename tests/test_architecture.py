@@ -33,7 +33,6 @@ ALLOWED_FUNCTIONS = {
     "e2eqp_cli/qp/_dual_kernel.py:_member": "qp",
     "e2eqp_cli/qp/compile.py:compile_qp": "qp",
     "e2eqp_cli/qp/layer.py:solve_qp": "qp",
-    "e2eqp_cli/evaluate.py:run_evaluation": "fleet",
 }
 
 #: module-level names of the package that tests may set, and why
