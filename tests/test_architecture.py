@@ -16,13 +16,7 @@ import pytest
 ALLOWED_MODULES = {
     # open this round, owned by another engineer (must not be split under them while they edit):
     "e2eqp_cli/analyze.py": "fleet",
-    "e2eqp_cli/cli.py": "fleet (eval --address) / everyone adds a command",
-    "e2eqp_cli/export/cgen.py": "export",
-    "e2eqp_cli/plants/lander.py": "lander",
-    "e2eqp_cli/runs.py": "export (the run-directory hunk)",
     "e2eqp_cli/evaluate.py": "fleet (sharded eval, round 3)",
-    "e2eqp_cli/export/extract.py": "export (the solve form of format v2, round 3)",
-    "e2eqp_cli/experiments/lander.py": "lander (validation curve, 8 fleet seeds, round 3)",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
@@ -38,10 +32,6 @@ ALLOWED_FUNCTIONS = {
     "e2eqp_cli/qp/_dual_kernel.py:_member": "qp",
     "e2eqp_cli/qp/compile.py:compile_qp": "qp",
     "e2eqp_cli/qp/layer.py:solve_qp": "qp",
-    "e2eqp_cli/analyze.py:linear_analysis": "fleet",
-    "e2eqp_cli/evaluate.py:run_evaluation": "fleet",
-    "e2eqp_cli/experiments/lander.py:reproduce": "lander",
-    "e2eqp_cli/export/cgen.py:generate": "export",
 }
 
 #: module-level names of the package that tests may set, and why
