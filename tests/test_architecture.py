@@ -16,7 +16,6 @@ import pytest
 ALLOWED_MODULES = {
     # open this round, owned by another engineer (must not be split under them while they edit):
     "e2eqp_cli/analyze.py": "fleet",
-    "e2eqp_cli/evaluate.py": "fleet (sharded eval, round 3)",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
