@@ -14,8 +14,6 @@ import pytest
 
 #: modules over 400 lines that stay, and why (docs/architecture.md, "Large modules and functions")
 ALLOWED_MODULES = {
-    # open this round, owned by another engineer (must not be split under them while they edit):
-    "e2eqp_cli/analyze.py": "fleet",
     # the QP package (qp, #16 item 4)
     "e2eqp_cli/qp/_bounds.py": "qp",
     "e2eqp_cli/qp/_dual_kernel.py": "qp",
