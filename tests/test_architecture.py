@@ -13,22 +13,16 @@ import arch_scan as scan
 import pytest
 
 #: modules over 400 lines that stay, and why (docs/architecture.md, "Large modules and functions")
-ALLOWED_MODULES = {
-    # the QP package (qp, #16 item 4)
-    "e2eqp_cli/qp/_bounds.py": "qp",
-    "e2eqp_cli/qp/_dual_kernel.py": "qp",
-    "e2eqp_cli/qp/_kernel.py": "qp",
-    "e2eqp_cli/qp/solver.py": "qp",
-}
+ALLOWED_MODULES: dict[str, str] = {}
 
 #: functions over 80 lines that stay: one piece of math, or open with their owner
 ALLOWED_FUNCTIONS = {
     "e2eqp_cli/qp/_ipm.py:ipm": "one interior-point iteration loop",
     "e2eqp_cli/qp/_bounds.py:bound_pdas": "one primal–dual active-set iteration",
     "e2eqp_cli/qp/_kernel.py:bound_forward": "one primal–dual active-set iteration (compiled)",
-    "e2eqp_cli/qp/_dual_kernel.py:_member": "qp",
-    "e2eqp_cli/qp/compile.py:compile_qp": "qp",
-    "e2eqp_cli/qp/layer.py:solve_qp": "qp",
+    "e2eqp_cli/qp/_dual_kernel.py:_member": "one numba kernel: the Goldfarb–Idnani iteration of one member",
+    "e2eqp_cli/qp/compile.py:compile_qp": "81 lines, at the ~80 limit: the DPP/QP checks, the probe of cvxpy's canonical data at the unit parameter vectors, and the assembly",
+    "e2eqp_cli/qp/layer.py:solve_qp": "the public entry point: 60 of its 87 lines are the docstring (the solver contract)",
 }
 
 #: module-level names of the package that tests may set, and why
