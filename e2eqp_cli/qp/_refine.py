@@ -37,8 +37,13 @@ def _cond(H: torch.Tensor) -> float:
 
 
 def needs_refinement(d: QPData) -> bool:
-    """A float64 batch with shared H, G, E and cond(H) above REFINE_COND."""
-    if d.q.dtype != torch.float64 or any(x is not None and x.dim() != 2 for x in (d.H, d.G, d.E)):
+    """A float64 batch with equality constraints, shared H, G, E and cond(H) above REFINE_COND.
+
+    Only problems with equalities: the error this step removes was measured there (DeePC: the
+    equality-eliminated solve), while without equalities (a condensed MPC) the step costs one LU
+    of the full KKT system per member for no measured gain (the lander's 1000-vehicle eval went
+    from 2.6 s to 27 s with the same results to every printed digit)."""
+    if d.E is None or d.q.dtype != torch.float64 or any(x is not None and x.dim() != 2 for x in (d.H, d.G, d.E)):
         return False
     return _COND_MEMO.get(d.H, _cond) > REFINE_COND
 

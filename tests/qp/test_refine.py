@@ -64,6 +64,10 @@ def test_only_an_ill_conditioned_float64_batch_is_refined():
     assert _refine.needs_refinement(validate(Hi, qi, None, None, Ei, bi, None))
     f32 = [x.float() for x in (Hi, qi, Ei, bi)]
     assert not _refine.needs_refinement(validate(f32[0], f32[1], None, None, f32[2], f32[3], None))
+    # without equalities (a condensed MPC, e.g. the lander's): not refined, however ill-conditioned
+    Gi = torch.cat([torch.eye(Hi.shape[0]), -torch.eye(Hi.shape[0])]).double()
+    hi = torch.ones(qi.shape[0], 2 * Hi.shape[0], dtype=torch.float64)
+    assert not _refine.needs_refinement(validate(Hi, qi, Gi, hi, None, None, None))
     # the well-conditioned one is exact to rounding without refinement
     z = solve_qp(H, q, E=E, b=b, options=SolverOptions(eliminate=False))
     ze = np.linalg.solve(_kkt(H.numpy(), E.numpy()), np.concatenate([-q.numpy(), b.numpy()], 1).T).T[:, :H.shape[0]]
