@@ -32,7 +32,7 @@ def eval_(
     out_dir: OutOpt = Path("runs"),
     untrained: Annotated[bool, typer.Option("--untrained", help="Evaluate the initial policy of the spec (or of the run's spec), not the trained one.")] = False,
     trust_code: TrustOpt = False,
-    shard: Annotated[int | None, typer.Option("--shard", min=1, help="Vehicles per seeded shard of the fleet (default 10000; part of the fleet's definition: a fleet of one shard is the single-batch fleet).")] = None,
+    shard: Annotated[int | None, typer.Option("--shard", min=1, help="Vehicles per seeded shard of the fleet (default 10000; part of the fleet's definition: a fleet of one shard is the single-batch fleet; rounded down to whole plants, at least one, since a plant's rollouts such as a sinusoid bank stay in one shard).")] = None,
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (the `ray` extra): the shards run as Ray tasks, the same numbers as here; `local` starts Ray on this machine.")] = None,
     workers: Annotated[int, typer.Option("--workers", min=1, help="CPUs of the Ray instance that `--address local` starts.")] = 2,
 ) -> None:
