@@ -18,8 +18,14 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-import torch
+if __name__ == "__main__" and "--peers" in sys.argv:  # thread counts into the env before torch loads
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from qp_peers import set_threads
+
+    set_threads(int(sys.argv[sys.argv.index("--threads") + 1]) if "--threads" in sys.argv else 1)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "qp"))
 from reference import batch_reference  # noqa: E402
@@ -354,19 +360,40 @@ def main():
 
 
 def peers_main(argv):
-    ap = argparse.ArgumentParser(description="e2eqp against moreau, qpax, proxsuite, qpth (bench/qp_peers.py)")
+    """`--peers`: the side-by-side comparison (bench/qp_peers.py; the rows: bench/qp_peer_fns.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import qp_families as fam
+    from qp_peer_fns import PEERS
+
+    ap = argparse.ArgumentParser(description="e2eqp against its peers, interleaved (bench/qp_peers.py)")
     ap.add_argument("--peers", action="store_true")
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 1024])
-    ap.add_argument("--families", nargs="+", default=["projection", "di_mpc", "sparse_mpc", "chain_hard",
-                                                       "chain_soft", "random"])
-    ap.add_argument("--solvers", nargs="+", default=["e2eqp", "moreau", "qpax", "proxsuite", "qpth"])
+    ap.add_argument("--families", nargs="+", default=list(fam.FAMILIES), choices=fam.FAMILIES)
+    ap.add_argument("--solvers", nargs="+", default=list(PEERS), choices=list(PEERS),
+                    help="rows (e2eqp first: the ratios are taken against it)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--check", type=int, default=8, help="members checked against the exact reference")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the families' data (x0, q, h, b, the random QP)")
+    ap.add_argument("--n", type=int, help=f"random QP: variables (default {fam.DEFAULT_SIZES['n']})")
+    ap.add_argument("--m", type=int, help=f"random QP: inequalities (default {fam.DEFAULT_SIZES['m']})")
+    ap.add_argument("--p", type=int, help=f"random QP: equalities (default {fam.DEFAULT_SIZES['p']})")
+    ap.add_argument("--proj-n", type=int, help=f"projection: n (default {fam.DEFAULT_SIZES['proj_n']})")
+    ap.add_argument("--horizon", type=int, help="every MPC family's horizon N (default: di 20, sparse 30, chain 20)")
+    ap.add_argument("--guard", type=float, default=10.0, help="skip a peer whose fwd+bwd call takes > this (s)")
+    ap.add_argument("--slow", type=float, default=2.0, help="a peer whose first call takes > this (s) ...")
+    ap.add_argument("--slow-reps", type=int, default=3, help="... joins only this many repetitions")
+    ap.add_argument("--slow-max-batch", type=int, default=128, help="qpth, cvxpylayers: only at B <= this")
+    ap.add_argument("--out", help="write the summary here (Markdown) and its rows next to it (.json)")
+    ap.add_argument("--training-step", action="store_true",
+                    help="also the training step of the state-bounded MPC (bench/train_step_peers.py, chain_hard)")
+    ap.add_argument("--train-M", type=int, default=128)
+    ap.add_argument("--train-T", type=int, default=100)
+    ap.add_argument("--train-reps", type=int, default=5)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    if args.solvers[0] != "e2eqp":
+        args.solvers = ["e2eqp"] + [s for s in args.solvers if s != "e2eqp"]
     import qp_peers
 
     qp_peers.run(args)

@@ -13,6 +13,9 @@ q, h, b per member (h shared only for the projection, whose bounds do not move):
   bounded position shared over the horizon, cost ρ(1ᵀs + sᵀs), s ≥ 0): 43 variables, 203 rows;
 - random: a random dense QP, n = 40, 80 inequalities, 8 equalities, feasible by construction.
 
+The sizes above are the defaults (`DEFAULT_SIZES`); `make(..., n=, m=, p=, proj_n=, di_N=,
+sparse_N=, chain_N=)` and a seed give other problems of the same families.
+
 The exact reference of a member is `tests/qp/reference.exact_reference` (tight Clarabel picks
 the active set, a dense KKT solve on it finishes); its gradient of L = wᵀz is the implicit one on
 that active set: [u; v] = K_A⁻¹ [w; 0], ∂L/∂q = −u, ∂L/∂h_A = v_A, ∂L/∂b = v_E.
@@ -166,29 +169,42 @@ def _random(M, g, n=40, m=80, p=8):
     h = z0 @ G.T + slack
     b = z0 @ E.T
     q = 3 * torch.randn(M, n, generator=g, dtype=f64)
-    return H, q, G, h, E, b
+    return (H, q, G, h, E, b) if p else (H, q, G, h, None, None)
 
 
-def make(name: str, M: int, seed: int = 0):
-    """(H, q, G, h, E, b) of family `name` with M members."""
+#: the default sizes (the families of Rounds 6–7; old numbers stay comparable): n, m, p of the
+#: random QP, n of the projection, the horizon N of each MPC family
+DEFAULT_SIZES = {"n": 40, "m": 80, "p": 8, "proj_n": 64, "di_N": 20, "sparse_N": 30, "chain_N": 20}
+
+
+def make(name: str, M: int, seed: int = 0, **sizes):
+    """(H, q, G, h, E, b) of family `name` with M members. `sizes` overrides DEFAULT_SIZES
+    (n, m, p for random; proj_n; di_N, sparse_N, chain_N: the MPC horizons), so the families can
+    be re-measured on problems not seen before."""
+    unknown = set(sizes) - set(DEFAULT_SIZES)
+    if unknown:
+        raise ValueError(f"unknown size(s) {sorted(unknown)}; known: {', '.join(DEFAULT_SIZES)}")
+    sz = DEFAULT_SIZES | {k: v for k, v in sizes.items() if v is not None}
     g = torch.Generator().manual_seed(seed)
     if name == "projection":
-        I = torch.eye(64, dtype=f64)
-        return I, -torch.randn(M, 64, generator=g, dtype=f64), -I, torch.zeros(M, 64, dtype=f64), None, None
+        nn = sz["proj_n"]
+        I = torch.eye(nn, dtype=f64)
+        return I, -torch.randn(M, nn, generator=g, dtype=f64), -I, torch.zeros(M, nn, dtype=f64), None, None
     if name == "di_mpc":
         A, B = double_integrator()
-        H, F, _, _ = _condensed_cost(A, B, 20, torch.eye(2, dtype=f64), 0.1 * torch.eye(1, dtype=f64))
+        N = sz["di_N"]
+        H, F, _, _ = _condensed_cost(A, B, N, torch.eye(2, dtype=f64), 0.1 * torch.eye(1, dtype=f64))
         x0 = torch.randn(M, 2, generator=g, dtype=f64) * torch.tensor([4.0, 2.0], dtype=f64)
-        I = torch.eye(20, dtype=f64)
-        return H, x0 @ F.T, torch.cat([I, -I]), torch.ones(M, 40, dtype=f64), None, None
+        I = torch.eye(N, dtype=f64)
+        return H, x0 @ F.T, torch.cat([I, -I]), torch.ones(M, 2 * N, dtype=f64), None, None
     if name == "sparse_mpc":
-        return _sparse_mpc(M, g)
+        return _sparse_mpc(M, g, N=sz["sparse_N"])
     if name == "chain_hard":
-        return _chain(M, seed, soft=False)
+        return _chain(M, seed, soft=False, N=sz["chain_N"])
     if name == "chain_soft":
-        return _chain(M, seed, soft=True)
+        return _chain(M, seed, soft=True, N=sz["chain_N"])
     if name == "random":
-        return _random(M, g)
+        return _random(M, g, n=sz["n"], m=sz["m"], p=sz["p"])
     raise ValueError(f"unknown family {name!r}; known: {', '.join(FAMILIES)}")
 
 

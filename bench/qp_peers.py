@@ -1,32 +1,37 @@
 """e2eqp against its peers, side by side in one process, interleaved (bench/qp.py --peers).
 
-    PYTHONPATH=. python bench/qp.py --peers [--batches 128 1024]
-        [--families projection di_mpc ...] [--solvers e2eqp moreau qpax proxsuite qpth]
-        [--reps 5] [--threads 1] [--dtype float64]
+    PYTHONPATH=. python bench/qp.py --peers [--batches 128 1024] [--families projection ...]
+        [--solvers e2eqp moreau ...] [--reps 5] [--guard 10] [--out bench/qp_peers.md]
+        [--training-step] [--seed 0] [--n 40 --m 80 --p 8] [--horizon N] [--proj-n 64]
 
-Every repetition runs every solver once forward and once forward+backward (L = Σ wᵢᵀzᵢ,
-gradients with respect to q, h and b, the per-member data), in turn, so machine drift hits all
-of them alike; the table gives medians. z error: max over the first K members of
-‖z − z_ref‖∞ / (1 + ‖z_ref‖∞); gradient error: the same for (∂L/∂q, ∂L/∂h, ∂L/∂b) against the
-exact implicit gradient on the reference active set (`qp_families.reference`). Peers:
+The peers and what each row means: bench/qp_peer_fns.py (e2eqp, e2eqp-2t, moreau, qpax,
+qpax-f32, proxsuite, proxsuite-omp2, qpth, cvxpylayers, cvxpylayers-moreau). Every repetition
+runs every solver once forward and once forward+backward (L = Σ wᵢᵀzᵢ, gradients with respect
+to q, h and b, the per-member data), in turn, so machine drift hits all of them alike; the
+tables give medians. z error: max over the first K members of ‖z − z_ref‖∞ / (1 + ‖z_ref‖∞);
+gradient error: the same for (∂L/∂q, ∂L/∂h, ∂L/∂b) against the exact implicit gradient on the
+reference active set (`qp_families.reference`), both from the first timed repetition.
 
-- moreau (moreau.torch.Solver, CPU, its default solver choice for these sizes: the dual
-  active-set method; enable_grad; dense P and A patterns, A = [E; G]);
-- qpax (jax.jit(jax.vmap(qpax.solve_qp_primal)), float64 via jax_enable_x64, solver_tol 1e-8,
-  its default target_kappa 1e-3 for the relaxed backward; compile time reported apart, not in
-  the medians);
-- proxsuite (proxsuite.torch.qplayer.QPFunction, eps 1e-9, serial);
-- qpth (PDIPM_BATCHED, eps 1e-12, B ≤ 128 only: it is slow).
-
-One thread everywhere: torch.set_num_threads, OMP/MKL/RAYON_NUM_THREADS and XLA's CPU flags
-are set before any peer is imported (--threads changes them all).
+Bounded time: a peer is skipped at a batch size ("skipped: > G s per call") when one
+forward+backward call there is predicted (from its per-member time at a smaller batch of the same
+family, or from a probe at 8 members when there is none) or measured (its warm-up call) to take
+more than --guard seconds (e2eqp's rows are never skipped); a peer whose warm-up call takes more than --slow seconds joins only
+the first --slow-reps repetitions; qpth and the cvxpylayers rows run only at B ≤ --slow-max-batch.
+The thread count (1 by default) is set for torch, OMP/MKL/RAYON and XLA before any peer is
+imported; the -2t/-omp2 rows ask for 2 threads themselves, and the cpu/wall column says how many
+they really kept busy (process CPU time over wall time of their timed calls).
 """
 
 from __future__ import annotations
 
 import os
 import statistics
+import sys
 import time
+
+SLOW_PEERS = ("qpth", "cvxpylayers", "cvxpylayers-moreau")
+PROBE = 8
+PROBE_PEERS = SLOW_PEERS + ("qpax", "qpax-f32")
 
 
 def set_threads(n: int):
@@ -37,204 +42,173 @@ def set_threads(n: int):
                                f"intra_op_parallelism_threads={n}")
 
 
-def _peer_ours(data, M, dtype):
-
-    from e2eqp_cli.qp import solve_qp
-
-    H, _, G, _, E, _ = data
-    Hd, Gd, Ed = (None if x is None else x.to(dtype) for x in (H, G, E))
-
-    def f(q, h, b):
-        return solve_qp(Hd, q, Gd, h, Ed, b)
-
-    return f, None
-
-
-def _peer_moreau(data, M, dtype):
-    import moreau
-    import torch
-    from moreau.torch import Solver
-
-    H, _, G, _, E, _ = data
-    n = H.shape[0]
-    A = G if E is None else torch.cat([E, G])
-    m, p = A.shape[0], 0 if E is None else E.shape[0]
-    ro = lambda r, c: torch.arange(0, r * c + 1, c)
-    ci = lambda r, c: torch.arange(c).repeat(r)
-    s = Solver(n, m, ro(n, n), ci(n, n), ro(m, n), ci(m, n),
-               moreau.Cones(num_zero_cones=p, num_nonneg_cones=G.shape[0]),
-               settings=moreau.Settings(device="cpu", batch_size=M, enable_grad=True))
-    Pv, Av = H.reshape(-1).contiguous(), A.reshape(-1).contiguous()
-
-    def f(q, h, b):
-        rhs = h if b is None else torch.cat([b, h], 1)
-        return s.solve(Pv, Av, q, rhs).x
-
-    return f, str(s._settings.solver)
-
-
-def _peer_qpax(data, M, dtype):
-    import jax
-    import jax.numpy as jnp
-    import qpax
-    import torch
-
-    jax.config.update("jax_enable_x64", True)
-    H, _, G, _, E, _ = data
-    jd = jnp.float64 if dtype == torch.float64 else jnp.float32
-    Hj, Gj = jnp.asarray(H.numpy(), dtype=jd), jnp.asarray(G.numpy(), dtype=jd)
-    n = H.shape[0]
-    Ej = jnp.zeros((0, n), dtype=jd) if E is None else jnp.asarray(E.numpy(), dtype=jd)
-    tol = 1e-8 if dtype == torch.float64 else 1e-5
-
-    def one(q, h, b):
-        return qpax.solve_qp_primal(Hj, q, Ej, b, Gj, h, solver_tol=tol)
-
-    batched = jax.vmap(one)
-    fwd = jax.jit(batched)
-    vg = jax.jit(jax.value_and_grad(lambda q, h, b, w: jnp.sum(batched(q, h, b) * w), argnums=(0, 1, 2)))
-
-    class QpaxFn(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, q, h, b):
-            ctx.args = [jnp.asarray(x.detach().numpy(), dtype=jd) for x in (q, h, b)]
-            return torch.as_tensor(jax.device_get(fwd(*ctx.args))).to(q.dtype)
-
-        @staticmethod
-        def backward(ctx, gz):
-            _, gr = vg(*ctx.args, jnp.asarray(gz.numpy(), dtype=jd))
-            out = [torch.as_tensor(jax.device_get(g)).to(gz.dtype) for g in gr]
-            return out[0], out[1], out[2]
-
-    def f(q, h, b):
-        bb = torch.zeros(q.shape[0], 0, dtype=q.dtype) if b is None else b
-        return QpaxFn.apply(q, h, bb)
-
-    # compile both programs once here (reported apart)
-    t = time.perf_counter()
-    zq = torch.zeros(M, n, dtype=dtype)
-    zh = torch.ones(M, G.shape[0], dtype=dtype)
-    zb = torch.zeros(M, Ej.shape[0], dtype=dtype)
-    a = [jnp.asarray(x.numpy(), dtype=jd) for x in (zq, zh, zb)]
-    jax.block_until_ready(fwd(*a))
-    jax.block_until_ready(vg(*a, jnp.ones((M, n), dtype=jd)))
-    return f, f"compile {time.perf_counter() - t:.1f} s"
-
-
-def _peer_proxsuite(data, M, dtype):
-    import torch
-    from proxsuite.torch.qplayer import QPFunction
-
-    H, _, G, _, E, _ = data
-    layer = QPFunction(eps=1e-9, maxIter=1000)
-    empty = torch.empty(0, dtype=dtype)
-    Hd, Gd = H.to(dtype), G.to(dtype)
-    Ed = None if E is None else E.to(dtype)
-
-    def f(q, h, b):
-        return layer(Hd, q, empty if Ed is None else Ed, empty if b is None else b, Gd,
-                     torch.full_like(h, -1e20), h)[0]
-
-    return f, None
-
-
-def _peer_qpth(data, M, dtype):
-    import torch
-    from qpth.qp import QPFunction, QPSolvers
-
-    H, _, G, _, E, _ = data
-    layer = QPFunction(verbose=-1, eps=1e-12, maxIter=50, solver=QPSolvers.PDIPM_BATCHED)
-    empty = torch.empty(0, dtype=dtype)
-    Hd, Gd = H.to(dtype), G.to(dtype)
-    Ed = None if E is None else E.to(dtype)
-
-    def f(q, h, b):
-        return layer(Hd, q, Gd, h, empty if Ed is None else Ed, empty if b is None else b)
-
-    return f, None
-
-
-PEERS = {"e2eqp": _peer_ours, "moreau": _peer_moreau, "qpax": _peer_qpax,
-         "proxsuite": _peer_proxsuite, "qpth": _peer_qpth}
-
-
 def _rel(a, b):
-
     a, b = a.double(), b.double()
     return float(((a - b).abs().amax(-1) / (1 + b.abs().amax(-1))).max())
+
+
+def _call(f, q, h, b, w, backward):
+    """One timed call: (wall s, cpu s, z, leaves)."""
+    import torch
+
+    if backward:
+        q, h = q.clone().requires_grad_(), h.clone().requires_grad_()
+        b = None if b is None else b.clone().requires_grad_()
+    c, t = time.process_time(), time.perf_counter()
+    if backward:
+        z = f(q, h, b)
+        (z * w).sum().backward()
+    else:
+        with torch.no_grad():
+            z = f(q, h, b)
+    return time.perf_counter() - t, time.process_time() - c, z.detach(), (q, h, b)
+
+
+def _probe(ctor, data, dtype, w, guard_s):
+    """Per-member time of one forward+backward call at PROBE members (the second call; the first
+    alone when it already exceeds the guard)."""
+    H, q, G, h, E, b = data
+    sl = (H, q[:PROBE], G, h[:PROBE], E, None if b is None else b[:PROBE])
+    f, _ = ctor(sl, PROBE, dtype)
+    args = (q[:PROBE].to(dtype), h[:PROBE].to(dtype), None if b is None else b[:PROBE].to(dtype), w[:PROBE])
+    t = _call(f, *args, backward=True)[0]
+    return (t if t > guard_s else _call(f, *args, backward=True)[0]) / PROBE
+
+
+class Guard:
+    """Per-member cost of each (family, peer) seen so far; predicts a call at a new batch size.
+    Without a smaller batch of the same family, the peers that can take minutes per call (qpax,
+    qpth, cvxpylayers) are probed at PROBE members first; the others (and those probed) are
+    also stopped by their warm-up call."""
+
+    def __init__(self, args):
+        self.args, self.per_member = args, {}
+
+    def predict(self, name, lbl, M, ctor, data, dtype, w):
+        known = self.per_member.get((name, lbl))
+        if known is None and M > PROBE and (lbl in PROBE_PEERS or M > 128):
+            try:
+                known = (_probe(ctor, data, dtype, w, self.args.guard), PROBE)
+            except Exception:  # the full build reports the failure
+                return None
+        return None if known is None else (known[0] * M, known[1])
+
+    def skip_reason(self, name, lbl, M, ctor, data, dtype, w):
+        a = self.args
+        if lbl.startswith("e2eqp"):  # the reference rows always run (their first call compiles)
+            return None
+        if lbl in SLOW_PEERS and M > a.slow_max_batch:
+            return f"skipped: runs at B ≤ {a.slow_max_batch} only (--slow-max-batch)"
+        pred = self.predict(name, lbl, M, ctor, data, dtype, w)
+        if pred is not None and pred[0] > a.guard:
+            return f"skipped: > {a.guard:g} s per call (predicted {pred[0]:.0f} s from B = {pred[1]})"
+        return None
+
+
+def _build(name, M, data, dtype, w, args, guard):
+    from qp_peer_fns import PEERS
+
+    peers, notes = {}, {}
+    H, q, G, h, E, b = data
+    qd, hd, bd, wd = q.to(dtype), h.to(dtype), None if b is None else b.to(dtype), w.to(dtype)
+    for lbl in args.solvers:
+        why = guard.skip_reason(name, lbl, M, PEERS[lbl], data, dtype, wd)
+        if why is None:
+            try:
+                f, note = PEERS[lbl](data, M, dtype)
+                t0 = _call(f, qd, hd, bd, wd, backward=True)[0]  # warm-up: caches, first-call costs
+                guard.per_member[(name, lbl)] = (t0 / M, M)
+                if t0 > args.guard and not lbl.startswith("e2eqp"):
+                    why = f"skipped: > {args.guard:g} s per call (first call took {t0:.1f} s)"
+                else:
+                    slow = t0 > args.slow and not lbl.startswith("e2eqp")
+                    reps = min(args.reps, args.slow_reps) if slow else args.reps
+                    peers[lbl] = (f, reps)
+                    notes[lbl] = note or ""
+            except Exception as e:
+                why = f"failed: {type(e).__name__}: {str(e)[:160]}"
+        if why is not None:
+            notes[lbl] = why
+            print(f"  {lbl}: {why}", flush=True)
+    return peers, notes, (qd, hd, bd, wd)
+
+
+def run_family(name, M, args, guard, dtype):
+    """One family at one batch size: the interleaved timing; returns the rows (dicts)."""
+    import qp_families as fam
+    import torch
+
+    data = fam.make(name, M, seed=args.seed, **args.sizes)
+    H, q, G, h, E, b = data
+    w = torch.randn(M, q.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    K = min(args.check, M)
+    zr, gqr, ghr, gbr, frac = fam.reference(data, K, w)
+    peers, notes, (qd, hd, bd, wd) = _build(name, M, data, dtype, w, args, guard)
+    times = {lbl: ([], [], []) for lbl in peers}
+    errs = {}
+    for rep in range(args.reps):
+        for lbl, (f, reps) in peers.items():
+            if rep >= reps:
+                continue
+            tf, _, z, _ = _call(f, qd, hd, bd, wd, backward=False)
+            tb, cb, _, (qq, hh, bb) = _call(f, qd, hd, bd, wd, backward=True)
+            for lst, v in zip(times[lbl], (tf, tb, cb)):
+                lst.append(v)
+            if rep == 0:
+                g = [qq.grad[:K], hh.grad[:K]] + ([bb.grad[:K]] if bb is not None else [])
+                gr = [gqr, ghr] + ([gbr] if bb is not None else [])
+                errs[lbl] = (_rel(z[:K], zr), max(_rel(a, c) for a, c in zip(g, gr)))
+    for lbl, (tfs, tbs, _) in times.items():  # the guard's per-member cost: the median call
+        guard.per_member[(name, lbl)] = (statistics.median(tbs) / M, M)
+    dims = {"n": q.shape[1], "m": G.shape[0], "p": 0 if E is None else E.shape[0], "frac_active": frac}
+    rows = []
+    for lbl in args.solvers:
+        row = {"family": name, "B": M, "solver": lbl, "note": notes.get(lbl, "")} | dims
+        if lbl in times:
+            tfs, tbs, cbs = times[lbl]
+            row |= {"fwd_ms": 1e3 * statistics.median(tfs), "fwdbwd_ms": 1e3 * statistics.median(tbs),
+                    "cpu_per_wall": sum(cbs) / sum(tbs), "reps": len(tbs),
+                    "z_err": errs[lbl][0], "grad_err": errs[lbl][1]}
+        rows.append(row)
+    return rows
 
 
 def run(args):
     set_threads(args.threads)
     import qp_families as fam
+    import qp_report
     import torch
 
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
-    K = args.check
+    args.sizes = {"n": args.n, "m": args.m, "p": args.p, "proj_n": args.proj_n} | (
+        {"di_N": args.horizon, "sparse_N": args.horizon, "chain_N": args.horizon} if args.horizon else {})
+    sizes = fam.DEFAULT_SIZES | {k: v for k, v in args.sizes.items() if v is not None}
     print(f"torch {torch.__version__}, {args.dtype}, {args.threads} thread(s), medians of {args.reps} "
-          f"interleaved repetitions; errors over the first {K} members", flush=True)
-    summary = []
-    for M in args.batches:
+          f"interleaved repetitions; errors over the first {args.check} members; seed {args.seed}; "
+          f"sizes {sizes}; guard {args.guard:g} s per call", flush=True)
+    guard, rows, parts = Guard(args), [], []
+    t_all = time.perf_counter()
+    for M in sorted(args.batches):
         for name in args.families:
-            data = fam.make(name, M, seed=args.seed)
-            H, q, G, h, E, b = data
-            w = torch.randn(M, q.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-            zr, gqr, ghr, gbr, frac = fam.reference(data, K, w)
-            peers = {}
-            for lbl in args.solvers:
-                if lbl == "qpth" and M > 128:
-                    continue
-                try:
-                    peers[lbl] = PEERS[lbl](data, M, dtype)
-                except Exception as e:
-                    print(f"  {lbl}: not built ({type(e).__name__}: {str(e)[:120]})")
-            qd, hd = q.to(dtype), h.to(dtype)
-            bd = None if b is None else b.to(dtype)
-            wd = w.to(dtype)
-            times = {lbl: ([], []) for lbl in peers}
-            errs = {}
-            for lbl, (f, _) in list(peers.items()):  # warm-up (a first call builds caches)
-                try:
-                    f(qd[:M], hd, bd)
-                except Exception as e:
-                    print(f"  {lbl}: failed ({type(e).__name__}: {str(e)[:160]})")
-                    peers.pop(lbl)
-            for rep in range(args.reps):
-                for lbl, (f, _) in peers.items():
-                    with torch.no_grad():
-                        t = time.perf_counter()
-                        z = f(qd, hd, bd)
-                        times[lbl][0].append(time.perf_counter() - t)
-                    qq, hh = qd.clone().requires_grad_(), hd.clone().requires_grad_()
-                    bb = None if bd is None else bd.clone().requires_grad_()
-                    t = time.perf_counter()
-                    z2 = f(qq, hh, bb)
-                    (z2 * wd).sum().backward()
-                    times[lbl][1].append(time.perf_counter() - t)
-                    if rep == 0:
-                        g = [qq.grad[:K], hh.grad[:K]] + ([bb.grad[:K]] if bb is not None else [])
-                        gr = [gqr, ghr] + ([gbr] if bb is not None else [])
-                        ze = _rel(z[:K], zr)
-                        ge = max(_rel(a, c) for a, c in zip(g, gr))
-                        errs[lbl] = (ze, ge)
-            med = {lbl: (statistics.median(a), statistics.median(b_)) for lbl, (a, b_) in times.items()}
-            print(f"\n### {name}, B = {M}: n = {q.shape[1]}, m = {G.shape[0]}, p = {0 if E is None else E.shape[0]}, "
-                  f"mean fraction of inequalities active {frac:.2f}")
-            print("| solver | fwd ms | fwd+bwd ms | peer/e2eqp (fwd+bwd) | z err | grad err | note |")
-            print("|---|---|---|---|---|---|---|")
-            ours = med.get("e2eqp")
-            for lbl in peers:
-                tf, tb = med[lbl]
-                ratio = f"{tb / ours[1]:.2f}" if ours else "n/a"
-                ze, ge = errs[lbl]
-                print(f"| {lbl} | {tf * 1e3:.2f} | {tb * 1e3:.2f} | {ratio} | {ze:.1e} | {ge:.1e} | {peers[lbl][1] or ''} |")
-                summary.append((name, M, lbl, tf, tb, ze, ge))
-            sys_flush()
-    return summary
+            t0 = time.perf_counter()
+            r = run_family(name, M, args, guard, dtype)
+            parts.append((f"{name} B={M}", time.perf_counter() - t0))
+            rows += r
+            print(qp_report.family_table(r), flush=True)
+            print(f"(part took {parts[-1][1]:.0f} s)", flush=True)
+    train = None
+    if args.training_step:
+        import train_step_peers
 
-
-def sys_flush():
-    import sys
-
-    sys.stdout.flush()
+        t0 = time.perf_counter()
+        train = train_step_peers.run(M=args.train_M, T=args.train_T, reps=args.train_reps, problems=["chain_hard"])
+        parts.append(("training step (train_step_peers, chain_hard)", time.perf_counter() - t0))
+    parts.append(("total", time.perf_counter() - t_all))
+    meta = qp_report.meta(args, sizes, parts)
+    text = qp_report.summary(rows, args.solvers, train, meta)
+    print("\n" + text, flush=True)
+    if args.out:
+        qp_report.write(args.out, text, rows, train, meta)
+        print(f"wrote {args.out} and {qp_report.json_path(args.out)}", file=sys.stderr)
+    return rows

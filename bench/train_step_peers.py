@@ -179,6 +179,98 @@ def step(pb, f, T, W, check=False):
     return float(L.detach()), theta.grad.clone(), ok, t1 - t0, t2 - t0, zs
 
 
+def run(M=128, T=100, reps=5, problems=("chain_hard", "di_mpc"), box=1.0, vbox=2.5, di_box=(3.0, 1.0)):
+    """The interleaved training-step comparison; returns one dict per problem."""
+    set_threads(1)
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    for name in problems:
+        rows.append(_one(name, M, T, reps, box if name == "chain_hard" else 1.0, vbox, di_box))
+        r = rows[-1]
+        print(json.dumps({k: r[k] for k in ("problem", "e2eqp_s", "moreau_s", "ratio", "loss_rel_diff",
+                                            "grad_rel_diff", "all_solved_e2eqp", "all_solved_moreau")}
+                         | {k: r["worst_z_diff"][k] for k in ("step", "member", "rel_z_diff", "member_steps_z_diff_gt_1e-9")}),
+              file=sys.stderr, flush=True)
+    return rows
+
+
+def _one(name, M, T, reps, box, vbox, di_box):
+    import torch
+
+    pb = problem(name, M, box, vbox if name == "chain_hard" else None)
+    if name == "di_mpc":
+        pb["x0"] = pb["x0"] * torch.tensor(di_box, dtype=torch.float64)
+    W = 0.01 * torch.randn(T, M, pb["nx"], generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    kept = None
+    if name == "chain_hard":
+        pb["x0"], W, kept = feasible_starts(pb, M, T, box, vbox, 0.01)
+    solvers, moreau_solver, seen = make_solvers(pb, M)
+    chk = {}
+    for lbl, f in solvers.items():  # warm-up = check
+        chk[lbl] = step(pb, f, T, W, check=True)
+    frac_pos = _active_position_fraction(pb, T, W) if name == "chain_hard" else None
+    times = {lbl: ([], []) for lbl in solvers}
+    for _ in range(reps):
+        for lbl, f in solvers.items():
+            L, g, _, tf, tt, _ = step(pb, f, T, W)
+            times[lbl][0].append(tf)
+            times[lbl][1].append(tt)
+    (Lo, go, oko, *_, zo), (Lm, gm, okm, *_, zm) = chk["e2eqp"], chk["moreau"]
+    # per-step solution agreement along the (θ = 0) check rollouts; the worst member's QP
+    dz = torch.stack([((a[2] - b[2]).abs().amax(1) / (1 + b[2].abs().amax(1))) for a, b in zip(zo, zm)])
+    tw, iw = divmod(int(dz.argmax()), dz.shape[1])
+    worst = {"step": tw, "member": iw, "rel_z_diff": float(dz.max()),
+             "member_steps_z_diff_gt_1e-9": int((dz > 1e-9).sum()),
+             "q": zo[tw][0][iw].tolist(), "h": zo[tw][1][iw].tolist(),
+             "z_e2eqp": zo[tw][2][iw].tolist(), "z_moreau": zm[tw][2][iw].tolist()}
+    med = {lbl: (statistics.median(a), statistics.median(b)) for lbl, (a, b) in times.items()}
+    return {"problem": name, "M": M, "T": T, "box": [box, vbox] if name == "chain_hard" else list(di_box),
+            "e2eqp_s": med["e2eqp"][1], "e2eqp_rollout_s": med["e2eqp"][0],
+            "moreau_s": med["moreau"][1], "moreau_rollout_s": med["moreau"][0],
+            "ratio": med["moreau"][1] / med["e2eqp"][1],
+            "loss_e2eqp": Lo, "loss_moreau": Lm, "loss_rel_diff": abs(Lo - Lm) / abs(Lm),
+            "grad_e2eqp": go.tolist(), "grad_moreau": gm.tolist(),
+            "grad_rel_diff": float((go - gm).abs().max() / gm.abs().max()),
+            "all_solved_e2eqp": oko, "all_solved_moreau": okm, "moreau_statuses": sorted(seen),
+            "moreau_solver": moreau_solver, "fraction_of_candidate_starts_kept": kept,
+            "frac_member_steps_with_active_position_row": frac_pos,
+            "raw_s": {k: v[1] for k, v in times.items()}, "worst_z_diff": worst, "reps": reps}
+
+
+def _active_position_fraction(pb, T, W):
+    """Member-steps of the e2eqp rollout with an active position row (how state-bounded it is)."""
+    import torch
+
+    from e2eqp_cli.qp import solve_qp
+
+    x, nU, hits, steps = pb["x0"], pb["N"] * pb["nu"], 0, 0
+    F = 2 * (pb["Gam"].T @ pb["Phi"])
+    with torch.no_grad():
+        for t in range(T):
+            z, info = solve_qp(pb["H"], x @ F.T, pb["G"], pb["h0"] + x @ pb["Gx"].T, return_info=True)
+            hits += int(info.active[:, 2 * nU:].any(1).sum())
+            steps += x.shape[0]
+            x = x @ pb["A"].T + z[:, :pb["nu"]] @ pb["B"].T + W[t]
+    return hits / steps
+
+
+def table(rows):
+    """The Markdown table of `run`'s rows."""
+    out = ["| problem | e2eqp s (rollout / total) | moreau s (rollout / total) | moreau/e2eqp | loss rel. diff "
+           "| ∇θ rel. diff | max z rel. diff (member-steps > 1e-9) | all QPs solved (e2eqp / moreau) | member-steps with an active position row |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        fp = "–" if r["frac_member_steps_with_active_position_row"] is None else \
+            f"{100 * r['frac_member_steps_with_active_position_row']:.1f} %"
+        out.append(f"| {r['problem']} | {r['e2eqp_rollout_s']:.3f} / {r['e2eqp_s']:.3f} | {r['moreau_rollout_s']:.3f} / "
+                   f"{r['moreau_s']:.3f} | **{r['ratio']:.1f}** | {r['loss_rel_diff']:.1e} | {r['grad_rel_diff']:.1e} | "
+                   f"{r['worst_z_diff']['rel_z_diff']:.1e} ({r['worst_z_diff']['member_steps_z_diff_gt_1e-9']}) | "
+                   f"{r['all_solved_e2eqp']} / {r['all_solved_moreau']} | {fp} |")
+    return "\n".join(out)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--M", type=int, default=128)
@@ -190,85 +282,17 @@ def main():
     ap.add_argument("--problems", nargs="+", default=["chain_hard", "di_mpc"])
     ap.add_argument("--out", default=str(Path(__file__).with_name("train_step_peers.json")))
     args = ap.parse_args()
-    set_threads(1)
+    rows = run(args.M, args.T, args.reps, args.problems, args.box, args.vbox, tuple(args.di_box))
     import moreau
     import torch
 
-    torch.set_num_threads(1)
-    rows = []
-    for name in args.problems:
-        box = args.box if name == "chain_hard" else 1.0
-        pb = problem(name, args.M, box, args.vbox if name == "chain_hard" else None)
-        if name == "di_mpc":
-            pb["x0"] = pb["x0"] * torch.tensor(args.di_box, dtype=torch.float64)
-        W = 0.01 * torch.randn(args.T, args.M, pb["nx"], generator=torch.Generator().manual_seed(7), dtype=torch.float64)
-        kept = None
-        if name == "chain_hard":
-            pb["x0"], W, kept = feasible_starts(pb, args.M, args.T, box, args.vbox, 0.01)
-        solvers, moreau_solver, seen = make_solvers(pb, args.M)
-        chk = {}
-        for lbl, f in solvers.items():  # warm-up = check
-            chk[lbl] = step(pb, f, args.T, W, check=True)
-        # active position rows along the e2eqp rollout (how state-bounded the rollout is)
-        frac_pos = None
-        if name == "chain_hard":
-            from e2eqp_cli.qp import solve_qp
-
-            x, nU, hits, steps = pb["x0"], pb["N"] * pb["nu"], 0, 0
-            F = 2 * (pb["Gam"].T @ pb["Phi"])
-            with torch.no_grad():
-                for t in range(args.T):
-                    z, info = solve_qp(pb["H"], x @ F.T, pb["G"], pb["h0"] + x @ pb["Gx"].T, return_info=True)
-                    hits += int(info.active[:, 2 * nU:].any(1).sum())
-                    steps += x.shape[0]
-                    x = x @ pb["A"].T + z[:, :pb["nu"]] @ pb["B"].T + W[t]
-            frac_pos = hits / steps
-        times = {lbl: ([], []) for lbl in solvers}
-        for _ in range(args.reps):
-            for lbl, f in solvers.items():
-                L, g, _, tf, tt, _ = step(pb, f, args.T, W)
-                times[lbl][0].append(tf)
-                times[lbl][1].append(tt)
-        (Lo, go, oko, *_, zo), (Lm, gm, okm, *_, zm) = chk["e2eqp"], chk["moreau"]
-        # per-step solution agreement along the (θ = 0) check rollouts; the worst member's QP
-        dz = torch.stack([((a[2] - b[2]).abs().amax(1) / (1 + b[2].abs().amax(1))) for a, b in zip(zo, zm)])
-        tw, iw = divmod(int(dz.argmax()), dz.shape[1])
-        worst = {"step": tw, "member": iw, "rel_z_diff": float(dz.max()),
-                 "member_steps_z_diff_gt_1e-9": int((dz > 1e-9).sum()),
-                 "q": zo[tw][0][iw].tolist(), "h": zo[tw][1][iw].tolist(),
-                 "z_e2eqp": zo[tw][2][iw].tolist(), "z_moreau": zm[tw][2][iw].tolist()}
-        med = {lbl: (statistics.median(a), statistics.median(b)) for lbl, (a, b) in times.items()}
-        row = {"problem": name, "M": args.M, "T": args.T, "box": [box, args.vbox] if name == "chain_hard" else args.di_box,
-               "e2eqp_s": med["e2eqp"][1], "e2eqp_rollout_s": med["e2eqp"][0],
-               "moreau_s": med["moreau"][1], "moreau_rollout_s": med["moreau"][0],
-               "ratio": med["moreau"][1] / med["e2eqp"][1],
-               "loss_e2eqp": Lo, "loss_moreau": Lm, "loss_rel_diff": abs(Lo - Lm) / abs(Lm),
-               "grad_e2eqp": go.tolist(), "grad_moreau": gm.tolist(),
-               "grad_rel_diff": float((go - gm).abs().max() / gm.abs().max()),
-               "all_solved_e2eqp": oko, "all_solved_moreau": okm, "moreau_statuses": sorted(seen),
-               "moreau_solver": moreau_solver, "fraction_of_candidate_starts_kept": kept, "frac_member_steps_with_active_position_row": frac_pos,
-               "raw_s": {k: v[1] for k, v in times.items()}, "worst_z_diff": worst}
-        rows.append(row)
-        print(json.dumps({k: row[k] for k in ("problem", "e2eqp_s", "moreau_s", "ratio", "loss_rel_diff",
-                                              "grad_rel_diff", "all_solved_e2eqp", "all_solved_moreau")}
-                         | {k: worst[k] for k in ("step", "member", "rel_z_diff", "member_steps_z_diff_gt_1e-9")}),
-              file=sys.stderr, flush=True)
     meta = {"machine": f"{platform.machine()} {os.cpu_count()} logical CPUs", "python": platform.python_version(),
             "torch": torch.__version__, "moreau": moreau.__version__, "threads": 1, "dtype": "float64",
             "reps": args.reps}
     Path(args.out).write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
     print(f"torch {torch.__version__}, moreau {moreau.__version__}, float64, 1 thread, M = {args.M}, T = {args.T}, "
           f"medians of {args.reps} interleaved steps after a warm-up")
-    print("| problem | e2eqp s (rollout / total) | moreau s (rollout / total) | moreau/e2eqp | loss rel. diff "
-          "| ∇θ rel. diff | max z rel. diff (member-steps > 1e-9) | all QPs solved (e2eqp / moreau) | member-steps with an active position row |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        fp = "–" if r["frac_member_steps_with_active_position_row"] is None else \
-            f"{100 * r['frac_member_steps_with_active_position_row']:.1f} %"
-        print(f"| {r['problem']} | {r['e2eqp_rollout_s']:.3f} / {r['e2eqp_s']:.3f} | {r['moreau_rollout_s']:.3f} / "
-              f"{r['moreau_s']:.3f} | **{r['ratio']:.1f}** | {r['loss_rel_diff']:.1e} | {r['grad_rel_diff']:.1e} | "
-              f"{r['worst_z_diff']['rel_z_diff']:.1e} ({r['worst_z_diff']['member_steps_z_diff_gt_1e-9']}) | "
-              f"{r['all_solved_e2eqp']} / {r['all_solved_moreau']} | {fp} |")
+    print(table(rows))
 
 
 if __name__ == "__main__":
