@@ -1,13 +1,18 @@
-"""CUDA check and timing of the torch QP path (prepared; not run in this task: no GPU was lent).
+"""CUDA check and timing of the torch QP path (prepared; not run yet: no GPU was lent).
 
-    PYTHONPATH=. python bench/gpu.py [--batches 1024 16384] [--reps 5]
+    PYTHONPATH=. python bench/gpu.py [--batches 1024 16384] [--reps 5] [--qpax]
+    PYTHONPATH=. python bench/gpu.py --dry-run      # the same code on the CPU, tiny sizes
 
 For every family of bench/qp_families.py (float64 and float32): solve_qp forward+backward on
-CUDA (the torch path: the compiled kernels are CPU-only), its answer and q-gradient against the
-CPU solve of the same batch (they must agree to 1e-9 in float64, 1e-4 in float32), and the median
-wall time (torch.cuda.synchronize around each call); beside it qpax (jax.jit(jax.vmap(...)) on the
-GPU) when jax sees a GPU. Meant to finish in well under 5 minutes on one H100; the lander fleet
-of 100,000 vehicles is not part of it yet.
+the device (on CUDA the torch path: the compiled kernels are CPU-only), its answer and
+q-gradient against the CPU solve of the first 256 members (they must agree to 1e-9 in float64,
+1e-4 in float32), and the median wall time (torch.cuda.synchronize around each call); with
+--qpax, beside it qpax (jax.jit(jax.vmap(...)), bench/qp_peer_fns.qpax_) on jax's default
+device (the GPU when jax has CUDA; say which in the output). --dry-run runs everything on the
+CPU with SolverOptions(kernel=False) (the torch path a GPU would take), B = 8, one repetition:
+a check that the script still runs on this tree, not a timing. Meant to finish in well under 5
+minutes on one H100. Not part of it yet: the QP tests on CUDA (tests/qp has no device switch)
+and the lander fleet of 100,000 vehicles. Exit status 1 when a check fails.
 """
 
 from __future__ import annotations
@@ -23,18 +28,35 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import qp_families as fam  # noqa: E402
 
-from e2eqp_cli.qp import SOLVED, solve_qp  # noqa: E402
+from e2eqp_cli.qp import SOLVED, SolverOptions, solve_qp  # noqa: E402
 
 
-def _timed(fn, reps):
+def _timed(fn, reps, dev):
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     ts = []
     for _ in range(reps):
-        torch.cuda.synchronize()
+        sync()
         t = time.perf_counter()
         fn()
-        torch.cuda.synchronize()
+        sync()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts)
+
+
+def _qpax_ms(data, dt, w, reps):
+    """Median fwd+bwd ms of qpax on jax's default device (compile excluded), and that device."""
+    import jax
+    from qp_peer_fns import qpax_
+
+    H, q, G, h, E, b = data
+    f, _ = qpax_("float64" if dt == torch.float64 else "float32")(data, q.shape[0], dt)
+
+    def step():
+        qq = q.to(dt).clone().requires_grad_()
+        (f(qq, h.to(dt), None if b is None else b.to(dt)) * w).sum().backward()
+
+    step()
+    return _timed(step, reps, torch.device("cpu")) * 1e3, str(jax.devices()[0])
 
 
 def main():
@@ -42,14 +64,19 @@ def main():
     ap.add_argument("--batches", type=int, nargs="+", default=[1024, 16384])
     ap.add_argument("--families", nargs="+", default=list(fam.FAMILIES))
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--qpax", action="store_true", help="time qpax beside it (jax's default device)")
+    ap.add_argument("--dry-run", action="store_true", help="on the CPU (torch path), B = 8, 1 rep")
     args = ap.parse_args()
-    if not torch.cuda.is_available():
-        print("no CUDA device: nothing to do")
+    if args.dry_run:
+        dev, opts, args.batches, args.reps = torch.device("cpu"), SolverOptions(kernel=False), [8], 1
+    elif not torch.cuda.is_available():
+        print("no CUDA device: nothing to do (--dry-run runs the script on the CPU)")
         return 1
-    dev = torch.device("cuda")
-    print(f"device {torch.cuda.get_device_name(0)}, torch {torch.__version__}")
-    print("| family | B | dtype | fwd+bwd ms | max z diff vs CPU | max grad diff vs CPU | all solved |")
-    print("|---|---|---|---|---|---|---|")
+    else:
+        dev, opts = torch.device("cuda"), None
+    print(f"device {torch.cuda.get_device_name(0) if dev.type == 'cuda' else 'cpu (dry run)'}, torch {torch.__version__}")
+    print("| family | B | dtype | fwd+bwd ms | max z diff vs CPU | max grad diff vs CPU | all solved | qpax ms (device) |")
+    print("|---|---|---|---|---|---|---|---|")
     failures = 0
     for M in args.batches:
         for name in args.families:
@@ -59,25 +86,30 @@ def main():
             for dt, tol in ((torch.float64, 1e-9), (torch.float32, 1e-4)):
                 H, q, G, h, E, b = (None if x is None else x.to(dt) for x in data)
                 w = torch.randn(q.shape, dtype=dt, generator=torch.Generator().manual_seed(1))
-                qc = q[:256].clone().requires_grad_()
-                zc = solve_qp(H, qc, G, h[:256], E, None if b is None else b[:256])
-                (zc * w[:256]).sum().backward()
+                k = min(M, 256)
+                qc = q[:k].clone().requires_grad_()
+                zc = solve_qp(H, qc, G, h[:k], E, None if b is None else b[:k])
+                (zc * w[:k]).sum().backward()
                 g = lambda x: None if x is None else x.to(dev)
                 Hg, Gg, Eg, hg, bg, wg = g(H), g(G), g(E), g(h), g(b), g(w)
                 out = {}
 
                 def step():
-                    qg = q.to(dev).requires_grad_()
-                    z, info = solve_qp(Hg, qg, Gg, hg, Eg, bg, return_info=True)
+                    qg = q.detach().to(dev).clone().requires_grad_()  # a fresh leaf (on the CPU .to is a no-op)
+                    z, info = solve_qp(Hg, qg, Gg, hg, Eg, bg, return_info=True, options=opts)
                     (z * wg).sum().backward()
                     out.update(z=z.detach(), g=qg.grad, ok=bool((info.status == SOLVED).all()))
 
                 step()
-                t = _timed(step, args.reps)
-                dz = float((out["z"][:256].cpu() - zc.detach()).abs().max())
-                dg = float((out["g"][:256].cpu() - qc.grad).abs().max())
+                t = _timed(step, args.reps, dev)
+                dz = float((out["z"][:k].cpu() - zc.detach()).abs().max())
+                dg = float((out["g"][:k].cpu() - qc.grad).abs().max())
                 failures += (dz > tol) + (dg > tol * 10)
-                print(f"| {name} | {M} | {str(dt)[6:]} | {t * 1e3:.2f} | {dz:.1e} | {dg:.1e} | {out['ok']} |", flush=True)
+                qx = "–"
+                if args.qpax:
+                    ms, where = _qpax_ms(data, dt, w, args.reps)
+                    qx = f"{ms:.2f} ({where})"
+                print(f"| {name} | {M} | {str(dt)[6:]} | {t * 1e3:.2f} | {dz:.1e} | {dg:.1e} | {out['ok']} | {qx} |", flush=True)
     return 1 if failures else 0
 
 
