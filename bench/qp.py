@@ -385,6 +385,7 @@ def peers_main(argv):
     ap.add_argument("--slow", type=float, default=2.0, help="a peer whose first call takes > this (s) ...")
     ap.add_argument("--slow-reps", type=int, default=3, help="... joins only this many repetitions")
     ap.add_argument("--slow-max-batch", type=int, default=128, help="qpth, cvxpylayers: only at B <= this")
+    ap.add_argument("--verbose", action="store_true", help="every timed call on stderr (to find a hang)")
     ap.add_argument("--out", help="write the summary here (Markdown) and its rows next to it (.json)")
     ap.add_argument("--training-step", action="store_true",
                     help="also the training step of the state-bounded MPC (bench/train_step_peers.py, chain_hard)")

@@ -13,18 +13,23 @@ only q, h, b per call. Rows:
 - qpax / qpax-f32: jax.jit(jax.vmap(qpax.solve_qp_primal)) in float64 (solver_tol 1e-8) and
   float32 (solver_tol 1e-5), its default relaxed backward (target_kappa 1e-3); the inputs of
   qpax-f32 are cast to float32 and its answers back, so its errors are float32's; both
-  programs (forward, value-and-grad) are compiled at construction, reported apart as a note;
+  programs (forward, value-and-grad) are compiled ahead of time for the batch's shapes at
+  construction (jit(...).lower(shapes).compile(), no solve), reported apart as a note;
 - proxsuite: proxsuite.torch.qplayer.QPFunction(eps=1e-9, maxIter=1000), serial;
 - proxsuite-omp2: the same proxsuite dense solver, same settings (eps 1e-9, default_rho 5e-5,
   max_iter 1000, max_iter_in 100, backward eps 1e-4, ρ, μ 1e-6), through
   proxsuite.proxqp.dense.BatchQP + solve_in_parallel / solve_backward_in_parallel with
   num_threads = 2. (QPFunction(omp_parallel=True) would use os.cpu_count() // 2 = 1 thread on
   this 2-core machine, and it sets a module-level flag that turns every other QPFunction of the
-  process parallel too; so this row drives the batch API itself);
+  process parallel too; so this row drives the batch API itself). solve_in_parallel leaves the
+  process's OpenMP thread count at 2 (torch.get_num_threads() reads 2 afterwards, so every
+  later 1-thread row would run torch/LAPACK on 2 threads): the row restores torch's count after
+  each call;
 - qpth: PDIPM_BATCHED, eps 1e-12, maxIter 50;
 - cvxpylayers / cvxpylayers-moreau: cvxpylayers.torch.CvxpyLayer on min ½‖Lᵀz‖² + qᵀz,
   G z ≤ h, E z = b with q, h, b as parameters (H = LLᵀ fixed: DPP), the default backend
-  (diffcp) and solver="MOREAU" (the Moreau backend that `cvxpylayers[moreau]` installs).
+  (diffcp, with n_jobs_forward = 1: its default -1 runs a thread pool over all cores; cvxpylayers
+  does not pass n_jobs_backward on, so its backward keeps diffcp's pool: see the cpu/wall column) and solver="MOREAU" (the Moreau backend that `cvxpylayers[moreau]` installs).
 """
 
 from __future__ import annotations
@@ -94,9 +99,15 @@ def qpax_(precision):
             return qpax.solve_qp_primal(Hj, q, Ej, b, Gj, h, solver_tol=tol)
 
         batched = jax.vmap(one)
-        fwd = jax.jit(batched)
-        vg = jax.jit(jax.value_and_grad(lambda q, h, b, w: jnp.sum(batched(q, h, b) * w), argnums=(0, 1, 2)))
+        vg_ = jax.value_and_grad(lambda q, h, b, w: jnp.sum(batched(q, h, b) * w), argnums=(0, 1, 2))
         to_j = lambda x: jnp.asarray(x.detach().double().numpy(), dtype=jd)
+        # compile both programs ahead of time for the batch's shapes (reported apart); lowering
+        # on shapes alone, without a solve: a warm-up solve on made-up data can stall qpax
+        t = time.perf_counter()
+        sd = lambda k: jax.ShapeDtypeStruct((M, k), jd)
+        fwd = jax.jit(batched).lower(sd(n), sd(G.shape[0]), sd(Ej.shape[0])).compile()
+        vg = jax.jit(vg_).lower(sd(n), sd(G.shape[0]), sd(Ej.shape[0]), sd(n)).compile()
+        t_compile = time.perf_counter() - t
 
         class QpaxFn(torch.autograd.Function):
             @staticmethod
@@ -114,11 +125,7 @@ def qpax_(precision):
             bb = torch.zeros(q.shape[0], 0, dtype=q.dtype) if b is None else b
             return QpaxFn.apply(q, h, bb)
 
-        t = time.perf_counter()  # compile both programs once here (reported apart)
-        a = [jnp.zeros((M, n), dtype=jd), jnp.ones((M, G.shape[0]), dtype=jd), jnp.zeros((M, Ej.shape[0]), dtype=jd)]
-        jax.block_until_ready(fwd(*a))
-        jax.block_until_ready(vg(*a, jnp.ones((M, n), dtype=jd)))
-        return f, f"{precision}, compile {time.perf_counter() - t:.1f} s"
+        return f, f"{precision}, compile {t_compile:.1f} s"
 
     return build
 
@@ -166,7 +173,9 @@ def proxsuite_omp(threads):
                     st.max_iter, st.max_iter_in, st.eps_abs = 1000, 100, 1e-9
                     st.default_rho = st.refactor_rho_threshold = 5e-5
                     qp.init(H=Hn, g=qs[i], A=En, b=None if bs is None else bs[i], C=Gn, l=lo, u=hs[i], rho=5e-5)
+                keep = torch.get_num_threads()
                 dense.solve_in_parallel(num_threads=threads, qps=batch)
+                torch.set_num_threads(keep)  # it leaves the OpenMP runtime (torch's too) at `threads`
                 ctx.batch, ctx.has_b = batch, b is not None
                 return torch.as_tensor(np.stack([batch.get(i).results.x for i in range(qs.shape[0])])).to(q.dtype)
 
@@ -177,8 +186,10 @@ def proxsuite_omp(threads):
                 g = gz.detach().double().numpy()
                 for i in range(k):
                     lds.append(np.concatenate([g[i], np.zeros(p + m)]))
+                keep = torch.get_num_threads()
                 dense.solve_backward_in_parallel(num_threads=threads, qps=batch, loss_derivatives=lds,
                                                  eps=1e-4, rho_backward=1e-6, mu_backward=1e-6)
+                torch.set_num_threads(keep)
                 bd = [batch.get(i).model.backward_data for i in range(k)]
                 t = lambda name: torch.as_tensor(np.stack([getattr(d, name) for d in bd])).to(gz.dtype)
                 return t("dL_dg"), t("dL_du"), (t("dL_db") if ctx.has_b else None)
@@ -224,7 +235,8 @@ def cvxpylayers_(solver):
             cons.append(E.numpy() @ x == bp)
             params.append(bp)
         prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(L.T @ x) + qp_ @ x), cons)
-        layer = CvxpyLayer(prob, parameters=params, variables=[x], solver=solver)
+        one = {"n_jobs_forward": 1} if solver is None else {}  # diffcp: its forward on 1 thread
+        layer = CvxpyLayer(prob, parameters=params, variables=[x], solver=solver, solver_args=one)
 
         def f(q, h, b):
             args = [_f64(q), _f64(h)] + ([_f64(b)] if b is not None else [])

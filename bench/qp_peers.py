@@ -31,12 +31,16 @@ import time
 
 SLOW_PEERS = ("qpth", "cvxpylayers", "cvxpylayers-moreau")
 PROBE = 8
+RUN = {"threads": 1, "verbose": False, "label": ""}  # the run's thread count; progress lines
 PROBE_PEERS = SLOW_PEERS + ("qpax", "qpax-f32")
 
 
 def set_threads(n: int):
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(n)
     os.environ["RAYON_NUM_THREADS"] = str(n)
+    # idle OpenMP workers sleep instead of spinning: with spinning workers, qpax's XLA program
+    # was seen to stall for minutes after e2eqp/proxsuite calls in the same process (random QP)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ["NUMBA_NUM_THREADS"] = os.environ.get("NUMBA_NUM_THREADS", str(max(n, 2)))
     os.environ["XLA_FLAGS"] = (f"--xla_cpu_multi_thread_eigen={'true' if n > 1 else 'false'} "
                                f"intra_op_parallelism_threads={n}")
@@ -61,7 +65,11 @@ def _call(f, q, h, b, w, backward):
     else:
         with torch.no_grad():
             z = f(q, h, b)
-    return time.perf_counter() - t, time.process_time() - c, z.detach(), (q, h, b)
+    el, cpu = time.perf_counter() - t, time.process_time() - c
+    torch.set_num_threads(RUN["threads"])  # a peer may leave the process's thread count changed
+    if RUN["verbose"]:
+        print(f"    {RUN['label']}: {'fwd+bwd' if backward else 'fwd'} {el:.3f} s", file=sys.stderr, flush=True)
+    return el, cpu, z.detach(), (q, h, b)
 
 
 def _probe(ctor, data, dtype, w, guard_s):
@@ -112,6 +120,7 @@ def _build(name, M, data, dtype, w, args, guard):
     H, q, G, h, E, b = data
     qd, hd, bd, wd = q.to(dtype), h.to(dtype), None if b is None else b.to(dtype), w.to(dtype)
     for lbl in args.solvers:
+        RUN["label"] = f"{name} B={M} {lbl}"
         why = guard.skip_reason(name, lbl, M, PEERS[lbl], data, dtype, wd)
         if why is None:
             try:
@@ -150,6 +159,7 @@ def run_family(name, M, args, guard, dtype):
         for lbl, (f, reps) in peers.items():
             if rep >= reps:
                 continue
+            RUN["label"] = f"{name} B={M} {lbl} rep {rep}"
             tf, _, z, _ = _call(f, qd, hd, bd, wd, backward=False)
             tb, cb, _, (qq, hh, bb) = _call(f, qd, hd, bd, wd, backward=True)
             for lst, v in zip(times[lbl], (tf, tb, cb)):
@@ -180,6 +190,7 @@ def run(args):
     import torch
 
     torch.set_num_threads(args.threads)
+    RUN.update(threads=args.threads, verbose=args.verbose)
     dtype = getattr(torch, args.dtype)
     args.sizes = {"n": args.n, "m": args.m, "p": args.p, "proj_n": args.proj_n} | (
         {"di_N": args.horizon, "sparse_N": args.horizon, "chain_N": args.horizon} if args.horizon else {})
@@ -197,6 +208,9 @@ def run(args):
             rows += r
             print(qp_report.family_table(r), flush=True)
             print(f"(part took {parts[-1][1]:.0f} s)", flush=True)
+            if args.out:  # after every part, so a run stopped by a timeout leaves what it measured
+                qp_report.write(args.out, qp_report.summary(rows, args.solvers, None, qp_report.meta(args, sizes, parts)),
+                                rows, None, qp_report.meta(args, sizes, parts))
     train = None
     if args.training_step:
         import train_step_peers
