@@ -369,8 +369,7 @@ def peers_main(argv):
     ap.add_argument("--peers", action="store_true")
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 1024])
     ap.add_argument("--families", nargs="+", default=list(fam.FAMILIES), choices=fam.FAMILIES)
-    ap.add_argument("--solvers", nargs="+", default=list(PEERS), choices=list(PEERS),
-                    help="rows (e2eqp first: the ratios are taken against it)")
+    ap.add_argument("--solvers", nargs="+", default=list(PEERS), choices=list(PEERS), help="rows (e2eqp always)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
@@ -382,21 +381,18 @@ def peers_main(argv):
     ap.add_argument("--proj-n", type=int, help=f"projection: n (default {fam.DEFAULT_SIZES['proj_n']})")
     ap.add_argument("--horizon", type=int, help="every MPC family's horizon N (default: di 20, sparse 30, chain 20)")
     ap.add_argument("--guard", type=float, default=10.0, help="skip a peer whose fwd+bwd call takes > this (s)")
-    ap.add_argument("--slow", type=float, default=2.0, help="a peer whose first call takes > this (s) ...")
-    ap.add_argument("--slow-reps", type=int, default=3, help="... joins only this many repetitions")
+    ap.add_argument("--slow", type=float, default=2.0, help="a peer whose first call takes > this (s) joins ...")
+    ap.add_argument("--slow-reps", type=int, default=3, help="... only this many repetitions")
     ap.add_argument("--slow-max-batch", type=int, default=128, help="qpth, cvxpylayers: only at B <= this")
     ap.add_argument("--verbose", action="store_true", help="every timed call on stderr (to find a hang)")
     ap.add_argument("--out", help="write the summary here (Markdown) and its rows next to it (.json)")
-    ap.add_argument("--training-step", action="store_true",
-                    help="also the training step of the state-bounded MPC (bench/train_step_peers.py, chain_hard)")
-    ap.add_argument("--train-M", type=int, default=128)
-    ap.add_argument("--train-T", type=int, default=100)
-    ap.add_argument("--train-reps", type=int, default=5)
+    ap.add_argument("--training-step", action="store_true", help="also bench/train_step_peers.py on chain_hard")
+    for k, v in (("M", 128), ("T", 100), ("reps", 5)):  # the training step's size and repetitions
+        ap.add_argument(f"--train-{k}", type=int, default=v)
     args = ap.parse_args(argv)
     if args.solvers[0] != "e2eqp":
         args.solvers = ["e2eqp"] + [s for s in args.solvers if s != "e2eqp"]
     import qp_peers
-
     qp_peers.run(args)
 
 

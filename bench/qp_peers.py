@@ -168,7 +168,7 @@ def run_family(name, M, args, guard, dtype):
                 g = [qq.grad[:K], hh.grad[:K]] + ([bb.grad[:K]] if bb is not None else [])
                 gr = [gqr, ghr] + ([gbr] if bb is not None else [])
                 errs[lbl] = (_rel(z[:K], zr), max(_rel(a, c) for a, c in zip(g, gr)))
-    for lbl, (tfs, tbs, _) in times.items():  # the guard's per-member cost: the median call
+    for lbl, (_, tbs, _) in times.items():  # the guard's per-member cost: the median call
         guard.per_member[(name, lbl)] = (statistics.median(tbs) / M, M)
     dims = {"n": q.shape[1], "m": G.shape[0], "p": 0 if E is None else E.shape[0], "frac_active": frac}
     rows = []
