@@ -1,12 +1,18 @@
 """The general-constraint path in compiled code: a dual active-set method per member (`_dual_kernel`).
 
 Taken for CPU batches whose H, G and E are all shared (2-D) and H positive definite (the rollout
-case: G(θ)z ≤ h(θ, x) with a θ-dependent but batch-shared G), float64 or float32. H is factored
-once per call (in float64, memoized on the values of H, G, E), C = [G; E]L⁻ᵀ is formed once, and
-each member runs the dual method of `_dual_kernel` from the warm start or from the unconstrained
-minimizer. Its answer is verified exactly like the torch path's (primal and dual feasibility,
-relative KKT residuals, the signs of λ); members it does not verify, or flags as infeasible or
+case: G(θ)z ≤ h(θ, x) with a θ-dependent but batch-shared G), float64 or float32. Once per call
+(memoized on the values of H, G, E): H is factored, a shared well-conditioned E is eliminated
+(the members then work in n − p variables and never add the p equality rows), and the rows
+C = G T of the reduced problem are formed (`_Factor`). Each member runs the dual method of
+`_dual_kernel` from the warm start or from the unconstrained minimizer, and is verified in the
+same kernel call (`_dual_batch`: primal and dual feasibility, relative KKT residuals, as the
+torch path's `solver.residuals`); members it does not verify, or flags as infeasible or
 degenerate, go to the torch path (`layer._general`), which keeps the per-member statuses.
+
+float32: the kernel always computes in float64 (the float32 data are upcast exactly) and the
+answer is rounded to float32, so its accuracy is the float32 rounding of a float64 solve (z and
+gradients to a few float32 ulps); a float32 kernel lost too many members to verification.
 
 The backward pass reuses each member's final QR factors: no refactorization.
 """
@@ -19,49 +25,75 @@ import numpy as np
 import torch
 
 from e2eqp_cli.qp import _dual_adjoint as KA
+from e2eqp_cli.qp import _dual_batch as KB
 from e2eqp_cli.qp import _dual_kernel as K
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint, PathResult
-from e2eqp_cli.qp.solver import MAX_ITER, SOLVED, residuals
+from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
 
-_NP = {torch.float64: np.float64, torch.float32: np.float32}
+_DTYPES = (torch.float64, torch.float32)
 _READY: dict = {}
+ELIM_COND = 1e6  # cond(E L⁻ᵀ) up to which the equalities are eliminated once per call
 
 
-def ready(dtype) -> bool:
-    """Compile (or load from numba's cache) the kernels for this numpy dtype; False when that
-    fails (the torch path is used instead)."""
-    key = np.dtype(dtype).name
-    if key not in _READY:
+def ready() -> bool:
+    """Compile (or load from numba's cache) the kernels; False when that fails (the torch path
+    is used instead)."""
+    if "f64" not in _READY:
         try:
-            _READY[key] = _smoke(np.dtype(dtype))
+            _READY["f64"] = _smoke()
         except Exception as e:  # pragma: no cover - a broken numba install
             import warnings
 
             warnings.warn(f"e2eqp: the compiled dual active-set kernel is unavailable "
                           f"({type(e).__name__}: {e}); using the torch path", RuntimeWarning, stacklevel=3)
-            _READY[key] = False
-    return _READY[key]
+            _READY["f64"] = False
+    return _READY["f64"]
 
 
 class _Factor:
-    """L⁻¹ of a shared PD H and C = [G; E]L⁻ᵀ with its row norms (numpy, the call's dtype)."""
+    """The batch-shared part of the compiled dual path, in float64 (see `_dual_kernel`).
 
-    def __init__(self, H, G, E, np_dtype):
-        H64 = H.detach().double()
+    H = LLᵀ; with E shared and well conditioned, the equalities are eliminated: E L⁻ᵀ = ReᵀQ₁ᵀ
+    (QR of its transpose, [Q₁ Q₂] orthogonal), z = P b + T w with T = L⁻ᵀQ₂ (n × r, r = n − p),
+    P = L⁻ᵀQ₁Re⁻ᵀ, S = (Reᵀ Re)⁻¹; the kernel's rows are C = G T (m × r) and h' = h − (GP) b. A
+    rank-deficient or ill-conditioned E is kept as rows of C instead (T = L⁻ᵀ, the kernel adds
+    them first and flags a dependent one degenerate). `tuple` is what the kernels take."""
+
+    def __init__(self, H, G, E, elim_cond: float = ELIM_COND):
+        f64 = torch.float64
+        H64 = H.detach().to(f64)
         L, info = torch.linalg.cholesky_ex(H64)
         self.ok = int(info) == 0
         if not self.ok:
             return
         n = H.shape[0]
-        Linv = torch.linalg.solve_triangular(L, torch.eye(n, dtype=torch.float64), upper=False)
-        rows = [x.detach().double() for x in (G, E) if x is not None]
-        A = torch.cat(rows) if rows else torch.zeros(0, n, dtype=torch.float64)
-        Ct = A @ Linv.T
-        self.Linv = np.ascontiguousarray(Linv.numpy().astype(np_dtype))
-        self.Ct = np.ascontiguousarray(Ct.numpy().astype(np_dtype))
-        self.cn = np.maximum(np.linalg.norm(Ct.numpy(), axis=1), 1e-300).astype(np_dtype)
+        Linv = torch.linalg.solve_triangular(L, torch.eye(n, dtype=f64), upper=False)
+        G64 = G.detach().to(f64) if G is not None else torch.zeros(0, n, dtype=f64)
+        E64 = E.detach().to(f64) if E is not None else torch.zeros(0, n, dtype=f64)
+        m, p = G64.shape[0], E64.shape[0]
+        T = Linv.T
+        P, S = torch.zeros(n, 0, dtype=f64), torch.zeros(0, 0, dtype=f64)
+        self.pe, self.pk = 0, p
+        if p:
+            CE = E64 @ Linv.T
+            sv = torch.linalg.svdvals(CE)
+            if float(sv[-1]) > float(sv[0]) / elim_cond:
+                Qe, Re = torch.linalg.qr(CE.T, mode="complete")
+                Re = Re[:p]
+                ReiT = torch.linalg.solve_triangular(Re.T, torch.eye(p, dtype=f64), upper=False)
+                T = Linv.T @ Qe[:, p:]
+                P = Linv.T @ Qe[:, :p] @ ReiT
+                S = ReiT.T @ ReiT
+                self.pe, self.pk = p, 0
+        rows = torch.cat([G64, E64[:self.pk]])
+        Ct = rows @ T
+        GP = G64 @ P
+        c = lambda x: np.ascontiguousarray(x.numpy())
+        self.n, self.r, self.m, self.p = n, T.shape[1], m, p
+        self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T))
+        self.cn = np.maximum(np.linalg.norm(self.tuple[7], axis=1), 1e-300) if Ct.shape[0] else np.ones(0)
 
 
 class _Cache:
@@ -70,16 +102,16 @@ class _Cache:
     def __init__(self):
         self.key, self.value = None, None
 
-    def get(self, H, G, E, np_dtype):
+    def get(self, H, G, E):
         xs = tuple(None if x is None else x.detach() for x in (H, G, E))
         k = self.key
-        if k is not None and k[3] == np_dtype and all(
+        if k is not None and all(
                 (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape
                                               and a.dtype == b.dtype and torch.equal(a, b))
-                for a, b in zip(xs, k[:3])):
+                for a, b in zip(xs, k)):
             return self.value
-        self.value = _Factor(H, G, E, np_dtype)
-        self.key = tuple(None if x is None else x.clone() for x in xs) + (np_dtype,)
+        self.value = _Factor(H, G, E)
+        self.key = tuple(None if x is None else x.clone() for x in xs)
         return self.value
 
 
@@ -88,38 +120,47 @@ _CACHE = _Cache()
 
 def applies(d: QPData, enabled: bool = True) -> bool:
     """Whether this batch can take the compiled dual path (before factoring H)."""
-    if not (enabled and _kernel.HAVE_NUMBA) or d.q.device.type != "cpu" or d.q.dtype not in _NP:
+    if not (enabled and _kernel.HAVE_NUMBA) or d.q.device.type != "cpu" or d.q.dtype not in _DTYPES:
         return False
     if d.H.dim() != 2 or (d.G is not None and d.G.dim() != 2) or (d.E is not None and d.E.dim() != 2):
         return False
     if d.G is None and d.E is None:
         return False
-    return d.p <= d.n and ready(_NP[d.q.dtype])
+    return d.p <= d.n and ready()
+
+
+def _np64(x, M, k):
+    """(M, k) float64 contiguous numpy of a per-member (M, k) or shared (k,) tensor (or zeros)."""
+    if x is None:
+        return np.zeros((M, 0))
+    x = x.detach().to(torch.float64)
+    return np.ascontiguousarray((x.expand(M, k) if x.dim() == 1 else x).numpy())
 
 
 class DualFactor:
     """Per-member QR factors of the final active sets (from the kernel), for the backward pass."""
 
-    def __init__(self, f: _Factor, m, p, Qs, Rs, acts, sgns, kk, eps):
-        self.f, self.m, self.p = f, m, p
-        self.Qs, self.Rs, self.acts, self.sgns, self.kk, self.eps = Qs, Rs, acts, sgns, kk, eps
+    def __init__(self, f: _Factor, Qs, Rs, acts, kk, dtype):
+        self.f, self.Qs, self.Rs, self.acts, self.kk, self.dtype = f, Qs, Rs, acts, kk, dtype
 
     def adjoint(self, gz, active, threads=1):
         """[u; v] = K_A⁻¹[gz; 0] with A the final set plus the rows of `active` (M, m) not in it
         (weakly active rows; added to the factors when independent of it)."""
         M, n = gz.shape
-        g = np.ascontiguousarray(gz.detach().numpy())
-        u = np.empty((M, n), dtype=g.dtype)
-        v = np.empty((M, self.m + self.p), dtype=g.dtype)
-        extra = np.ascontiguousarray(active.numpy()) if self.m else np.zeros((M, 0), dtype=np.bool_)
         f = self.f
-        args = (f.Ct, f.cn, self.m, f.Linv, self.Qs, self.Rs, self.acts, self.sgns, self.kk, extra,
-                g, u, v, self.eps)
+        g = _np64(gz, M, n)
+        u = np.empty((M, n))
+        v = np.empty((M, f.m + f.p))
+        extra = np.ascontiguousarray(active.numpy()) if f.m else np.zeros((M, 0), dtype=np.bool_)
+        args = (f.tuple, f.cn, f.m, f.pe, self.Qs, self.Rs, self.acts, self.kk, extra, g, u, v, _EPS)
         if threads > 1 and M >= 2 * threads:
             KA.adjoint_parallel(*args, threads)
         else:
             KA.adjoint(*args)
-        return torch.from_numpy(u), torch.from_numpy(v)
+        return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
+
+
+_EPS = float(np.finfo(np.float64).eps)
 
 
 class DualResult(NamedTuple):
@@ -138,50 +179,42 @@ class DualResult(NamedTuple):
 
 def factor_for(d: QPData):
     """The (memoized) factor of the batch's shared H, G, E, or None when H is not positive definite."""
-    f = _CACHE.get(d.H, d.G, d.E, _NP[d.q.dtype])
+    f = _CACHE.get(d.H, d.G, d.E)
     return f if f.ok else None
 
 
 def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
     """Every member through the compiled dual method from the factor `f` (see `factor_for`)."""
-    npd = _NP[d.q.dtype]
-    M, n, m, p = d.M, d.n, d.m, d.p
-    q = np.ascontiguousarray(d.q.detach().numpy())
-    parts = [x.detach() for x in (d.h, d.b) if x is not None]
-    hh = np.ascontiguousarray(torch.cat(parts, 1).numpy() if len(parts) > 1 else parts[0].contiguous().numpy())
+    return _run(d, f, warm, tol, max_steps, threads)
+
+
+def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
+    M, n, m, p, r = d.M, d.n, d.m, d.p, f.r
+    q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
     use_warm = warm is not None and m > 0
     wn = np.ascontiguousarray(warm.numpy()) if use_warm else np.zeros((1, 1), dtype=np.bool_)
-    Qs = np.empty((M, n, n), dtype=npd)
-    Rs = np.empty((M, n, n), dtype=npd)
-    acts = np.zeros((M, n), dtype=np.int64)
-    sgns = np.zeros((M, n), dtype=npd)
-    kk = np.zeros(M, dtype=np.int64)
-    z = np.empty((M, n), dtype=npd)
-    lam = np.empty((M, m + p), dtype=npd)
-    status = np.empty(M, dtype=np.int64)
-    steps = np.empty(M, dtype=np.int64)
-    eps = float(np.finfo(npd).eps)
-    args = (f.Ct, f.cn, m, p, f.Linv, q, hh, wn, use_warm, max_steps, eps, Qs, Rs, acts, sgns, kk,
-            z, lam, status, steps)
+    Qs, Rs = np.empty((M, r, r)), np.empty((M, r, r))
+    acts = np.empty((M, max(r, 1)), dtype=np.int64)
+    kk, status, steps = (np.empty(M, dtype=np.int64) for _ in range(3))
+    z, lam = np.empty((M, n)), np.empty((M, m + p))
+    pres, dres = np.empty(M), np.empty(M)
+    active = np.empty((M, m), dtype=np.bool_)
+    round32 = d.q.dtype == torch.float32
+    args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
+            Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
     if threads > 1 and M >= 2 * threads:
-        K.solve_parallel(*args, threads)
+        KB.solve_parallel(*args, threads)
     else:
-        K.solve(*args)
-    zt, lt = torch.from_numpy(z), torch.from_numpy(lam)
-    lam_t, nu_t = lt[:, :m], lt[:, m:]
+        KB.solve(*args)
+    dt = d.q.dtype
+    zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)
-    pres, dres = residuals(d, zt, lam_t, nu_t)
-    ok = (st == K.OK) & (pres <= tol) & (dres <= tol) & torch.isfinite(zt).all(-1)
-    active = torch.zeros(M, m, dtype=torch.bool)
-    if m:
-        held = torch.from_numpy(acts)
-        slot = torch.arange(n).expand(M, n) < torch.from_numpy(kk).unsqueeze(1)
-        rows = torch.where(slot & (held < m), held, m)  # m: a dummy column
-        active = torch.zeros(M, m + 1, dtype=torch.bool).scatter_(1, rows, True)[:, :m]
-        active = active | ((zt @ d.G.detach().T - d.h) >= -10 * tol * (1 + d.h.abs()))
-    fac = DualFactor(f, m, p, Qs, Rs, acts, sgns, kk, eps)
+    pr, dr = torch.from_numpy(pres).to(dt), torch.from_numpy(dres).to(dt)
+    ok = (st == K.OK) & (pr <= tol) & (dr <= tol) & torch.isfinite(zt).all(-1)
+    fac = DualFactor(f, Qs, Rs, acts, kk, dt)
     # iterations as the other paths count them: the solve on the first set, then one per step
-    return DualResult(zt, lam_t, nu_t, active, torch.from_numpy(steps) + 1, ok, st, fac, (pres, dres))
+    return DualResult(zt, lt[:, :m], lt[:, m:], torch.from_numpy(active), torch.from_numpy(steps) + 1,
+                      ok, st, fac, (pr, dr))
 
 
 class DualState(NamedTuple):
@@ -221,25 +254,16 @@ def _steps(d: QPData, opts) -> int:
     return opts.kernel_steps if opts.kernel_steps is not None else 3 * (d.m + d.p) + 20
 
 
-def _smoke(dt) -> bool:
+def _smoke() -> bool:
     """A two-variable QP with one active inequality and one equality, through both kernels."""
     H = torch.tensor([[2.0, 0.0], [0.0, 2.0]], dtype=torch.float64)
     G = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
     E = torch.tensor([[0.0, 1.0]], dtype=torch.float64)
-    f = _Factor(H, G, E, dt)
-    q = np.array([[-4.0, 0.0]], dtype=dt)
-    hh = np.array([[1.0, 0.5]], dtype=dt)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
-    M, n = 1, 2
-    Qs, Rs = np.empty((M, n, n), dtype=dt), np.empty((M, n, n), dtype=dt)
-    acts, sgns, kk = np.zeros((M, n), dtype=np.int64), np.zeros((M, n), dtype=dt), np.zeros(M, dtype=np.int64)
-    z, lam = np.empty((M, n), dtype=dt), np.empty((M, 2), dtype=dt)
-    status, steps = np.empty(M, dtype=np.int64), np.empty(M, dtype=np.int64)
-    w = np.zeros((1, 1), dtype=np.bool_)
-    eps = float(np.finfo(dt).eps)
-    K.solve(f.Ct, f.cn, 1, 1, f.Linv, q, hh, w, False, 50, eps, Qs, Rs, acts, sgns, kk, z, lam, status, steps)
-    u, v = np.empty((M, n), dtype=dt), np.empty((M, 2), dtype=dt)
-    KA.adjoint(f.Ct, f.cn, 1, f.Linv, Qs, Rs, acts, sgns, kk, np.ones((M, 1), dtype=np.bool_),
-              np.ones((M, n), dtype=dt), u, v, eps)
-    good = (status[0] == K.OK and abs(z[0, 0] - 1) < 1e-5 and abs(z[0, 1] - 0.5) < 1e-5
-            and abs(lam[0, 0] - 2) < 1e-4 and abs(lam[0, 1] + 1) < 1e-4 and np.abs(u).max() < 1e-5)
+    d = QPData(H, torch.tensor([[-4.0, 0.0]], dtype=torch.float64), G,
+               torch.tensor([[1.0]], dtype=torch.float64), E, torch.tensor([[0.5]], dtype=torch.float64))
+    r = _run(d, _Factor(H, G, E), None, 1e-9, 50)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
+    u, _ = r.fac.adjoint(torch.ones(1, 2, dtype=torch.float64), r.active)
+    good = (bool(r.ok[0]) and abs(float(r.z[0, 0]) - 1) < 1e-9 and abs(float(r.z[0, 1]) - 0.5) < 1e-9
+            and abs(float(r.lam[0, 0]) - 2) < 1e-8 and abs(float(r.nu[0, 0]) + 1) < 1e-8
+            and float(u.abs().max()) < 1e-9)
     return bool(good)

@@ -160,4 +160,4 @@ def test_float32(monkeypatch):
 
 
 def test_self_check_passes():
-    assert _dual.ready(np.float64) and _dual.ready(np.float32)
+    assert _dual.ready()
