@@ -130,7 +130,8 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     lam = np.empty(max(r, 1))
     w0 = np.empty(r)
     hh = np.empty(max(mk, 1))
-    ws = np.empty((5, big))
+    d, dz, rr, t = np.empty(big), np.empty(big), np.empty(big), np.empty(big)
+    sc = np.empty(big)
     nu = np.empty(p)
     Hz = np.empty(n)
     rd = np.empty(n)
@@ -152,7 +153,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             for j in range(r):
                 w0[j] -= T[i, j] * qi
         st, k, it = _member(Ct, Cc, cn, m, pk, w0, hh, warm[mi if use_warm else 0], use_warm,
-                            max_steps, eps, Q, R, act, y, lam, ws, inact)
+                            max_steps, eps, Q, R, act, y, lam, inact, d, dz, rr, t, sc)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

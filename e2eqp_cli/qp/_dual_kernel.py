@@ -104,15 +104,16 @@ def _drop_col(Q, R, k, j, act, lam, d):
     Givens rotations on rows (i, i+1), applied to Q's columns and to d = Qᵀc; shift act, lam."""
     r = Q.shape[0]
     for col in range(j, k - 1):
-        for i in range(k):
-            R[i, col] = R[i, col + 1]
         act[col], lam[col] = act[col + 1], lam[col + 1]
+    for i in range(k):  # row by row: contiguous
+        for col in range(j, k - 1):
+            R[i, col] = R[i, col + 1]
     for i in range(j, k - 1):
         a, b = R[i, i], R[i + 1, i]
         if b == 0.0:
             continue
-        h = math.sqrt(a * a + b * b)
-        c, s = a / h, b / h
+        hi = 1.0 / math.sqrt(a * a + b * b)
+        c, s = a * hi, b * hi
         for col in range(i, k - 1):
             ra, rb = R[i, col], R[i + 1, col]
             R[i, col] = c * ra + s * rb
@@ -127,34 +128,34 @@ def _drop_col(Q, R, k, j, act, lam, d):
 
 
 @_njit
-def _qt(Q, c, d):
-    """d ← Qᵀc."""
+def _qt(Q, C, row, d):
+    """d ← Qᵀc with c = C[row] (indexed in place: a row view would cost a reference count)."""
     r = Q.shape[0]
     for j in range(r):
         s = 0.0
         for i in range(r):
-            s += Q[j, i] * c[i]
+            s += Q[j, i] * C[row, i]
         d[j] = s
 
 
 @_njit
 def _rsolve(R, k, x):
-    """x[:k] ← R⁻¹x[:k] (upper triangular)."""
+    """x[:k] ← R⁻¹x[:k] (upper triangular; by columns: no short reductions)."""
     for i in range(k - 1, -1, -1):
-        s = x[i]
-        for j in range(i + 1, k):
-            s -= R[i, j] * x[j]
-        x[i] = s / R[i, i]
+        xi = x[i] / R[i, i]
+        x[i] = xi
+        for j in range(i):
+            x[j] -= R[j, i] * xi
 
 
 @_njit
 def _rtsolve(R, k, x):
-    """x[:k] ← R⁻ᵀx[:k]."""
+    """x[:k] ← R⁻ᵀx[:k] (by rows of R)."""
     for i in range(k):
-        s = x[i]
-        for j in range(i):
-            s -= R[j, i] * x[j]
-        x[i] = s / R[i, i]
+        xi = x[i] / R[i, i]
+        x[i] = xi
+        for j in range(i + 1, k):
+            x[j] -= R[i, j] * xi
 
 
 @_njit
@@ -190,9 +191,8 @@ def _most_violated(Cc, cn, hh, y, inact, s, eps):
     for j in range(r):
         yj = y[j]
         ynorm = max(ynorm, abs(yj))
-        col = Cc[j]
         for i in range(m):
-            s[i] += col[i] * yj
+            s[i] += Cc[j, i] * yj
     p = -1
     best = 0.0
     for i in range(m):
@@ -205,11 +205,12 @@ def _most_violated(Cc, cn, hh, y, inact, s, eps):
 
 
 @_njit
-def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act, y, lam, ws, inact):
-    """One member: returns (status, number of active rows k, steps). ws: workspace (5, max(r, m))."""
+def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act, y, lam, inact,
+            d, dz, rr, t, s):
+    """One member: returns (status, number of active rows k, steps). d, dz, rr, t: workspaces (r),
+    s: workspace (m)."""
     r = Ct.shape[1]
     mp = m + pk
-    d, dz, rr, t, s = ws[0], ws[1], ws[2], ws[3], ws[4]
     for i in range(mp):
         inact[i] = False
     for i in range(r):
@@ -228,7 +229,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act
             if i >= m:
                 status = DEGENERATE
             break
-        _qt(Q, Ct[i], d)
+        _qt(Q, Ct, i, d)
         s2 = 0.0
         for j in range(k, r):
             s2 += d[j] * d[j]
@@ -272,8 +273,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act
             if p_ < 0:
                 break
             lam_p = 0.0
-            cp = Ct[p_]
-            _qt(Q, cp, d)
+            _qt(Q, Ct, p_, d)
             while True:
                 if steps >= max_steps:
                     return ITER, k, steps
@@ -293,7 +293,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act
                             t1, jdrop = tq, a
                 sp = -hh[p_]
                 for j in range(r):
-                    sp += cp[j] * y[j]
+                    sp += Ct[p_, j] * y[j]
                 full = s2 > dep * cn[p_] * cn[p_]
                 t2 = sp / s2 if full else np.inf
                 if t2 == np.inf and t1 == np.inf:
