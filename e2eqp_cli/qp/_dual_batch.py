@@ -130,6 +130,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     lam = np.empty(max(r, 1))
     w0 = np.empty(r)
     hh = np.empty(max(mk, 1))
+    ha = np.empty(max(m, 1))
     d, dz, rr, t = np.empty(big), np.empty(big), np.empty(big), np.empty(big)
     sc = np.empty(big)
     nu = np.empty(p)
@@ -139,11 +140,13 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     inact = np.empty(max(mk, 1), dtype=np.bool_)
     for mi in range(lo, hi):
         qm, hm, bm = q[mi], h[mi], b[mi]
-        for i in range(m):
-            v = hm[i]
+        for i in range(m):  # h' = h − (GP)b, and the scale of its rounding
+            v, va = hm[i], abs(hm[i])
             for j in range(pe):
-                v -= GP[i, j] * bm[j]
-            hh[i] = v
+                gb = GP[i, j] * bm[j]
+                v -= gb
+                va += abs(gb)
+            hh[i], ha[i] = v, va
         for i in range(pk):
             hh[m + i] = bm[i]
         for j in range(r):
@@ -152,7 +155,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             qi = qm[i]
             for j in range(r):
                 w0[j] -= T[i, j] * qi
-        st, k, it = _member(Ct, Cc, cn, m, pk, w0, hh, warm[mi if use_warm else 0], use_warm,
+        st, k, it = _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm[mi if use_warm else 0], use_warm,
                             max_steps, eps, Q, R, act, y, lam, inact, d, dz, rr, t, sc)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):

@@ -181,9 +181,10 @@ def _eqp(Q, R, k, act, w0, hh, y, lam, t):
 
 
 @_njit
-def _most_violated(Cc, cn, hh, y, inact, s, eps):
-    """The inequality most violated at y, scaled by |c_i| (−1: none beyond rounding); s ← Cy − h
-    as one column-oriented product (Cc = Cᵀ, (r, m))."""
+def _most_violated(Cc, cn, hh, ha, y, inact, s, eps):
+    """The inequality most violated at y, scaled by |c_i| (−1: none beyond the rounding of
+    c_iᵀy and of h_i, whose scale is ha_i); s ← Cy − h as one column-oriented product (Cc = Cᵀ,
+    (r, m))."""
     r, m = Cc.shape
     for i in range(m):
         s[i] = -hh[i]
@@ -197,7 +198,7 @@ def _most_violated(Cc, cn, hh, y, inact, s, eps):
     best = 0.0
     for i in range(m):
         si = s[i]
-        if not inact[i] and si > 100.0 * eps * (1.0 + abs(hh[i]) + cn[i] * ynorm):
+        if not inact[i] and si > 100.0 * eps * (1.0 + ha[i] + cn[i] * ynorm):
             v = si / cn[i]
             if v > best:
                 best, p = v, i
@@ -205,7 +206,7 @@ def _most_violated(Cc, cn, hh, y, inact, s, eps):
 
 
 @_njit
-def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act, y, lam, inact,
+def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R, act, y, lam, inact,
             d, dz, rr, t, s):
     """One member: returns (status, number of active rows k, steps). d, dz, rr, t: workspaces (r),
     s: workspace (m)."""
@@ -269,7 +270,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act
     # accumulated over many steps) leaves a row violated, the iteration again
     for _round in range(4):
         while True:
-            p_ = _most_violated(Cc, cn, hh, y, inact, s, eps)
+            p_ = _most_violated(Cc, cn, hh, ha, y, inact, s, eps)
             if p_ < 0:
                 break
             lam_p = 0.0
@@ -326,6 +327,6 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, warm, use_warm, max_steps, eps, Q, R, act
                 k -= 1
         if k:
             _eqp(Q, R, k, act, w0, hh, y, lam, t)
-        if _most_violated(Cc, cn, hh, y, inact, s, eps) < 0:
+        if _most_violated(Cc, cn, hh, ha, y, inact, s, eps) < 0:
             break
     return status, k, steps
