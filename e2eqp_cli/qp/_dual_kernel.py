@@ -63,6 +63,24 @@ def _pjit(f):
 
 
 @_njit
+def _acc_rows(A, lo, hi, coef, out):
+    """out ← out + Σ_{lo ≤ j < hi} coef[j]·A[j] (rows four at a time: out is loaded and stored a
+    quarter as often)."""
+    n = out.shape[0]
+    j = lo
+    while j + 4 <= hi:
+        c0, c1, c2, c3 = coef[j], coef[j + 1], coef[j + 2], coef[j + 3]
+        for i in range(n):
+            out[i] += A[j, i] * c0 + A[j + 1, i] * c1 + A[j + 2, i] * c2 + A[j + 3, i] * c3
+        j += 4
+    while j < hi:
+        cj = coef[j]
+        for i in range(n):
+            out[i] += A[j, i] * cj
+        j += 1
+
+
+@_njit
 def _add_col(Q, R, k, d, w):
     """Append the column whose Qᵀ-image is d to N = Q₁R: one Householder reflection of Q's
     columns k..r−1 (which leaves Q₁ and R untouched) maps d[k:] to (α, 0, …); R[:k+1, k] =
@@ -190,10 +208,8 @@ def _most_violated(Cc, cn, hh, ha, y, inact, s, eps):
         s[i] = -hh[i]
     ynorm = 0.0
     for j in range(r):
-        yj = y[j]
-        ynorm = max(ynorm, abs(yj))
-        for i in range(m):
-            s[i] += Cc[j, i] * yj
+        ynorm = max(ynorm, abs(y[j]))
+    _acc_rows(Cc, 0, r, y, s)
     p = -1
     best = 0.0
     for i in range(m):

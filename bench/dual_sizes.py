@@ -1,0 +1,93 @@
+"""The compiled dual path beyond the bench families: random dense or sparse QPs of other sizes,
+e2eqp against moreau side by side (run by hand, under bench-lock).
+
+    PYTHONPATH=. python bench/dual_sizes.py [--sizes 20,40,4 60,150,10 40,80,0] [--density 1.0]
+        [--batches 256 4096] [--reps 3] [--threads 1]
+
+Each problem is qp_families' random family with the given n, m, p (H, G, E shared; q, h, b per
+member; feasible by construction) and, with --density < 1, G with that fraction of nonzeros.
+fwd+bwd medians (L = Σ wᵢᵀzᵢ, gradients in q, h, b), interleaved, one process; e2eqp's z and
+gradient errors against the exact reference on the first 4 members.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import qp_peers  # noqa: E402
+
+
+def problem(M, n, m, p, density, seed=0):
+    import torch
+
+    f64 = torch.float64
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, n, generator=g, dtype=f64)
+    H = X @ X.T / n + 0.1 * torch.eye(n, dtype=f64)
+    G = torch.randn(m, n, generator=g, dtype=f64)
+    if density < 1:
+        G = G * (torch.rand(m, n, generator=g) < density)
+        G[G.abs().sum(1) == 0, 0] = 1.0
+    E = torch.randn(p, n, generator=g, dtype=f64)
+    z0 = torch.randn(M, n, generator=g, dtype=f64)
+    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g) > 0.3)
+    q = 3 * torch.randn(M, n, generator=g, dtype=f64)
+    return H, q, G, h, (E if p else None), (z0 @ E.T if p else None)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", nargs="+", default=["20,40,4", "60,150,10", "40,80,0"])
+    ap.add_argument("--density", type=float, default=1.0)
+    ap.add_argument("--batches", type=int, nargs="+", default=[256, 4096])
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    qp_peers.set_threads(args.threads)
+    import qp_families as fam
+    import torch
+
+    from e2eqp_cli.qp import solve_qp
+
+    torch.set_num_threads(args.threads)
+    print("| n, m, p | density | B | e2eqp fwd+bwd ms | moreau fwd+bwd ms | moreau/e2eqp | e2eqp z err | e2eqp grad err | path |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for size in args.sizes:
+        n, m, p = (int(x) for x in size.split(","))
+        for M in args.batches:
+            data = problem(M, n, m, p, args.density)
+            H, q, G, h, E, b = data
+            w = torch.randn(M, n, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+            zr, gqr, ghr, gbr, _ = fam.reference(data, 4, w)
+            peers = {"e2eqp": qp_peers._peer_ours(data, M, torch.float64)[0],
+                     "moreau": qp_peers._peer_moreau(data, M, torch.float64)[0]}
+            times = {k: [] for k in peers}
+            errs = None
+            for rep in range(args.reps + 1):
+                for lbl, f in peers.items():
+                    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
+                    bb = None if b is None else b.clone().requires_grad_()
+                    t = time.perf_counter()
+                    z = f(qq, hh, bb)
+                    (z * w).sum().backward()
+                    el = time.perf_counter() - t
+                    if rep:
+                        times[lbl].append(el)
+                    elif lbl == "e2eqp":
+                        g = [qq.grad[:4], hh.grad[:4]] + ([bb.grad[:4]] if bb is not None else [])
+                        gr = [gqr, ghr] + ([gbr] if bb is not None else [])
+                        errs = (qp_peers._rel(z[:4].detach(), zr), max(qp_peers._rel(a, c) for a, c in zip(g, gr)))
+            _, info = solve_qp(H, q, G, h, E, b, return_info=True)
+            fb = 0 if info.fallback is None else int(info.fallback.sum())
+            te, tm = statistics.median(times["e2eqp"]), statistics.median(times["moreau"])
+            print(f"| {n}, {m}, {p} | {args.density} | {M} | {te * 1e3:.2f} | {tm * 1e3:.2f} | {tm / te:.2f} | "
+                  f"{errs[0]:.1e} | {errs[1]:.1e} | {info.path} ({fb} to fallback) |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
