@@ -153,32 +153,14 @@ class DualFactor:
         v = np.empty((M, f.m + f.p))
         extra = np.ascontiguousarray(active.numpy()) if f.m else np.zeros((M, 0), dtype=np.bool_)
         args = (f.tuple, f.cn, f.m, f.pe, self.Qs, self.Rs, self.acts, self.kk, extra, g, u, v, _EPS)
-        _split(KA.adjoint, args, M, threads)
+        if threads > 1 and M >= 2 * threads:
+            KA.adjoint_parallel(*args, threads)
+        else:
+            KA.adjoint(*args)
         return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
 
 
 _EPS = float(np.finfo(np.float64).eps)
-_POOLS: dict = {}
-
-
-def _split(kernel, args, M, threads):
-    """kernel(*args, lo, hi) over the batch, in `threads` contiguous chunks: the first on this
-    thread, the others on a pool of Python threads (the kernels release the GIL). Python threads
-    rather than numba's parallel layer: its OpenMP workers spin after a parallel region and
-    slowed the torch ops between kernel calls up to 100× on a 2-core machine (measured)."""
-    if threads < 2 or M < 2 * threads:
-        kernel(*args, 0, M)
-        return
-    pool = _POOLS.get(threads)
-    if pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = _POOLS[threads] = ThreadPoolExecutor(threads - 1, thread_name_prefix="e2eqp-dual")
-    cut = [(M * c) // threads for c in range(threads + 1)]
-    rest = [pool.submit(kernel, *args, cut[c], cut[c + 1]) for c in range(1, threads)]
-    kernel(*args, cut[0], cut[1])
-    for f in rest:
-        f.result()
 
 
 class DualResult(NamedTuple):
@@ -220,7 +202,10 @@ def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int =
     round32 = d.q.dtype == torch.float32
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
-    _split(KB.solve, args, M, threads)
+    if threads > 1 and M >= 2 * threads:
+        KB.solve_parallel(*args, threads)
+    else:
+        KB.solve(*args)
     dt = d.q.dtype
     zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)

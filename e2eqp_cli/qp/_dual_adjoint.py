@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _njit, _rsolve
+from e2eqp_cli.qp._dual_kernel import _njit, _pjit, _rsolve, prange
 
 
 @_njit
@@ -120,7 +120,14 @@ def _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi
 
 
 @_njit
-def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi):
-    """[u; v] = K_A⁻¹[g; 0] for members lo..hi−1 on their final sets plus the rows `extra` (M, m)
-    (the GIL is released, so threads can split a batch)."""
-    _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi)
+def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps):
+    """[u; v] = K_A⁻¹[g; 0] for every member on its final set plus the rows `extra` (M, m)."""
+    _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, 0, g.shape[0])
+
+
+@_pjit
+def adjoint_parallel(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, chunks):
+    M = g.shape[0]
+    for c in prange(chunks):
+        _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps,
+                       (M * c) // chunks, (M * (c + 1)) // chunks)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _member, _njit
+from e2eqp_cli.qp._dual_kernel import _member, _njit, _pjit, prange
 
 
 @_njit
@@ -177,7 +177,18 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
 
 @_njit
 def solve(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs, acts,
-          kk, z, lam, status, steps, pres, dres, active, lo, hi):
-    """Members lo..hi−1 (outputs in place; the GIL is released, so threads can split a batch)."""
+          kk, z, lam, status, steps, pres, dres, active):
+    """Every member, one thread (outputs in place)."""
     _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs,
-                 acts, kk, z, lam, status, steps, pres, dres, active, lo, hi)
+                 acts, kk, z, lam, status, steps, pres, dres, active, 0, q.shape[0])
+
+
+@_pjit
+def solve_parallel(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
+                   Rs, acts, kk, z, lam, status, steps, pres, dres, active, chunks):
+    """The batch split into `chunks` contiguous pieces, one per numba thread."""
+    M = q.shape[0]
+    for c in prange(chunks):
+        _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
+                     Rs, acts, kk, z, lam, status, steps, pres, dres, active,
+                     (M * c) // chunks, (M * (c + 1)) // chunks)
