@@ -19,7 +19,6 @@ ALLOWED_MODULES: dict[str, str] = {}
 ALLOWED_FUNCTIONS = {
     "e2eqp_cli/qp/_ipm.py:ipm": "one interior-point iteration loop",
     "e2eqp_cli/qp/_bounds.py:bound_pdas": "one primal–dual active-set iteration",
-    "e2eqp_cli/qp/_kernel.py:bound_forward": "one primal–dual active-set iteration (compiled)",
     "e2eqp_cli/qp/_dual_kernel.py:_member": "one numba kernel: the Goldfarb–Idnani iteration of one member",
     "e2eqp_cli/qp/compile.py:compile_qp": "81 lines, at the ~80 limit: the DPP/QP checks, the probe of cvxpy's canonical data at the unit parameter vectors, and the assembly",
     "e2eqp_cli/qp/layer.py:solve_qp": "the public entry point: 60 of its 87 lines are the docstring (the solver contract)",

@@ -10,89 +10,105 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from e2eqp_cli.qp import _bound_batch as _batch
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._bound_factor import BoundFactor
 from e2eqp_cli.qp._bounds import BoundResult, BoundStructure, BoundTorchPath, bound_path_result
 from e2eqp_cli.qp._checks import QPData
+from e2eqp_cli.qp._result import Adjoint
 
 _NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
 
 
 class KernelFactor(BoundFactor):
-    """The per-member factors written by the compiled kernel (`_kernel`), same interface."""
+    """The per-member factors written by the compiled kernel (`_kernel`) in numpy arrays; the
+    adjoint runs in compiled code too (`_bound_batch.adjoint`), and refactors there the members
+    whose set the weakly active rows changed."""
 
-    def __init__(self, bs: BoundStructure, H, Hn, Hinvn, held, useA, kk, idx, L, M):
-        super().__init__(bs, H, bs.Hinv, bs.X2, held, M)
-        self.useA, self.kk, self.idx, self.L = useA, kk, idx, L
-        self.Hn, self.Hinvn = Hn, Hinvn  # numpy views of H and H⁻¹
+    def __init__(self, bs: BoundStructure, H, Hn, Hinvn, held, useA, kk, idx, L, M, threads=1):
+        super().__init__(bs, H, bs.Hinv, bs.X2, torch.from_numpy(held), M)
+        self.useA, self.kk, self.idx, self.L = useA, kk, idx, L  # numpy arrays
+        self.heldn = held  # the same memory as self.held
+        self.Hn, self.Hinvn, self.threads = Hn, Hinvn, threads  # numpy views of H and H⁻¹
 
-    def solve(self, r, zb):
-        out = torch.empty(r.shape, dtype=r.dtype, device="cpu")
-        _kernel.solve_sets(self.Hn, self.Hinvn, self.held.contiguous().numpy(), self.useA.numpy(),
-                           self.kk.numpy(), self.idx.numpy(), self.L.numpy(),
-                           r.detach().contiguous().numpy(), zb.detach().contiguous().numpy(),
-                           out.numpy())
-        return out
-
-    def refactor(self, held):
-        diff = (held != self.held).any(-1)
-        if bool(diff.any()):
-            held = held.contiguous()
-            rows = torch.nonzero(diff).squeeze(1)
-            _kernel.refactor(self.Hn, self.Hinvn, held.numpy(), rows.numpy(), self.useA.numpy(),
-                             self.kk.numpy(), self.idx.numpy(), self.L.numpy())
-            self.held = held
+    def adjoint(self, gz, active, lam):
+        """[u; v] on the row set `active` (M, m) in compiled code, and ok (M,): the set's factor
+        exists; λ picks the row of a variable held by two rows (see `_bound_batch`)."""
+        bs = self.bs
+        g = gz.detach().contiguous().numpy()
+        M, n = g.shape
+        u = np.empty((M, n), dtype=g.dtype)
+        v = np.empty((M, bs.col.shape[0]), dtype=g.dtype)
+        ok = np.empty(M, dtype=np.bool_)
+        args = (self.Hn, self.Hinvn, self.heldn, self.useA, self.kk, self.idx, self.L,
+                active.contiguous().numpy(), lam.detach().contiguous().numpy(), bs.col.numpy(),
+                bs.coef.detach().numpy(), g, u, v, ok)
+        _run(_batch.adjoint, _batch.adjoint_parallel, args, self.threads, M)
+        return torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(ok)
 
 
 def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
     """The bound-only iteration in the compiled kernel (CPU, shared positive-definite H): PDAS for
     opts.kernel_pdas_iter iterations, then the monotone primal active-set method
     (opts.kernel_steps set solves at most, default 3n + 20) for members PDAS did not settle;
-    members neither settles take the general path."""
+    members neither settles take the general path. Split over opts.thread_count() threads."""
     M, n = d.M, d.n
-    tol = opts.tol
     pas_iter = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
-    dt = d.q.dtype
+    npd = _NP_DTYPE[d.q.dtype]
     k = max(n // 2, 1)  # every factor is at most ⌊n/2⌋ × ⌊n/2⌋ (see `_kernel`)
-    cpu = torch.device("cpu")  # explicit: a default-device context must not move the buffers
-    z = torch.empty(M, n, dtype=dt, device=cpu)
-    a_lo = torch.empty(M, n, dtype=torch.bool, device=cpu)
-    a_hi = torch.empty(M, n, dtype=torch.bool, device=cpu)
-    iters = torch.zeros(M, dtype=torch.long, device=cpu)
-    conv = torch.zeros(M, dtype=torch.bool, device=cpu)
-    useA = torch.zeros(M, dtype=torch.bool, device=cpu)
-    kk = torch.zeros(M, dtype=torch.long, device=cpu)
-    idx = torch.zeros(M, k, dtype=torch.long, device=cpu)
-    L = torch.zeros(M, k, k, dtype=dt, device=cpu)
+    mr = bs.col.shape[0]
+    z, lam = np.empty((M, n), npd), np.empty((M, mr), npd)
+    a_lo, a_hi, held = (np.empty((M, n), np.bool_) for _ in range(3))
+    iters, kk = np.empty(M, np.int64), np.zeros(M, np.int64)
+    conv, useA, ok = np.empty(M, np.bool_), np.zeros(M, np.bool_), np.empty(M, np.bool_)
+    idx, L = np.zeros((M, k), np.int64), np.zeros((M, k, k), npd)
+    active = np.empty((M, mr), np.bool_)
+    pres, dres = np.empty(M, npd), np.empty(M, npd)
     if warm is not None:
         wlo, whi = (x.contiguous().numpy() for x in bs.vars_from_rows(warm, n))
     else:
-        wlo = whi = np.zeros((1, 1), dtype=np.bool_)
+        wlo = whi = _NO_WARM
     np_ = lambda x: x.detach().contiguous().numpy()
-    Hn, Hinvn, qn, eln = np_(d.H), np_(bs.Hinv), np_(d.q), np_(bs.eligible)
-    _kernel.bound_forward(Hn, Hinvn, qn, np_(bs.lo), np_(bs.hi),
-                          np_(bs.lo_s), np_(bs.hi_s), eln, wlo, whi, warm is not None,
-                          100 * torch.finfo(dt).eps, opts.kernel_pdas_iter, pas_iter, z.numpy(),
-                          a_lo.numpy(), a_hi.numpy(),
-                          iters.numpy(), conv.numpy(), useA.numpy(), kk.numpy(), idx.numpy(), L.numpy())
-    fac = KernelFactor(bs, d.H, Hn, Hinvn, a_lo | a_hi, useA, kk, idx, L, M)
-    mr = bs.col.shape[0]
-    lam = torch.empty(M, mr, dtype=dt, device=cpu)
-    active = torch.empty(M, mr, dtype=torch.bool, device=cpu)
-    pres, dres = torch.empty(M, dtype=dt, device=cpu), torch.empty(M, dtype=dt, device=cpu)
-    ok = torch.empty(M, dtype=torch.bool, device=cpu)
-    _kernel.bound_verify(Hn, qn, z.numpy(), a_lo.numpy(), a_hi.numpy(), np_(bs.col),
-                         np_(bs.coef), np_(d.h), eln, conv.numpy(), tol, lam.numpy(),
-                         active.numpy(), pres.numpy(), dres.numpy(), ok.numpy())
+    Hn, Hinvn = np_(d.H), bs.Hinv.numpy()
+    args = (Hn, Hinvn, np_(d.q), np_(bs.lo), np_(bs.hi), np_(bs.lo_s), np_(bs.hi_s),
+            np_(bs.eligible), wlo, whi, warm is not None, 100 * float(np.finfo(npd).eps),
+            opts.kernel_pdas_iter, pas_iter, bs.col.numpy(), np_(bs.coef), np_(d.h), opts.tol, z, a_lo, a_hi, iters, conv, useA, kk, idx, L, held,
+            lam, active, pres, dres, ok)
+    threads = opts.thread_count()
+    _run(_batch.solve, _batch.solve_parallel, args, threads, M)
+    fac = KernelFactor(bs, d.H, Hn, Hinvn, held, useA, kk, idx, L, M, threads)
     fac.weak_included = True  # `active` already holds the weakly active rows
-    return BoundResult(z, lam, active, iters, ok, fac, (pres, dres))
+    t = torch.from_numpy
+    return BoundResult(t(z), t(lam), t(active), t(iters), t(ok), fac, (t(pres), t(dres)))
+
+
+_NO_WARM = np.zeros((1, 1), dtype=np.bool_)
+_STARTED = [False]  # whether a parallel kernel has run in this process
+
+
+def _run(serial, parallel, args, threads, M):
+    """The serial kernel, or the parallel one over `threads` chunks (at least 2 members each)."""
+    if threads <= 1 or M < 2 * threads:
+        serial(*args)
+        return
+    if _STARTED[0]:
+        parallel(*args, threads)
+        return
+    # numba's OpenMP threading layer, started by the first parallel launch (compiled then, or
+    # loaded from numba's cache), sets the process's OpenMP thread count, torch's too: put it back
+    nt = torch.get_num_threads()
+    try:
+        parallel(*args, threads)
+        _STARTED[0] = True
+    finally:
+        torch.set_num_threads(nt)
 
 
 class BoundKernelPath(BoundTorchPath):
     """The bound-only path in the compiled kernel: taken instead of `BoundTorchPath` for a CPU
     batch with a shared positive-definite H in float32/64 when the kernels are on and compile.
-    Unverified members fall back to the general path; the adjoint is BoundTorchPath's (with the
-    kernel's factors)."""
+    Unverified members fall back to the general path; the adjoint is compiled too, on the
+    kernel's factors (`KernelFactor.adjoint`)."""
 
     name = "bounds-kernel"
 
@@ -105,6 +121,10 @@ class BoundKernelPath(BoundTorchPath):
     @staticmethod
     def forward(d: QPData, bs: BoundStructure, opts, warm):
         return bound_path_result(d, bound_kernel(d, bs, warm, opts), opts.tol)
+
+    @staticmethod
+    def adjoint(fac: KernelFactor, gz, active, lam) -> Adjoint:
+        return Adjoint(*fac.adjoint(gz, active, lam))
 
 
 _READY: dict = {}
@@ -127,27 +147,26 @@ def ready(dtype) -> bool:
 
 
 def _smoke(dt) -> bool:
+    """The serial drivers on two copies of a 2-variable box QP, checked (the parallel ones run
+    the same member code; they compile on their first use, `_run`)."""
     H = np.array([[2.0, 0.5], [0.5, 1.0]], dtype=dt)
     Hinv = np.linalg.inv(H).astype(dt)
-    q = np.array([[5.0, 0.3]], dtype=dt)
-    lo, hi = np.full((1, 2), -1.0, dtype=dt), np.full((1, 2), 1.0, dtype=dt)
-    s = np.full((1, 2), 1e-12, dtype=dt)
-    b1, b2 = np.ones(1, dtype=np.bool_), np.zeros((1, 1), dtype=np.bool_)
-    z = np.zeros((1, 2), dtype=dt)
-    alo, ahi = np.zeros((1, 2), dtype=np.bool_), np.zeros((1, 2), dtype=np.bool_)
-    iters, conv = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-    useA, kk = np.zeros(1, dtype=np.bool_), np.zeros(1, dtype=np.int64)
-    idx, L = np.zeros((1, 1), dtype=np.int64), np.zeros((1, 1, 1), dtype=dt)
-    _kernel.bound_forward(H, Hinv, q, lo, hi, s, s, b1, b2, b2, False, 1e-12, 10, 10, z, alo, ahi, iters,
-                  conv, useA, kk, idx, L)
+    q = np.array([[5.0, 0.3], [5.0, 0.3]], dtype=dt)
+    lo, hi = np.full((2, 2), -1.0, dtype=dt), np.full((2, 2), 1.0, dtype=dt)
+    s = np.full((2, 2), 1e-12, dtype=dt)
     col, coef = np.array([0, 0, 1, 1], dtype=np.int64), np.array([1.0, -1.0, 1.0, -1.0], dtype=dt)
-    h = np.ones((1, 4), dtype=dt)
-    lam, act = np.zeros((1, 4), dtype=dt), np.zeros((1, 4), dtype=np.bool_)
-    pres, dres, ok = np.zeros(1, dtype=dt), np.zeros(1, dtype=dt), np.zeros(1, dtype=np.bool_)
-    _kernel.bound_verify(H, q, z, alo, ahi, col, coef, h, b1, conv, 1e-9, lam, act, pres, dres, ok)
-    held = alo | ahi
-    _kernel.refactor(H, Hinv, held, np.zeros(1, dtype=np.int64), useA, kk, idx, L)
-    out = np.zeros((1, 2), dtype=dt)
-    _kernel.solve_sets(H, Hinv, held, useA, kk, idx, L, -q, np.zeros((1, 2), dtype=dt), out)
-    # z = (−1, 0.2): z_0 on its lower bound, z_1 free (H_11 z_1 = −q_1 − H_10 z_0)
-    return bool(ok[0]) and abs(float(z[0, 0]) + 1.0) < 1e-5 and abs(float(z[0, 1]) - 0.2) < 1e-5
+    h = np.ones((2, 4), dtype=dt)
+    b = lambda *shape: np.zeros(shape, dtype=np.bool_)
+    z, lam, pres, dres = np.zeros((2, 2), dt), np.zeros((2, 4), dt), np.zeros(2, dt), np.zeros(2, dt)
+    alo, ahi, held, act = b(2, 2), b(2, 2), b(2, 2), b(2, 4)
+    iters, kk, idx = np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros((2, 1), np.int64)
+    conv, useA, ok, L = b(2), b(2), b(2), np.zeros((2, 1, 1), dt)
+    _batch.solve(H, Hinv, q, lo, hi, s, s, np.ones(2, np.bool_), b(1, 1), b(1, 1), False, 1e-12, 10,
+                 10, col, coef, h, 1e-9, z, alo, ahi, iters, conv, useA, kk, idx, L, held, lam, act,
+                 pres, dres, ok)
+    u, v, aok = np.zeros((2, 2), dt), np.zeros((2, 4), dt), b(2)
+    _batch.adjoint(H, Hinv, held, useA, kk, idx, L, act, lam, col, coef, np.ones((2, 2), dt), u, v, aok)
+    # z = (−1, 0.2): z_0 on its lower bound, z_1 free (H_11 z_1 = −q_1 − H_10 z_0); for g = (1, 1):
+    # u = (0, 1), and v on the lower row of z_0 = −(1 − 0.5·1) = −0.5
+    return bool(ok.all() and aok.all() and abs(z[:, 0] + 1.0).max() < 1e-5 and abs(z[:, 1] - 0.2).max() < 1e-5
+                and abs(u[:, 1] - 1.0).max() < 1e-5 and abs(v[:, 1] + 0.5).max() < 1e-5)

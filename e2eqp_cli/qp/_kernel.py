@@ -35,8 +35,14 @@ except Exception:  # pragma: no cover - numba missing or incompatible with this 
 
 
 
+# reassociation and FMA contraction let the dot products vectorize; the results stay the same bits
+# for a member however the batch is split over threads (the same code runs for it). No "nnan" or
+# "ninf": the method compares against inf. error_model "numpy": no zero-division checks.
+_FAST = {"reassoc", "contract"}
+
+
 def _njit(f):
-    return numba.njit(cache=True, nogil=True, fastmath=False)(f) if HAVE_NUMBA else f
+    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
 
 
 @_njit
@@ -99,15 +105,32 @@ def _factor(H, Hinv, held, L, idx):
 
 
 @_njit
+def _hinv_r(Hinv, r, out):
+    """out ← H⁻¹ r."""
+    n = r.shape[0]
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Hinv[i, j] * r[j]
+        out[i] = s
+
+
+@_njit
 def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
     """out ← z with z_A = zb_A and H_FF z_F = r_F − H_FA zb_A (one member)."""
+    if useA:
+        _hinv_r(Hinv, r, out)
+    _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, out)
+
+
+@_njit
+def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
+    """`_solve` given z0 = H⁻¹r (read only when useA; out may be z0): an iteration's right-hand
+    side r = −q is the same at every set, so z0 is computed once per member."""
     n = r.shape[0]
     if useA:
         for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += Hinv[i, j] * r[j]
-            out[i] = s
+            out[i] = z0[i]
         for a in range(kk):
             tmp[a] = zb[idx[a]] - out[idx[a]]
         _cho_solve(L, kk, tmp)
@@ -135,104 +158,101 @@ def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
 
 
 @_njit
-def bound_forward(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                  pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L):
-    """The active-set iteration for every eligible member (outputs written in place): the
-    primal–dual active-set iteration (fast, not monotone: it can cycle on an ill-conditioned H),
-    then, for a member it did not settle, the monotone primal active-set method."""
-    M, n = q.shape
-    zb = np.empty(n, dtype=q.dtype)
-    r = np.empty(n, dtype=q.dtype)
-    mu = np.empty(n, dtype=q.dtype)
-    tmp = np.empty(n, dtype=q.dtype)
-    held = np.empty(n, dtype=np.bool_)
-    nlo = np.empty(n, dtype=np.bool_)
-    nhi = np.empty(n, dtype=np.bool_)
-    for m in range(M):
-        conv[m] = False
-        iters[m] = 0
-        if not elig[m]:
-            for j in range(n):
-                z[m, j] = 0.0
-                alo[m, j] = False
-                ahi[m, j] = False
-            continue
-        qmax = 0.0
+def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                   pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m, zb, r, mu, tmp, held,
+                   nlo, nhi, z0):
+    """The active-set iteration of member m if eligible (outputs written in place; zb … z0:
+    (n,) scratch): the primal–dual active-set iteration (fast, not monotone: it can cycle on an
+    ill-conditioned H), then, if it did not settle, the monotone primal active-set method."""
+    n = q.shape[1]
+    conv[m] = False
+    iters[m] = 0
+    if not elig[m]:
         for j in range(n):
-            qmax = max(qmax, abs(q[m, j]))
-            r[j] = -q[m, j]
-        if use_warm:
-            for j in range(n):
-                c = wlo[m, j] and whi[m, j]
-                alo[m, j] = wlo[m, j] and not c
-                ahi[m, j] = whi[m, j] and not c
-        else:
-            for i in range(n):  # the clamped unconstrained minimizer −H⁻¹q
-                s = 0.0
-                for j in range(n):
-                    s -= Hinv[i, j] * q[m, j]
-                alo[m, i] = s < lo[m, i]
-                ahi[m, i] = s > hi[m, i]
-        for it in range(1, max_iter + 1):
-            for j in range(n):
-                held[j] = alo[m, j] or ahi[m, j]
-                zb[j] = lo[m, j] if alo[m, j] else (hi[m, j] if ahi[m, j] else 0.0)
-            uA, k, ok = _factor(H, Hinv, held, L[m], idx[m])
-            useA[m], kk[m] = uA, k
-            iters[m] = it
-            if not ok:
-                break
-            _solve(H, Hinv, held, uA, k, L[m], idx[m], r, zb, z[m], tmp)
-            mmax = 0.0
-            for i in range(n):
+            z[m, j] = 0.0
+            alo[m, j] = False
+            ahi[m, j] = False
+        return
+    qmax = 0.0
+    for j in range(n):
+        qmax = max(qmax, abs(q[m, j]))
+        r[j] = -q[m, j]
+    _hinv_r(Hinv, r, z0)  # the unconstrained minimizer −H⁻¹q (r is −q at every set)
+    if use_warm:
+        for j in range(n):
+            c = wlo[m, j] and whi[m, j]
+            alo[m, j] = wlo[m, j] and not c
+            ahi[m, j] = whi[m, j] and not c
+    else:
+        for i in range(n):  # its clamp
+            alo[m, i] = z0[i] < lo[m, i]
+            ahi[m, i] = z0[i] > hi[m, i]
+    for it in range(1, max_iter + 1):
+        for j in range(n):
+            held[j] = alo[m, j] or ahi[m, j]
+            zb[j] = lo[m, j] if alo[m, j] else (hi[m, j] if ahi[m, j] else 0.0)
+        uA, k, ok = _factor(H, Hinv, held, L[m], idx[m])
+        useA[m], kk[m] = uA, k
+        iters[m] = it
+        if not ok:
+            break
+        _solve_from(H, Hinv, held, uA, k, L[m], idx[m], r, zb, z[m], tmp, z0)
+        mmax = 0.0
+        for i in range(n):  # the multipliers, read on held variables only
+            if held[i]:
                 s = q[m, i]
                 for j in range(n):
                     s += H[i, j] * z[m, j]
                 mu[i] = -s
-                if held[i]:
-                    mmax = max(mmax, abs(mu[i]))
-            ls = noise * (1.0 + mmax + qmax)
-            same = True
-            for i in range(n):
-                if ahi[m, i]:
-                    nhi[i] = mu[i] > -ls
-                else:
-                    nhi[i] = (not alo[m, i]) and (z[m, i] - hi[m, i] > his[m, i])
-                if alo[m, i]:
-                    nlo[i] = mu[i] < ls
-                else:
-                    nlo[i] = (not ahi[m, i]) and (lo[m, i] - z[m, i] > los[m, i])
-                if nhi[i] != ahi[m, i] or nlo[i] != alo[m, i]:
-                    same = False
-            if same:
-                conv[m] = True
-                break
-            for i in range(n):
-                alo[m, i] = nlo[i]
-                ahi[m, i] = nhi[i]
-        if not conv[m] and pas_iter > 0:
-            _primal_active_set(H, Hinv, q[m], lo[m], hi[m], noise, qmax, pas_iter, z[m], alo[m],
-                               ahi[m], held, zb, r, mu, tmp, L[m], idx[m], useA, kk, iters, conv, m)
-        if conv[m]:
-            # one step of iterative refinement on the final set
-            for i in range(n):
-                if held[i]:
-                    mu[i] = 0.0
-                else:
-                    s = -q[m, i]
-                    for j in range(n):
-                        s -= H[i, j] * z[m, j]
-                    mu[i] = s
-                zb[i] = 0.0
-            _solve(H, Hinv, held, useA[m], kk[m], L[m], idx[m], mu, zb, tmp, r)
-            for i in range(n):
-                if np.isfinite(tmp[i]):
-                    z[m, i] += tmp[i]
+                mmax = max(mmax, abs(mu[i]))
+        ls = noise * (1.0 + mmax + qmax)
+        same = True
+        for i in range(n):
+            if ahi[m, i]:
+                nhi[i] = mu[i] > -ls
+            else:
+                nhi[i] = (not alo[m, i]) and (z[m, i] - hi[m, i] > his[m, i])
+            if alo[m, i]:
+                nlo[i] = mu[i] < ls
+            else:
+                nlo[i] = (not ahi[m, i]) and (lo[m, i] - z[m, i] > los[m, i])
+            if nhi[i] != ahi[m, i] or nlo[i] != alo[m, i]:
+                same = False
+        if same:
+            conv[m] = True
+            break
+        for i in range(n):
+            alo[m, i] = nlo[i]
+            ahi[m, i] = nhi[i]
+    if not conv[m] and pas_iter > 0:
+        _primal_active_set(H, Hinv, q[m], lo[m], hi[m], noise, qmax, pas_iter, z[m], alo[m],
+                           ahi[m], held, zb, r, mu, tmp, L[m], idx[m], useA, kk, iters, conv, m, z0)
+    if conv[m]:
+        _refine(H, Hinv, q[m], held, useA[m], kk[m], L[m], idx[m], z[m], mu, zb, tmp, r)
+
+
+@_njit
+def _refine(H, Hinv, q, held, useA, kk, L, idx, z, res, zb, dz, tmp):
+    """One step of iterative refinement of z on its final set (res … tmp: (n,) scratch)."""
+    n = q.shape[0]
+    for i in range(n):
+        if held[i]:
+            res[i] = 0.0
+        else:
+            s = -q[i]
+            for j in range(n):
+                s -= H[i, j] * z[j]
+            res[i] = s
+        zb[i] = 0.0
+    _solve(H, Hinv, held, useA, kk, L, idx, res, zb, dz, tmp)
+    for i in range(n):
+        if np.isfinite(dz[i]):
+            z[i] += dz[i]
 
 
 @_njit
 def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, held, zb, r, mu,
-                       x, L, idx, useA, kk, iters, conv, m):
+                       x, L, idx, useA, kk, iters, conv, m, z0):
     """The classical primal active-set method for one member (Nocedal & Wright, Alg. 16.3, on
     bounds): feasible iterates, a step to the working set's minimizer cut at the first blocking
     bound (which joins the set), or, at that minimizer, the bound with the most wrong-signed
@@ -258,7 +278,7 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
         iters[m] += 1
         if not ok:
             return
-        _solve(H, Hinv, held, uA, k, L, idx, r, zb, z, mu)  # z: the working set's minimizer
+        _solve_from(H, Hinv, held, uA, k, L, idx, r, zb, z, mu, z0)  # z: the set's minimizer
         alpha = 1.0
         jb = -1
         up = False
@@ -287,11 +307,11 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
         for i in range(n):
             x[i] = z[i]
         for i in range(n):
-            s = q[i]
-            for j in range(n):
-                s += H[i, j] * x[j]
-            mu[i] = -s
             if held[i]:
+                s = q[i]
+                for j in range(n):
+                    s += H[i, j] * x[j]
+                mu[i] = -s
                 mmax = max(mmax, abs(mu[i]))
         ls = noise * (1.0 + mmax + qmax)
         worst = 0.0
@@ -314,73 +334,53 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
 
 
 @_njit
-def refactor(H, Hinv, held, rows, useA, kk, idx, L):
-    """Factor the sets held[rows] again (members whose set changed)."""
-    for t in range(rows.shape[0]):
-        m = rows[t]
-        uA, k, ok = _factor(H, Hinv, held[m], L[m], idx[m])
-        useA[m], kk[m] = uA, k
-
-
-@_njit
-def solve_sets(H, Hinv, held, useA, kk, idx, L, r, zb, out):
-    """out[m] ← the set solve of member m for every member."""
-    M, n = r.shape
-    tmp = np.empty(n, dtype=r.dtype)
-    for m in range(M):
-        _solve(H, Hinv, held[m], useA[m], kk[m], L[m], idx[m], r[m], zb[m], out[m], tmp)
-
-
-@_njit
-def bound_verify(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
-                 lam, active, pres, dres, ok):
-    """The torch path's verification (`_bounds._verify` + `solver.residuals`) per member: row
-    multipliers from stationarity and their signs, relative primal and dual residuals; then the
-    weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active set, as in `layer`."""
-    M, n = q.shape
+def verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
+                  lam, active, pres, dres, ok, m, hz, gl):
+    """The torch path's verification (`_bounds._verify` + `solver.residuals`) of member m (hz,
+    gl: (n,) scratch): row multipliers from stationarity and their signs, relative primal and
+    dual residuals; then the weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active
+    set, as in `layer`."""
+    n = q.shape[1]
     mr = col.shape[0]
-    hz = np.empty(n, dtype=q.dtype)
-    gl = np.empty(n, dtype=q.dtype)
-    for m in range(M):
-        fin = True
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += H[i, j] * z[m, j]
-            hz[i] = s
-            gl[i] = 0.0
-            if not np.isfinite(z[m, i]):
-                fin = False
-        lmax = 0.0
-        for j in range(mr):
-            c = col[j]
-            a = ahi[m, c] if coef[j] > 0 else alo[m, c]
-            active[m, j] = a
-            v = -(hz[c] + q[m, c]) / coef[j] if a else 0.0
-            lam[m, j] = v
-            lmax = max(lmax, abs(v))
-        sign_ok = True
-        gzmax = 0.0
-        hmax = 0.0
-        viol = 0.0
-        for j in range(mr):
-            if lam[m, j] < -tol * (1.0 + lmax):
-                sign_ok = False
-            if lam[m, j] < 0.0:
-                lam[m, j] = 0.0
-            c = col[j]
-            gz = coef[j] * z[m, c]
-            gzmax = max(gzmax, abs(gz))
-            hmax = max(hmax, abs(h[m, j]))
-            viol = max(viol, gz - h[m, j])
-            gl[c] += coef[j] * lam[m, j]
-            if gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j])):
-                active[m, j] = True
-        pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
-        den = 0.0
-        rmax = 0.0
-        for i in range(n):
-            den = max(den, abs(hz[i]), abs(q[m, i]), abs(gl[i]))
-            rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
-        dres[m] = rmax / (1.0 + den)
-        ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)
+    fin = True
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += H[i, j] * z[m, j]
+        hz[i] = s
+        gl[i] = 0.0
+        if not np.isfinite(z[m, i]):
+            fin = False
+    lmax = 0.0
+    for j in range(mr):
+        c = col[j]
+        a = ahi[m, c] if coef[j] > 0 else alo[m, c]
+        active[m, j] = a
+        v = -(hz[c] + q[m, c]) / coef[j] if a else 0.0
+        lam[m, j] = v
+        lmax = max(lmax, abs(v))
+    sign_ok = True
+    gzmax = 0.0
+    hmax = 0.0
+    viol = 0.0
+    for j in range(mr):
+        if lam[m, j] < -tol * (1.0 + lmax):
+            sign_ok = False
+        if lam[m, j] < 0.0:
+            lam[m, j] = 0.0
+        c = col[j]
+        gz = coef[j] * z[m, c]
+        gzmax = max(gzmax, abs(gz))
+        hmax = max(hmax, abs(h[m, j]))
+        viol = max(viol, gz - h[m, j])
+        gl[c] += coef[j] * lam[m, j]
+        if gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j])):
+            active[m, j] = True
+    pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
+    den = 0.0
+    rmax = 0.0
+    for i in range(n):
+        den = max(den, abs(hz[i]), abs(q[m, i]), abs(gl[i]))
+        rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
+    dres[m] = rmax / (1.0 + den)
+    ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)

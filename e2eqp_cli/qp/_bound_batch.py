@@ -1,0 +1,151 @@
+"""The bound kernel's batch drivers (numba): forward + verification, and the adjoint, over a range
+of members, serial or with the batch split into contiguous chunks over numba threads.
+
+Members are independent and each runs the same code whatever the split, so the results are the
+same bits for every thread count. The per-member work is `_kernel.forward_member` (the
+active-set iteration), `_kernel.verify_member` (residuals, multipliers, weakly active rows) and
+`adjoint_member` below.
+
+Adjoint of member m on its active rows A (weakly active included): a variable is held when a row
+of A bounds it, u_held = 0 and H_FF u_F = g_F, solved with the factor the forward pass kept (the
+set is factored again only where the weakly active rows changed it; that factor is stored back,
+as `BoundFactor.refactor` does); then w = g − H u and v_j = w_i / c_j for the row j = c_j e_iᵀ
+that owns variable i (of two active rows on one variable, the one with the larger λ, the upper
+on a tie: `_separable.owning_rows`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from e2eqp_cli.qp import _kernel
+from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
+
+prange = numba.prange if HAVE_NUMBA else range
+
+
+def _njit(f):
+    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
+
+
+def _pjit(f):
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
+            if HAVE_NUMBA else f)
+
+
+@_njit
+def _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
+                 col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
+                 pres, dres, ok, m0, m1):
+    n = q.shape[1]
+    dt = q.dtype
+    zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
+    held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
+    z0 = np.empty(n, dt)
+    for m in range(m0, m1):
+        _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise,
+                               max_iter, pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m,
+                               zb, r, mu, tmp, held, nlo, nhi, z0)
+        for j in range(n):  # the set of the kept factor (all held, kk = 0: none needed)
+            fheld[m, j] = held[j] if elig[m] else True
+        _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
+                              dres, ok, m, zb, r)
+
+
+@_njit
+def solve(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter, col,
+          coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active, pres, dres,
+          ok):
+    """Forward and verification of every member, one thread (outputs in place)."""
+    _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
+                 col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
+                 pres, dres, ok, 0, q.shape[0])
+
+
+@_pjit
+def solve_parallel(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                   pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
+                   lam, active, pres, dres, ok, chunks):
+    """`solve` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+    M = q.shape[0]
+    for c in prange(chunks):
+        _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                     pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
+                     lam, active, pres, dres, ok, (M * c) // chunks, (M * (c + 1)) // chunks)
+
+
+@_njit
+def adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m, hn,
+                   r, zb, tmp):
+    """u, v of member m (module docstring); ok[m]: its set's factor exists (H_FF or the Schur
+    complement positive definite). hn, r, zb, tmp: (n,) scratch."""
+    n = g.shape[1]
+    mr = col.shape[0]
+    for i in range(n):
+        hn[i] = False
+    for j in range(mr):
+        if active[m, j]:
+            hn[col[j]] = True
+    same = True
+    for i in range(n):
+        if hn[i] != held[m, i]:
+            same = False
+    good = True
+    if not same:
+        for i in range(n):
+            held[m, i] = hn[i]
+        uA, k, good = _kernel._factor(H, Hinv, hn, L[m], idx[m])
+        useA[m], kk[m] = uA, k
+    ok[m] = good
+    for i in range(n):
+        r[i] = 0.0 if hn[i] else g[m, i]
+        zb[i] = 0.0
+    _kernel._solve(H, Hinv, hn, useA[m], kk[m], L[m], idx[m], r, zb, u[m], tmp)
+    for i in range(n):  # w = g − H u (in r)
+        s = g[m, i]
+        for j in range(n):
+            s -= H[i, j] * u[m, j]
+        r[i] = s
+        zb[i] = 0.0  # the larger λ of an active row on variable i
+        tmp[i] = 0.0  # how many active rows hold variable i
+    for j in range(mr):
+        if active[m, j]:
+            tmp[col[j]] += 1.0
+            zb[col[j]] += lam[m, j]
+    for j in range(mr):
+        v[m, j] = 0.0
+        if not active[m, j]:
+            continue
+        c = col[j]
+        own = True
+        if tmp[c] >= 2.0:
+            other = zb[c] - lam[m, j]
+            own = lam[m, j] >= other if coef[j] > 0 else lam[m, j] > other
+        if own:
+            v[m, j] = r[c] / coef[j]
+
+
+@_njit
+def _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1):
+    n = g.shape[1]
+    hn = np.empty(n, np.bool_)
+    r, zb, tmp = np.empty(n, g.dtype), np.empty(n, g.dtype), np.empty(n, g.dtype)
+    for m in range(m0, m1):
+        adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m, hn,
+                       r, zb, tmp)
+
+
+@_njit
+def adjoint(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok):
+    """The adjoint of every member, one thread (outputs, and changed factors, in place)."""
+    _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, 0,
+                   g.shape[0])
+
+
+@_pjit
+def adjoint_parallel(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, chunks):
+    """`adjoint` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+    M = g.shape[0]
+    for c in prange(chunks):
+        _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok,
+                       (M * c) // chunks, (M * (c + 1)) // chunks)
