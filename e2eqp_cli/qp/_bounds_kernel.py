@@ -70,9 +70,16 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
         wlo = whi = _NO_WARM
     np_ = lambda x: x.detach().contiguous().numpy()
     Hn, Hinvn = np_(d.H), bs.Hinv.numpy()
-    args = (Hn, Hinvn, np_(d.q), np_(bs.lo), np_(bs.hi), np_(bs.lo_s), np_(bs.hi_s),
-            np_(bs.eligible), wlo, whi, warm is not None, 100 * float(np.finfo(npd).eps),
-            opts.kernel_pdas_iter, pas_iter, bs.col.numpy(), np_(bs.coef), np_(d.h), opts.tol, z, a_lo, a_hi, iters, conv, useA, kk, idx, L, held,
+    lo_s, hi_s, noise = bs.lo_s, bs.hi_s, 100 * float(np.finfo(npd).eps)
+    if noise > _MARGIN * opts.tol:
+        # float32: 100 eps (1.2e-5) is above the tolerance the answer is verified at (1e-5): a
+        # bound kept within that margin fails the verification and the member goes to the
+        # general path; the margins are cut to a tenth of the tolerance
+        c = _MARGIN * opts.tol / noise
+        lo_s, hi_s, noise = lo_s * c, hi_s * c, noise * c
+    args = (Hn, Hinvn, np_(d.q), np_(bs.lo), np_(bs.hi), np_(lo_s), np_(hi_s), np_(bs.eligible),
+            wlo, whi, warm is not None, noise, opts.kernel_pdas_iter, pas_iter, bs.col.numpy(),
+            np_(bs.coef), np_(d.h), opts.tol, z, a_lo, a_hi, iters, conv, useA, kk, idx, L, held,
             lam, active, pres, dres, ok)
     threads = opts.thread_count()
     _run(_batch.solve, _batch.solve_parallel, args, threads, M)
@@ -83,6 +90,7 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
 
 
 _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
+_MARGIN = 0.1  # the noise margins' largest fraction of tol
 _STARTED = [False]  # whether a parallel kernel has run in this process
 
 

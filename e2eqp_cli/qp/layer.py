@@ -89,11 +89,14 @@ class _QPFunction(torch.autograd.Function):
         if gz is None:
             return (None,) * 7
         u, v, ok = _adjoint(st, gz.contiguous())
-        keep = (st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
-        # a failed member contributes exactly zero, also to a shared H, G or E (its u, v, z, λ
-        # may hold NaN or inf: masked by selection, since NaN·0 is NaN)
-        u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
-        z = torch.where(keep, st.z, 0.0)
+        keep = st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)
+        z, lam, nu = st.z, st.lam, st.nu
+        if not bool(keep.all()):
+            # a failed member contributes exactly zero, also to a shared H, G or E (its u, v, z,
+            # λ may hold NaN or inf: masked by selection, since NaN·0 is NaN)
+            keep = keep[:, None]
+            u, v, z = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0), torch.where(keep, z, 0.0)
+            lam, nu = torch.where(keep, lam, 0.0), torch.where(keep, nu, 0.0)
         need = ctx.needs_input_grad
         sH, sq, sG, sh, sE, sb = ctx.shapes
         if need[1]:
@@ -107,7 +110,6 @@ class _QPFunction(torch.autograd.Function):
             gq = -u
         m = d.m
         vG, vE = v[:, :m], v[:, m:]
-        lam, nu = torch.where(keep, st.lam, 0.0), torch.where(keep, st.nu, 0.0)
         if need[3] and d.G is not None:
             gG = -(lam.T @ u + vG.T @ z) if len(sG) == 2 else -(lam.unsqueeze(-1) * u.unsqueeze(-2) + vG.unsqueeze(-1) * z.unsqueeze(-2))
         if need[4] and d.G is not None:

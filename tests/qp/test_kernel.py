@@ -203,3 +203,22 @@ def test_kernel_buffers_stay_on_the_cpu_under_a_default_device(monkeypatch):
 
 def test_kernel_self_check_passes():
     assert _bounds_kernel.ready(__import__("numpy").float64) and _bounds_kernel.ready(__import__("numpy").float32)
+
+
+def test_float32_members_settle_in_the_kernel_with_float32_accuracy(monkeypatch):
+    # float32's noise margins (100 eps = 1.2e-5) above its tolerance (1e-5) sent members whose
+    # bound sits inside the margin to the general path (1 to 2 of 512 here, z off by 1e-2); the
+    # kernel cuts its margins to tol/10: none leaves, z within 1e-4 of the float64 answer
+    _use_kernel(monkeypatch, True)
+    g = torch.Generator().manual_seed(1)
+    n = 60
+    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    H = U @ torch.diag(torch.logspace(0, 0.5, n, dtype=f64)) @ U.T
+    H = 0.5 * (H + H.T)
+    q = 10 * torch.randn(512, n, generator=g, dtype=f64)
+    I = torch.eye(n, dtype=f64)
+    G, h = torch.cat([I, -I]), torch.rand(512, 2 * n, generator=g, dtype=f64) + 0.1
+    z64 = solve_qp(H, q, G, h)
+    z, info = solve_qp(H.float(), q.float(), G.float(), h.float(), return_info=True)
+    assert info.path == "bounds-kernel" and not info.fallback.any() and (info.status == SOLVED).all()
+    assert float(((z.double() - z64).abs().amax(-1) / (1 + z64.abs().amax(-1))).max()) <= 1e-4
