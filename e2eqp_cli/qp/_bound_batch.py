@@ -41,15 +41,16 @@ def _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, 
     dt = q.dtype
     zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
     held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
-    z0 = np.empty(n, dt)
+    z0, hz = np.empty(n, dt), np.empty(n, dt)
+    floor = 0.1 * noise  # the rounding floor of a residual (10 eps in float64), see `_kernel._refine`
     for m in range(m0, m1):
-        _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise,
-                               max_iter, pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m,
-                               zb, r, mu, tmp, held, nlo, nhi, z0)
+        have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
+                                         noise, max_iter, pas_iter, z, alo, ahi, iters, conv, useA,
+                                         kk, idx, L, m, zb, r, mu, tmp, held, nlo, nhi, z0, hz, floor)
         for j in range(n):  # the set of the kept factor (all held, kk = 0: none needed)
             fheld[m, j] = held[j] if elig[m] else True
         _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
-                              dres, ok, m, zb, r)
+                              dres, ok, m, hz, r, have_hz)
 
 
 @_njit

@@ -160,9 +160,9 @@ def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
 @_njit
 def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
                    pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m, zb, r, mu, tmp, held,
-                   nlo, nhi, z0):
-    """The active-set iteration of member m if eligible (outputs written in place; zb … z0:
-    (n,) scratch): the primal–dual active-set iteration (fast, not monotone: it can cycle on an
+                   nlo, nhi, z0, hz, floor):
+    """The active-set iteration of member m if eligible (outputs written in place; zb … hz:
+    (n,) scratch; returns whether hz holds Hz of the final z, see `_refine`): the primal–dual active-set iteration (fast, not monotone: it can cycle on an
     ill-conditioned H), then, if it did not settle, the monotone primal active-set method."""
     n = q.shape[1]
     conv[m] = False
@@ -172,7 +172,7 @@ def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
             z[m, j] = 0.0
             alo[m, j] = False
             ahi[m, j] = False
-        return
+        return False
     qmax = 0.0
     for j in range(n):
         qmax = max(qmax, abs(q[m, j]))
@@ -228,26 +228,36 @@ def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
         _primal_active_set(H, Hinv, q[m], lo[m], hi[m], noise, qmax, pas_iter, z[m], alo[m],
                            ahi[m], held, zb, r, mu, tmp, L[m], idx[m], useA, kk, iters, conv, m, z0)
     if conv[m]:
-        _refine(H, Hinv, q[m], held, useA[m], kk[m], L[m], idx[m], z[m], mu, zb, tmp, r)
+        return _refine(H, Hinv, q[m], held, useA[m], kk[m], L[m], idx[m], z[m], mu, zb, tmp, r, hz,
+                       floor)
+    return False
 
 
 @_njit
-def _refine(H, Hinv, q, held, useA, kk, L, idx, z, res, zb, dz, tmp):
-    """One step of iterative refinement of z on its final set (res … tmp: (n,) scratch)."""
+def _refine(H, Hinv, q, held, useA, kk, L, idx, z, res, zb, dz, tmp, hz, floor):
+    """One step of iterative refinement of z on its final set (res … hz: (n,) scratch), unless
+    the residual on the free variables is already at the rounding floor (≤ floor·(1 + max(|Hz|,
+    |q|))): then z is kept, and True says that hz holds Hz for the verification."""
     n = q.shape[0]
+    scale = 0.0
     for i in range(n):
-        if held[i]:
-            res[i] = 0.0
-        else:
-            s = -q[i]
-            for j in range(n):
-                s -= H[i, j] * z[j]
-            res[i] = s
+        s = 0.0
+        for j in range(n):
+            s += H[i, j] * z[j]
+        hz[i] = s
+        scale = max(scale, abs(s), abs(q[i]))
+    rmax = 0.0
+    for i in range(n):
+        res[i] = 0.0 if held[i] else -q[i] - hz[i]
+        rmax = max(rmax, abs(res[i]))
         zb[i] = 0.0
+    if rmax <= floor * (1.0 + scale):
+        return True
     _solve(H, Hinv, held, useA, kk, L, idx, res, zb, dz, tmp)
     for i in range(n):
         if np.isfinite(dz[i]):
             z[i] += dz[i]
+    return False
 
 
 @_njit
@@ -335,19 +345,20 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
 
 @_njit
 def verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
-                  lam, active, pres, dres, ok, m, hz, gl):
+                  lam, active, pres, dres, ok, m, hz, gl, have_hz):
     """The torch path's verification (`_bounds._verify` + `solver.residuals`) of member m (hz,
-    gl: (n,) scratch): row multipliers from stationarity and their signs, relative primal and
+    gl: (n,) scratch; hz already holds Hz when have_hz): row multipliers from stationarity and their signs, relative primal and
     dual residuals; then the weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active
     set, as in `layer`."""
     n = q.shape[1]
     mr = col.shape[0]
     fin = True
     for i in range(n):
-        s = 0.0
-        for j in range(n):
-            s += H[i, j] * z[m, j]
-        hz[i] = s
+        if not have_hz:
+            s = 0.0
+            for j in range(n):
+                s += H[i, j] * z[m, j]
+            hz[i] = s
         gl[i] = 0.0
         if not np.isfinite(z[m, i]):
             fin = False
