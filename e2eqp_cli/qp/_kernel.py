@@ -47,7 +47,8 @@ def _njit(f):
 
 @_njit
 def _chol(P, k):
-    """In-place lower Cholesky of P[:k, :k]; False when not positive definite."""
+    """In-place lower Cholesky of P[:k, :k] (reads and writes the lower triangle only); False
+    when not positive definite."""
     for j in range(k):
         s = P[j, j]
         for t in range(j):
@@ -61,9 +62,6 @@ def _chol(P, k):
             for t in range(j):
                 s -= P[i, t] * P[j, t]
             P[i, j] = s / d
-    for i in range(k):
-        for j in range(i + 1, k):
-            P[i, j] = 0.0
     return True
 
 
@@ -97,8 +95,8 @@ def _factor(H, Hinv, held, L, idx):
             idx[kk] = j
             kk += 1
     src = Hinv if useA else H
-    for a in range(kk):
-        for b in range(kk):
+    for a in range(kk):  # the lower triangle: all that `_chol` and `_cho_solve` read
+        for b in range(a + 1):
             L[a, b] = src[idx[a], idx[b]]
     ok = _chol(L, kk)
     return useA, kk, ok
@@ -134,11 +132,11 @@ def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
         for a in range(kk):
             tmp[a] = zb[idx[a]] - out[idx[a]]
         _cho_solve(L, kk, tmp)
-        for i in range(n):
-            s = out[i]
-            for a in range(kk):
-                s += Hinv[i, idx[a]] * tmp[a]
-            out[i] = s
+        for a in range(kk):  # out += (H⁻¹)_{:,A} ν as rows of the symmetric H⁻¹ (contiguous)
+            t = tmp[a]
+            row = Hinv[idx[a]]
+            for i in range(n):
+                out[i] += row[i] * t
         for i in range(n):
             if held[i]:
                 out[i] = zb[i]
