@@ -61,7 +61,9 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
     a_lo, a_hi, held = (np.empty((M, n), np.bool_) for _ in range(3))
     iters, kk = np.empty(M, np.int64), np.zeros(M, np.int64)
     conv, useA, ok = np.empty(M, np.bool_), np.zeros(M, np.bool_), np.empty(M, np.bool_)
-    idx, L = np.zeros((M, k), np.int64), np.zeros((M, k, k), npd)
+    # written before read (a set's factor fills idx[:kk], L's lower [:kk, :kk]): np.empty, not
+    # zeros, whose fresh pages (13 MB at n = 40, M = 4096) fault in, serially, on first touch
+    idx, L = np.empty((M, k), np.int64), np.empty((M, k, k), npd)
     active = np.empty((M, mr), np.bool_)
     pres, dres = np.empty(M, npd), np.empty(M, npd)
     if warm is not None:
