@@ -16,6 +16,7 @@ from e2eqp_cli.qp._bound_factor import BoundFactor
 from e2eqp_cli.qp._bounds import BoundResult, BoundStructure, BoundTorchPath, bound_path_result
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint
+from e2eqp_cli.qp._threads import launch
 
 _NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
 
@@ -93,25 +94,12 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
 
 _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
 _MARGIN = 0.1  # the noise margins' largest fraction of tol
-_STARTED = [False]  # whether a parallel kernel has run in this process
-
-
 def _run(serial, parallel, args, threads, M):
     """The serial kernel, or the parallel one over `threads` chunks (at least 2 members each)."""
     if threads <= 1 or M < 2 * threads:
         serial(*args)
         return
-    if _STARTED[0]:
-        parallel(*args, threads)
-        return
-    # numba's OpenMP threading layer, started by the first parallel launch (compiled then, or
-    # loaded from numba's cache), sets the process's OpenMP thread count, torch's too: put it back
-    nt = torch.get_num_threads()
-    try:
-        parallel(*args, threads)
-        _STARTED[0] = True
-    finally:
-        torch.set_num_threads(nt)
+    launch(parallel, args, threads)
 
 
 class BoundKernelPath(BoundTorchPath):

@@ -30,6 +30,7 @@ from e2eqp_cli.qp import _dual_kernel as K
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint, PathResult
+from e2eqp_cli.qp._threads import launch
 from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
 
 _DTYPES = (torch.float64, torch.float32)
@@ -154,7 +155,7 @@ class DualFactor:
         extra = np.ascontiguousarray(active.numpy()) if f.m else np.zeros((M, 0), dtype=np.bool_)
         args = (f.tuple, f.cn, f.m, f.pe, self.Qs, self.Rs, self.acts, self.kk, extra, g, u, v, _EPS)
         if threads > 1 and M >= 2 * threads:
-            KA.adjoint_parallel(*args, threads)
+            launch(KA.adjoint_parallel, args, threads)
         else:
             KA.adjoint(*args)
         return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
@@ -203,7 +204,7 @@ def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int =
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
     if threads > 1 and M >= 2 * threads:
-        KB.solve_parallel(*args, threads)
+        launch(KB.solve_parallel, args, threads)
     else:
         KB.solve(*args)
     dt = d.q.dtype

@@ -77,7 +77,7 @@ def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
 @_njit
 def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
     """z = P b + T y, λ and ν of one member (rounded to float32 with `round32`)."""
-    H, G, E, T, P, GP, S = fac[0], fac[1], fac[2], fac[3], fac[4], fac[5], fac[6]
+    G, T, P, S = fac[1], fac[3], fac[4], fac[6]
     n, r = T.shape
     for i in range(n):
         v = 0.0
