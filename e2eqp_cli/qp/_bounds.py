@@ -33,6 +33,8 @@ from e2eqp_cli.qp._result import Adjoint, PathResult
 from e2eqp_cli.qp._separable import bound_rows
 from e2eqp_cli.qp.solver import MAX_ITER, SOLVED, residuals, weakly_active
 
+assert (SOLVED, MAX_ITER) == (0, 1)  # bound_path_result's status is (~ok).long()
+
 
 class BoundStructure:
     """Rows of a shared G that are c_j e_{col_j}ᵀ; per-member bounds lo, hi (M, n) from h."""
@@ -322,7 +324,7 @@ def bound_path_result(d: QPData, r: BoundResult, tol) -> PathResult:
     active = r.active
     if not r.fac.weak_included:
         active = active | weakly_active(d, r.z, tol)
-    status = torch.where(r.ok, SOLVED, MAX_ITER)
+    status = (~r.ok).long()  # SOLVED (0) where verified, else MAX_ITER (1): cheaper than a where
     return PathResult(r.z, r.lam, r.z.new_zeros(d.M, 0), active, r.iters, status, r.residuals, r.fac)
 
 

@@ -143,6 +143,9 @@ _READY: dict = {}
 def ready(dtype) -> bool:
     """Compile (or load from numba's cache) every kernel for this numpy dtype on a tiny problem;
     False, once and for all, when that fails, and the torch path is used instead."""
+    r = _READY.get(dtype)  # keyed on the dtype object as given (np.dtype(...).name costs 8 µs)
+    if r is not None:
+        return r
     key = np.dtype(dtype).name
     if key not in _READY:
         try:
@@ -153,6 +156,7 @@ def ready(dtype) -> bool:
             warnings.warn(f"e2eqp: the compiled QP kernel is unavailable ({type(e).__name__}: {e}); "
                           "using the torch path", RuntimeWarning, stacklevel=3)
             _READY[key] = False
+    _READY[dtype] = _READY[key]
     return _READY[key]
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import os
+
 import torch
 from torch.autograd.function import once_differentiable
 
@@ -24,7 +27,7 @@ class _State:
     """What the backward pass needs from the forward pass: the batch, the final (z, λ, ν, active
     set), the path and its state, and the members handed to the general path (idx, its state)."""
 
-    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "path", "state", "rest")
+    __slots__ = ("d", "z", "lam", "nu", "active", "solved", "all_solved", "path", "state", "rest")
 
 
 def _forward(d: QPData, opts: SolverOptions, warm):
@@ -34,10 +37,11 @@ def _forward(d: QPData, opts: SolverOptions, warm):
     path, structure = choose(d, opts)
     r = path.forward(d, structure, opts, warm)
     z, lam, nu, active, iters, status = r.z, r.lam, r.nu, r.active, r.iters, r.status
-    res, rest, fallback = r.residuals, None, None
+    res, rest, fallback, failed = r.residuals, None, None, True
     if path.fallback:
         fallback = status != SOLVED
-        if bool(fallback.any()):  # unverified, infeasible or degenerate: the torch path decides
+        failed = bool(fallback.any())
+        if failed:  # unverified, infeasible or degenerate: the torch path decides
             idx = torch.nonzero(fallback).squeeze(1)
             sub = d.subset(idx)
             g = GeneralPath.forward(sub, None, opts, None if warm is None else warm[idx])
@@ -52,7 +56,14 @@ def _forward(d: QPData, opts: SolverOptions, warm):
     st = _State()
     st.d, st.path, st.state, st.rest = d, path, r.state, rest
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
+    st.all_solved = not failed or bool(st.solved.all())  # no member handed over: all solved
     return z, info, st
+
+
+def _all_finite(x) -> bool:
+    """Whether every entry of x is finite: a finite sum says so at once (a NaN or inf entry makes
+    the sum NaN or inf); a non-finite sum (an entry, or an overflow) takes the entrywise check."""
+    return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())
 
 
 def _adjoint(st: _State, gz):
@@ -89,9 +100,12 @@ class _QPFunction(torch.autograd.Function):
         if gz is None:
             return (None,) * 7
         u, v, ok = _adjoint(st, gz.contiguous())
-        keep = st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)
         z, lam, nu = st.z, st.lam, st.nu
-        if not bool(keep.all()):
+        if not (st.all_solved and bool(ok.all()) and _all_finite(u) and _all_finite(v)):
+            keep = st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)
+        else:
+            keep = None  # every member kept: no masking
+        if keep is not None and not bool(keep.all()):
             # a failed member contributes exactly zero, also to a shared H, G or E (its u, v, z,
             # λ may hold NaN or inf: masked by selection, since NaN·0 is NaN)
             keep = keep[:, None]
@@ -195,7 +209,7 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
 
     An empty batch (q of shape (0, n)) returns an empty (0, n) z (and an empty info).
     """
-    opts = options if options is not None else SolverOptions()
+    opts = options if options is not None else _default_options()
     if not isinstance(opts, SolverOptions):
         raise TypeError(f"options: expected a SolverOptions, got {type(opts).__name__}")
     if tol is not None or max_iter is not None:
@@ -217,6 +231,18 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
         with torch.no_grad():
             z, info, _ = _forward(d, opts, warm_start)
     return (z, info) if return_info else z
+
+
+_DEFAULTS: dict = {}
+
+
+def _default_options() -> SolverOptions:
+    """SolverOptions(), built once per value of E2EQP_KERNEL (read on every call, as before)."""
+    key = os.environ.get("E2EQP_KERNEL")
+    opts = _DEFAULTS.get(key)
+    if opts is None:
+        opts = _DEFAULTS[key] = SolverOptions()
+    return opts
 
 
 def _empty(d: QPData, return_info):
