@@ -6,6 +6,17 @@ interior point's active set. Adjoint: the KKT system of the final active set, fa
 forward (`solver.ActiveSetKKT`, reused when the forward's last factorization is of that set),
 with one step of iterative refinement. It is also the fallback of the compiled and bound paths
 for the members they do not verify.
+
+float32 (any device, CUDA included): the iterations run in float64 on the exactly upcast data
+and the answer (z, λ, ν, and the adjoint [u; v]) is rounded back to float32, so z and gradients
+come back as the float32 rounding of a float64 solve. In float32 itself the Schur complement
+C H⁻¹ Cᵀ of an ill-conditioned KKT system (a condensed MPC, a random dense QP with equalities)
+loses every digit: its Cholesky failed or the active-set steps stalled, and the interior point
+left NaN (measured: 15/16 random-family members unsolved, NaN in z). On a GPU this costs the
+float64 rate of the card (no change to the output dtype or to the gradients' dtype).
+
+A member that is not solved keeps its last finite iterate (the interior point's, else the
+active set's, else zeros) and finite multipliers: never NaN or inf in z.
 """
 
 from __future__ import annotations
@@ -41,8 +52,30 @@ class GeneralState(NamedTuple):
     rho: float
 
 
+def _float64(d: QPData) -> QPData:
+    """The batch upcast (exactly) to float64, detached (the layer's node owns the gradient)."""
+    c = lambda x: None if x is None else x.detach().to(torch.float64)
+    return QPData(*(c(x) for x in d.as_args()))
+
+
+def _finite(x, *alts):
+    """x per member (row), or the first alternative whose row is finite there, else zeros."""
+    out = x
+    for alt in alts + (torch.zeros_like(x),):
+        out = torch.where(torch.isfinite(out).all(-1, keepdim=True), out, alt)
+    return out
+
+
 def general_forward(d: QPData, opts: SolverOptions, warm) -> PathResult:
-    """PDAS on the (m+p) Schur complement, IPM fallback and polish."""
+    """PDAS on the (m+p) Schur complement, IPM fallback and polish (float32: in float64, rounded)."""
+    dt = d.q.dtype
+    if dt == torch.float64:
+        return _forward64(d, opts, warm)
+    r = _forward64(_float64(d), opts, warm)
+    return r._replace(z=r.z.to(dt), lam=r.lam.to(dt), nu=r.nu.to(dt))
+
+
+def _forward64(d: QPData, opts: SolverOptions, warm) -> PathResult:
     M, m = d.M, d.m
     dev = d.q.device
     tol, max_iter = opts.tol, opts.max_iter
@@ -66,13 +99,15 @@ def general_forward(d: QPData, opts: SolverOptions, warm) -> PathResult:
             okp = torch.zeros_like(idx, dtype=torch.bool)
             zp, lp, npol, ap, itp = z2, lam2, nu2, lam2 > s2, it2 * 0
         k = okp[:, None]
-        z[idx] = torch.where(k, zp, z2)
+        z[idx] = torch.where(k, zp, _finite(z2, z[idx]))
         lam[idx] = torch.where(k, lp, lam2)
         nu[idx] = torch.where(k, npol, nu2)
         active[idx] = torch.where(k, ap, lam2 > s2)
         status[idx] = torch.where(okp, SOLVED, st2)
         iters[idx] = iters[idx] + it2 + itp
         fresh_kkt = None
+        # an unsolved member's multipliers, too, stay finite (its z was kept finite above)
+        lam, nu = _finite(lam), _finite(nu)
     if m:
         active = active | weakly_active(d, z, tol)
     if fresh_kkt is not None and m and not bool((fresh_kkt.mask[:, :m] == active).all()):
@@ -81,6 +116,15 @@ def general_forward(d: QPData, opts: SolverOptions, warm) -> PathResult:
 
 
 def general_adjoint(st: GeneralState, gz, active, lam) -> Adjoint:
+    """[u; v] on the final set, in the forward's dtype (float64 for float32 input), returned in gz's."""
+    dt = gz.dtype
+    if st.d.q.dtype != dt:
+        u, v, ok = _adjoint(st, gz.to(st.d.q.dtype), active, lam.to(st.d.q.dtype))
+        return Adjoint(u.to(dt), v.to(dt), ok)
+    return _adjoint(st, gz, active, lam)
+
+
+def _adjoint(st: GeneralState, gz, active, lam) -> Adjoint:
     d, kkt, rho = st
     C, dvec = stack_constraints(d)
     held = one_of_opposite_rows(d.G, active, lam)
