@@ -151,6 +151,8 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     with a batched Mehrotra interior-point method as fallback for unverified members, polished
     by an exact solve on its active set. A positive-definite H shared by the batch is factored
     once per call.
+    float32 input on that general torch path (CUDA, a batched H, kernels off) is solved in
+    float64 and rounded: z and the gradients come back in float32, at float32 accuracy.
 
     Backward (one autograd node per call): implicit differentiation of the KKT conditions at
     the solution (OptNet), i.e. of the equality-constrained KKT system on the final active set
