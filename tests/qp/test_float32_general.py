@@ -74,7 +74,7 @@ def _chain_mpc(M, N=12, pmax=1.0, seed=0, k=2, soft=False, rho=100.0):
     q, h = torch.stack(qs), torch.stack(hs)
     if not soft:
         return H, q, G, h, None, None
-    nU, nP = 2 * N, k * N
+    nU = 2 * N
     slack = torch.eye(k, dtype=f64).repeat(N, 1)  # position row (step, mass j) → slack j
     Z = torch.zeros
     Gs = torch.cat([torch.cat([G[:2 * nU], Z(2 * nU, k, dtype=f64)], 1),
