@@ -18,6 +18,12 @@ layer merges them, `QPInfo.fallback` says which). Tried in this order:
 | `DualKernelPath` | `_dual` | shared PD H, G, E, CPU, kernels on: Goldfarb–Idnani | yes |
 | `GeneralPath` | `_general` | anything: PDAS, interior point, polish | — |
 
+The compiled paths' per-member work (forward, verification, adjoint) runs in numba batch drivers
+(`_bound_batch`, `_dual_batch`, `_dual_adjoint`), split over `SolverOptions.threads` in contiguous
+chunks (the same bits for every split) and launched through `_threads.launch`, which leaves
+torch's thread count as it was. float32 batches on the dual and general paths are solved in
+float64 and rounded.
+
 Before these, `layer.EliminatedPath` removes a shared full-rank E through untouched variables
 and solves the reduced QP through the same choice (its adjoint is autograd through the
 reduction, whose inner solve is one of the paths above).
