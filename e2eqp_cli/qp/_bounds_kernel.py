@@ -16,7 +16,7 @@ from e2eqp_cli.qp._bound_factor import BoundFactor
 from e2eqp_cli.qp._bounds import BoundResult, BoundStructure, BoundTorchPath, bound_path_result
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint
-from e2eqp_cli.qp._threads import launch
+from e2eqp_cli.qp._threads import run
 
 _NP_DTYPE = {torch.float64: np.float64, torch.float32: np.float32}
 
@@ -44,7 +44,7 @@ class KernelFactor(BoundFactor):
         args = (self.Hn, self.Hinvn, self.heldn, self.useA, self.kk, self.idx, self.L,
                 active.contiguous().numpy(), lam.detach().contiguous().numpy(), bs.col.numpy(),
                 bs.coef.detach().numpy(), g, u, v, ok)
-        _run(_batch.adjoint, _batch.adjoint_parallel, args, self.threads, M)
+        run(_batch.adjoint, _batch.adjoint_parallel, args, self.threads, M)
         return torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(ok)
 
 
@@ -85,7 +85,7 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
             np_(bs.coef), np_(d.h), opts.tol, z, a_lo, a_hi, iters, conv, useA, kk, idx, L, held,
             lam, active, pres, dres, ok)
     threads = opts.thread_count()
-    _run(_batch.solve, _batch.solve_parallel, args, threads, M)
+    run(_batch.solve, _batch.solve_parallel, args, threads, M)
     fac = KernelFactor(bs, d.H, Hn, Hinvn, held, useA, kk, idx, L, M, threads)
     fac.weak_included = True  # `active` already holds the weakly active rows
     t = torch.from_numpy
@@ -94,12 +94,6 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
 
 _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
 _MARGIN = 0.1  # the noise margins' largest fraction of tol
-def _run(serial, parallel, args, threads, M):
-    """The serial kernel, or the parallel one over `threads` chunks (at least 2 members each)."""
-    if threads <= 1 or M < 2 * threads:
-        serial(*args)
-        return
-    launch(parallel, args, threads)
 
 
 class BoundKernelPath(BoundTorchPath):

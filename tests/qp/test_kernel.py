@@ -22,6 +22,13 @@ def _use_kernel(monkeypatch, on: bool):
 f64 = torch.float64
 
 
+def _rotated_H(n, decades, g):
+    """A symmetric H = U diag(logspace(0, decades)) Uᵀ with a random orthogonal U (cond = 10^decades)."""
+    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
+    H = U @ torch.diag(torch.logspace(0, decades, n, dtype=f64)) @ U.T
+    return 0.5 * (H + H.T)
+
+
 def _box_qp(M, n, seed, inf_frac=0.2, dtype=f64):
     """Dense PD H (shared), q and per-member bounds with some variables unbounded on one side."""
     g = torch.Generator().manual_seed(seed)
@@ -160,9 +167,7 @@ def test_ill_conditioned_members_settle_in_the_kernel(monkeypatch):
     # path (whichever route that takes: how many it hands over is not a contract)
     g = torch.Generator().manual_seed(0)
     n = 20
-    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
-    H = U @ torch.diag(torch.logspace(0, 6, n, dtype=f64)) @ U.T
-    H = 0.5 * (H + H.T)
+    H = _rotated_H(n, 6, g)
     q = 1e3 * torch.randn(64, n, generator=g, dtype=f64)
     I = torch.eye(n, dtype=f64)
     G, h = torch.cat([I, -I]), torch.ones(2 * n, dtype=f64)
@@ -212,9 +217,7 @@ def test_float32_members_settle_in_the_kernel_with_float32_accuracy(monkeypatch)
     _use_kernel(monkeypatch, True)
     g = torch.Generator().manual_seed(1)
     n = 60
-    U, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=f64))
-    H = U @ torch.diag(torch.logspace(0, 0.5, n, dtype=f64)) @ U.T
-    H = 0.5 * (H + H.T)
+    H = _rotated_H(n, 0.5, g)
     q = 10 * torch.randn(512, n, generator=g, dtype=f64)
     I = torch.eye(n, dtype=f64)
     G, h = torch.cat([I, -I]), torch.rand(512, 2 * n, generator=g, dtype=f64) + 0.1
