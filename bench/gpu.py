@@ -1,24 +1,31 @@
 """CUDA check and timing of the torch QP path (prepared; not run yet: no GPU was lent).
 
-    PYTHONPATH=. python bench/gpu.py [--batches 1024 16384] [--reps 5] [--qpax]
+    PYTHONPATH=. python bench/gpu.py [--batches 1024 16384] [--reps 5] [--qpax] [--fleet 100000]
     PYTHONPATH=. python bench/gpu.py --dry-run      # the same code on the CPU, tiny sizes
 
-For every family of bench/qp_families.py (float64 and float32): solve_qp forward+backward on
-the device (on CUDA the torch path: the compiled kernels are CPU-only), its answer and
-q-gradient against the CPU solve of the first 256 members (they must agree to 1e-9 in float64,
-1e-4 in float32), and the median wall time (torch.cuda.synchronize around each call); with
---qpax, beside it qpax (jax.jit(jax.vmap(...)), bench/qp_peer_fns.qpax_) on jax's default
-device (the GPU when jax has CUDA; say which in the output). --dry-run runs everything on the
-CPU with SolverOptions(kernel=False) (the torch path a GPU would take), B = 8, one repetition:
-a check that the script still runs on this tree, not a timing. Meant to finish in well under 5
-minutes on one H100. Not part of it yet: the QP tests on CUDA (tests/qp has no device switch)
-and the lander fleet of 100,000 vehicles. Exit status 1 when a check fails.
+Three parts, meant to finish in well under 5 minutes on one H100:
+1. the QP layer's device tests (tests/qp/test_device.py with E2EQP_TEST_DEVICE=cuda: planted
+   general QPs with shared and batched H, float32, finite-difference gradients, the closed-form
+   box projection, an infeasible member), run by pytest in a subprocess;
+2. for every family of bench/qp_families.py (float64 and float32): solve_qp forward+backward on
+   the device (on CUDA the torch path: the compiled kernels are CPU-only), its answer and
+   q-gradient against the CPU solve of the first 256 members (they must agree to 1e-9 in
+   float64, 1e-4 in float32), and the median wall time (torch.cuda.synchronize around each
+   call); with --qpax, beside it qpax (jax.jit(jax.vmap(...)), bench/qp_peer_fns.qpax_) on
+   jax's default device (the GPU when jax has CUDA; say which in the output);
+3. the lander fleet (bench/gpu_fleet.py): one no-grad rollout of --fleet vehicles on the device,
+   its first 256 vehicles against the CPU rollout (--fleet 0 skips it).
+--dry-run runs everything on the CPU with SolverOptions(kernel=False) (the torch path a GPU
+would take), B = 8, one repetition, the device tests on the CPU and 64 vehicles: a check that
+the script still runs on this tree, not a timing. Exit status 1 when a check fails.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -65,6 +72,7 @@ def main():
     ap.add_argument("--families", nargs="+", default=list(fam.FAMILIES))
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--qpax", action="store_true", help="time qpax beside it (jax's default device)")
+    ap.add_argument("--fleet", type=int, default=100_000, help="lander vehicles (0: skip that part)")
     ap.add_argument("--dry-run", action="store_true", help="on the CPU (torch path), B = 8, 1 rep")
     args = ap.parse_args()
     if args.dry_run:
@@ -77,7 +85,12 @@ def main():
     print(f"device {torch.cuda.get_device_name(0) if dev.type == 'cuda' else 'cpu (dry run)'}, torch {torch.__version__}")
     print("| family | B | dtype | fwd+bwd ms | max z diff vs CPU | max grad diff vs CPU | all solved | qpax ms (device) |")
     print("|---|---|---|---|---|---|---|---|")
-    failures = 0
+    root = Path(__file__).resolve().parent.parent
+    env = dict(os.environ, E2EQP_TEST_DEVICE=dev.type, PYTHONPATH=str(root))
+    tests = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                            str(root / "tests" / "qp" / "test_device.py")], env=env, cwd=root)
+    print(f"device tests (tests/qp/test_device.py on {dev.type}): {'passed' if tests.returncode == 0 else 'FAILED'}")
+    failures = int(tests.returncode != 0)
     for M in args.batches:
         for name in args.families:
             base = fam.make(name, min(M, 1024))
@@ -110,6 +123,11 @@ def main():
                     ms, where = _qpax_ms(data, dt, w, args.reps)
                     qx = f"{ms:.2f} ({where})"
                 print(f"| {name} | {M} | {str(dt)[6:]} | {t * 1e3:.2f} | {dz:.1e} | {dg:.1e} | {out['ok']} | {qx} |", flush=True)
+    if args.fleet:
+        import gpu_fleet
+
+        failures += gpu_fleet.main(["--fleet", str(args.fleet), "--reps", str(min(args.reps, 3))]
+                                   + (["--dry-run"] if args.dry_run else []))
     return 1 if failures else 0
 
 

@@ -37,6 +37,8 @@ def exact_reference(H, q, G=None, h=None, E=None, b=None):
     x, lam, nu, status, s = clarabel_solve(H, q, G, h, E, b)
     n = q.shape[0]
     act = np.zeros(0, dtype=bool) if G is None else lam > s
+    if G is not None and act.any():
+        act = _independent(G, E, lam, act)
     rows = [] if G is None else [G[act]]
     rhs = [] if G is None else [h[act]]
     if E is not None:
@@ -47,6 +49,26 @@ def exact_reference(H, q, G=None, h=None, E=None, b=None):
     K = np.block([[H, C.T], [C, np.zeros((k, k))]])
     sol = np.linalg.solve(K, np.concatenate([-q] + rhs))
     return sol[:n], act, status
+
+
+def _independent(G, E, lam, act):
+    """The active rows, reduced to a linearly independent set when a degenerate vertex has more
+    active rows than it has freedom (then the KKT matrix is singular): rows are kept in the order
+    of decreasing λ while they raise the rank of [E; rows kept]. A non-degenerate set is
+    returned unchanged."""
+    C = np.vstack(([E] if E is not None else []) + [G[act]])
+    if np.linalg.matrix_rank(C) == C.shape[0]:
+        return act
+    keep = np.zeros_like(act)
+    base = [E] if E is not None else []
+    rank = 0 if E is None else np.linalg.matrix_rank(E)
+    for j in np.argsort(-lam):
+        if not act[j]:
+            continue
+        r = np.linalg.matrix_rank(np.vstack(base + [G[keep | (np.arange(act.size) == j)]]))
+        if r > rank:
+            keep[j], rank = True, r
+    return keep
 
 
 def batch_reference(H, q, G=None, h=None, E=None, b=None):
