@@ -208,15 +208,31 @@ def make(name: str, M: int, seed: int = 0, **sizes):
     raise ValueError(f"unknown family {name!r}; known: {', '.join(FAMILIES)}")
 
 
-def reference(data, k: int, w: torch.Tensor):
+def smooth(H, q, G, h, E=None, b=None, tau: float = 1e-7) -> bool:
+    """Whether the solution map is differentiable at this member: strict complementarity (every
+    row has λ > τ or slack > τ, relative to the data's scale) and linearly independent active
+    rows with E (LICQ). Judged from tight Clarabel, independently of the solvers measured."""
+    _, lam, _, _, s = clarabel_solve(H, q, G, h, E, b)
+    scale = 1.0 + max(float(np.abs(lam).max(initial=0.0)), float(np.abs(h).max(initial=0.0)))
+    if bool(((lam <= tau * scale) & (s <= tau * scale)).any()):
+        return False
+    C = np.vstack(([E] if E is not None else []) + [G[lam > s]])
+    return C.shape[0] == 0 or np.linalg.matrix_rank(C) == C.shape[0]
+
+
+def reference(data, k: int, w: torch.Tensor, *, smooth_out: list | None = None):
     """Exact z (k, n) and the exact gradients of L = Σ wᵢᵀzᵢ with respect to q, h, b of the
     first k members (active set from tight Clarabel, KKT solve on it); also the mean fraction of
-    inequality rows active."""
+    inequality rows active. With `smooth_out` (a list), one bool per member is appended to it:
+    whether z*(q, h, b) is differentiable there (`smooth`); at a degenerate member no gradient
+    exists and the one returned is one of several one-sided ones."""
     H, q, G, h, E, b = (None if x is None else x.numpy() for x in data)
     zs, gq, gh, gb, frac = [], [], [], [], []
     n = q.shape[1]
     for i in range(k):
         z, act, _ = exact_reference(H, q[i], G, h[i], None if E is None else E, None if b is None else b[i])
+        if smooth_out is not None:
+            smooth_out.append(smooth(H, q[i], G, h[i], E, None if b is None else b[i]))
         C = np.vstack([G[act]] + ([E] if E is not None else []))
         kk = C.shape[0]
         K = np.block([[H, C.T], [C, np.zeros((kk, kk))]])

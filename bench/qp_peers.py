@@ -151,7 +151,9 @@ def run_family(name, M, args, guard, dtype):
     H, q, G, h, E, b = data
     w = torch.randn(M, q.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     K = min(args.check, M)
-    zr, gqr, ghr, gbr, frac = fam.reference(data, K, w)
+    sm = []
+    zr, gqr, ghr, gbr, frac = fam.reference(data, K, w, smooth_out=sm)
+    sm = torch.tensor(sm)  # gradient errors over the members where a gradient exists
     peers, notes, (qd, hd, bd, wd) = _build(name, M, data, dtype, w, args, guard)
     times = {lbl: ([], [], []) for lbl in peers}
     errs = {}
@@ -167,10 +169,12 @@ def run_family(name, M, args, guard, dtype):
             if rep == 0:
                 g = [qq.grad[:K], hh.grad[:K]] + ([bb.grad[:K]] if bb is not None else [])
                 gr = [gqr, ghr] + ([gbr] if bb is not None else [])
-                errs[lbl] = (_rel(z[:K], zr), max(_rel(a, c) for a, c in zip(g, gr)))
+                gerr = max(_rel(a[sm], c[sm]) for a, c in zip(g, gr)) if bool(sm.any()) else None
+                errs[lbl] = (_rel(z[:K], zr), gerr)
     for lbl, (_, tbs, _) in times.items():  # the guard's per-member cost: the median call
         guard.per_member[(name, lbl)] = (statistics.median(tbs) / M, M)
-    dims = {"n": q.shape[1], "m": G.shape[0], "p": 0 if E is None else E.shape[0], "frac_active": frac}
+    dims = {"n": q.shape[1], "m": G.shape[0], "p": 0 if E is None else E.shape[0], "frac_active": frac,
+            "degenerate": int((~sm).sum()), "checked": K}
     rows = []
     for lbl in args.solvers:
         row = {"family": name, "B": M, "solver": lbl, "note": notes.get(lbl, "")} | dims

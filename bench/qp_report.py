@@ -42,10 +42,16 @@ def _e(x):
     return f"{x:.0e}" if x is not None else "–"
 
 
+def _e1(x):
+    return f"{x:.1e}" if x is not None else "–"
+
+
 def family_table(rows):
     r0 = rows[0]
     head = (f"\n### {r0['family']}, B = {r0['B']}: n = {r0['n']}, m = {r0['m']}, p = {r0['p']}, "
-            f"mean fraction of inequalities active {r0['frac_active']:.2f}\n"
+            f"mean fraction of inequalities active {r0['frac_active']:.2f}"
+            + (f"; {r0['degenerate']} of the {r0['checked']} checked members degenerate (no gradient exists: "
+               "grad err over the others)" if r0.get("degenerate") else "") + "\n"
             "| solver | fwd ms | fwd+bwd ms | peer/base (fwd+bwd) | z err | grad err | cpu/wall | reps | note |\n"
             "|---|---|---|---|---|---|---|---|---|")
     by = {r["solver"]: r for r in rows}
@@ -57,7 +63,7 @@ def family_table(rows):
         base = by.get(BASE.get(r["solver"], "e2eqp"), {})
         ratio = f"{r['fwdbwd_ms'] / base['fwdbwd_ms']:.2f} (vs {base['solver']})" if "fwdbwd_ms" in base else "n/a"
         out.append(f"| {r['solver']} | {r['fwd_ms']:.2f} | {r['fwdbwd_ms']:.2f} | {ratio} | {r['z_err']:.1e} | "
-                   f"{r['grad_err']:.1e} | {r['cpu_per_wall']:.2f} | {r['reps']} | {r['note']} |")
+                   f"{_e1(r['grad_err'])} | {r['cpu_per_wall']:.2f} | {r['reps']} | {r['note']} |")
     return "\n".join(out)
 
 
@@ -79,7 +85,8 @@ def summary(rows, solvers, train, meta):
              f"Command: `{m['command']}`; machine {m['machine']}; sizes {m['sizes']}.",
              "Times are fwd+bwd ms; (k×) = peer time / e2eqp time (proxsuite-omp2: / e2eqp-2t); "
              "err = z err / grad err (max over the first "
-             f"{m['check_members']} members, ‖·‖∞ / (1 + ‖ref‖∞), against the exact active-set reference). "
+             f"{m['check_members']} members, ‖·‖∞ / (1 + ‖ref‖∞), against the exact active-set reference; the grad err skips degenerate members, where no gradient "
+             "exists: weakly active rows or dependent active rows, judged by tight Clarabel). "
              f"skipped = over the {m['guard_s']:g} s per-call guard or over --slow-max-batch "
              f"{m['slow_max_batch']} (the per-family tables give the reason).", ""]
     head = ["family", "B", "e2eqp fwd", "e2eqp fwd+bwd", "e2eqp err"]
@@ -93,7 +100,8 @@ def summary(rows, solvers, train, meta):
     for fam, B in keys:
         by = {r["solver"]: r for r in rows if r["family"] == fam and r["B"] == B}
         o = by.get("e2eqp", {})
-        cells = [fam, str(B)] + ([f"{o['fwd_ms']:.2f}", f"{o['fwdbwd_ms']:.2f}", f"{_e(o['z_err'])} / {_e(o['grad_err'])}"]
+        d = o.get("degenerate", 0)
+        cells = [fam + (f" ({d} of {o['checked']} degenerate)" if d else ""), str(B)] + ([f"{o['fwd_ms']:.2f}", f"{o['fwdbwd_ms']:.2f}", f"{_e(o['z_err'])} / {_e(o['grad_err'])}"]
                                  if "fwdbwd_ms" in o else ["–", "–", "–"])
         for p in peers:
             cells += list(_cell(by.get(p), by.get(BASE.get(p, "e2eqp"))))
