@@ -130,14 +130,17 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     lam = np.empty(max(r, 1))
     w0 = np.empty(r)
     hh = np.empty(max(mk, 1))
-    ha = np.empty(max(m, 1))
+    thr = np.empty(max(m, 1))
+    icn = np.empty(max(m, 1))
+    for i in range(m):
+        icn[i] = 1.0 / cn[i]
     d, dz, rr, t = np.empty(big), np.empty(big), np.empty(big), np.empty(big)
     sc = np.empty(big)
     nu = np.empty(p)
     Hz = np.empty(n)
     rd = np.empty(n)
     sg = np.empty(max(m, 1))
-    inact = np.empty(max(mk, 1), dtype=np.bool_)
+    live = np.empty(max(mk, 1))
     for mi in range(lo, hi):
         qm, hm, bm = q[mi], h[mi], b[mi]
         for i in range(m):  # h' = h − (GP)b, and the scale of its rounding
@@ -146,7 +149,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
                 gb = GP[i, j] * bm[j]
                 v -= gb
                 va += abs(gb)
-            hh[i], ha[i] = v, va
+            hh[i], thr[i] = v, 100.0 * eps * (1.0 + va)
         for i in range(pk):
             hh[m + i] = bm[i]
         for j in range(r):
@@ -155,8 +158,8 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             qi = qm[i]
             for j in range(r):
                 w0[j] -= T[i, j] * qi
-        st, k, it = _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm[mi if use_warm else 0], use_warm,
-                            max_steps, eps, Q, R, act, y, lam, inact, d, dz, rr, t, sc)
+        st, k, it = _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
+                            use_warm, max_steps, eps, Q, R, act, y, lam, live, d, dz, rr, t, sc)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

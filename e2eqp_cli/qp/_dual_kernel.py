@@ -199,10 +199,12 @@ def _eqp(Q, R, k, act, w0, hh, y, lam, t):
 
 
 @_njit
-def _most_violated(Cc, cn, hh, ha, y, inact, s, eps):
-    """The inequality most violated at y, scaled by |c_i| (−1: none beyond the rounding of
-    c_iᵀy and of h_i, whose scale is ha_i); s ← Cy − h as one column-oriented product (Cc = Cᵀ,
-    (r, m))."""
+def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
+    """The inequality most violated at y, scaled by |c_i| (−1: none beyond the rounding of c_iᵀy
+    and of h_i, thr_i = 100ε(1 + scale of h_i)); s ← Cy − h as one column-oriented product
+    (Cc = Cᵀ, (r, m)), then s_i ← the scaled violation of row i (0 for a row in the set,
+    live_i = 0, or within the rounding). Selects, not branches: the comparisons are data-dependent
+    and a mispredicted branch per row cost more than the product."""
     r, m = Cc.shape
     for i in range(m):
         s[i] = -hh[i]
@@ -210,26 +212,31 @@ def _most_violated(Cc, cn, hh, ha, y, inact, s, eps):
     for j in range(r):
         ynorm = max(ynorm, abs(y[j]))
     _acc_rows(Cc, 0, r, y, s)
-    p = -1
+    c = 100.0 * eps * ynorm
     best = 0.0
     for i in range(m):
         si = s[i]
-        if not inact[i] and si > 100.0 * eps * (1.0 + ha[i] + cn[i] * ynorm):
-            v = si / cn[i]
-            if v > best:
-                best, p = v, i
-    return p
+        vi = si * icn[i] * live[i]
+        vi = vi if si > thr[i] + c * cn[i] else 0.0
+        s[i] = vi
+        best = max(vi, best)
+    if not best > 0.0:
+        return -1
+    for i in range(m):  # the first row of largest scaled violation
+        if s[i] == best:
+            return i
+    return -1
 
 
 @_njit
-def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R, act, y, lam, inact,
-            d, dz, rr, t, s):
-    """One member: returns (status, number of active rows k, steps). d, dz, rr, t: workspaces (r),
-    s: workspace (m)."""
+def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, R, act, y, lam,
+            live, d, dz, rr, t, s):
+    """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
+    out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s: workspace (m)."""
     r = Ct.shape[1]
     mp = m + pk
     for i in range(mp):
-        inact[i] = False
+        live[i] = 1.0
     for i in range(r):
         y[i] = w0[i]
         for j in range(r):
@@ -256,7 +263,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
             continue
         _add_col(Q, R, k, d, t)
         act[k] = i
-        inact[i] = True
+        live[i] = 0.0
         k += 1
     if status != OK:
         return status, k, 0
@@ -274,7 +281,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                     worst, jw = lam[a], a
             if jw < 0:
                 break
-            inact[act[jw]] = False
+            live[act[jw]] = 1.0
             _drop_col(Q, R, k, jw, act, lam, d)
             k -= 1
             steps += 1
@@ -286,7 +293,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
     # accumulated over many steps) leaves a row violated, the iteration again
     for _round in range(4):
         while True:
-            p_ = _most_violated(Cc, cn, hh, ha, y, inact, s, eps)
+            p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
             if p_ < 0:
                 break
             lam_p = 0.0
@@ -301,13 +308,19 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                 for a in range(k):
                     rr[a] = d[a]
                 _rsolve(R, k, rr)
-                t1 = np.inf
-                jdrop = -1
+                t1 = np.inf  # the ratio test, with selects (as the scan); t: workspace
                 for a in range(k):
-                    if act[a] < m and rr[a] > 0.0:
-                        tq = lam[a] / rr[a]
-                        if tq < t1:
-                            t1, jdrop = tq, a
+                    ra = rr[a]
+                    tq = lam[a] / ra
+                    tq = tq if (ra > 0.0) & (act[a] < m) else np.inf
+                    t[a] = tq
+                    t1 = min(t1, tq)
+                jdrop = -1
+                if t1 < np.inf:
+                    for a in range(k):
+                        if t[a] == t1:
+                            jdrop = a
+                            break
                 sp = -hh[p_]
                 for j in range(r):
                     sp += Ct[p_, j] * y[j]
@@ -323,7 +336,7 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                     for a in range(k):
                         lam[a] -= t2 * rr[a]
                     act[k], lam[k] = p_, lam_p + t2
-                    inact[p_] = True
+                    live[p_] = 0.0
                     k += 1
                     break
                 if full:  # partial step: dz = Q₂Q₂ᵀc_p, then row jdrop leaves
@@ -338,11 +351,11 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                 for a in range(k):
                     lam[a] -= t1 * rr[a]
                 lam_p += t1
-                inact[act[jdrop]] = False
+                live[act[jdrop]] = 1.0
                 _drop_col(Q, R, k, jdrop, act, lam, d)
                 k -= 1
         if k:
             _eqp(Q, R, k, act, w0, hh, y, lam, t)
-        if _most_violated(Cc, cn, hh, ha, y, inact, s, eps) < 0:
+        if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     return status, k, steps
