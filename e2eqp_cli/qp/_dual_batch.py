@@ -124,7 +124,8 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     mk = m + pk
     big = max(r, m, n, 1)
     Q = np.empty((r, r))
-    R = np.empty((r, r))
+    Rt = np.empty((r, r))
+    ri = np.empty(max(r, 1))
     act = np.empty(max(r, 1), dtype=np.int64)
     y = np.empty(r)
     lam = np.empty(max(r, 1))
@@ -159,14 +160,14 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             for j in range(r):
                 w0[j] -= T[i, j] * qi
         st, k, it = _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
-                            use_warm, max_steps, eps, Q, R, act, y, lam, live, d, dz, rr, t, sc)
+                            use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]
             for i in range(r):
                 Qs[mi, a, i] = Q[a, i]
             for i in range(a + 1):
-                Rs[mi, i, a] = R[i, a]
+                Rs[mi, i, a] = Rt[a, i]
         zm, lm = z[mi], lam_out[mi]
         _outputs(fac, m, pe, qm, hm, bm, y, lam, k, act, round32, zm, lm, nu, rd)
         pr, dr = _residuals(H, G, fac[2], qm, hm, bm, zm, lm[:m], nu, Hz, rd, sg)

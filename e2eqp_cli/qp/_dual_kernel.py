@@ -59,7 +59,9 @@ def _pjit(f):
 
 
 # Q is stored transposed (row j holds column j of the orthogonal factor): the reflections, the
-# rotations and the products with Q run over contiguous memory.
+# rotations and the products with Q run over contiguous memory. So is R (Rt[a] holds column a of
+# the triangle, Rt[a, i] = R[i, a]), with ri[a] = 1/R[a, a]: the back substitution R⁻¹x, once
+# per step, then runs by contiguous columns with no division on its critical path.
 
 
 @_njit
@@ -81,7 +83,7 @@ def _acc_rows(A, lo, hi, coef, out):
 
 
 @_njit
-def _add_col(Q, R, k, d, w):
+def _add_col(Q, Rt, ri, k, d, w):
     """Append the column whose Qᵀ-image is d to N = Q₁R: one Householder reflection of Q's
     columns k..r−1 (which leaves Q₁ and R untouched) maps d[k:] to (α, 0, …); R[:k+1, k] =
     d[:k+1]. Returns α (then Q₂Q₂ᵀc = α·Q[k] for the column c added). w: workspace (r)."""
@@ -112,37 +114,40 @@ def _add_col(Q, R, k, d, w):
             d[j] = 0.0
     d[k] = alpha
     for i in range(k + 1):
-        R[i, k] = d[i]
+        Rt[k, i] = d[i]
+    ri[k] = 1.0 / alpha
     return alpha
 
 
 @_njit
-def _drop_col(Q, R, k, j, act, lam, d):
+def _drop_col(Q, Rt, ri, k, j, act, lam, d):
     """Remove column j of N (k columns): shift R's columns left, restore the triangle with
     Givens rotations on rows (i, i+1), applied to Q's columns and to d = Qᵀc; shift act, lam."""
     r = Q.shape[0]
     for col in range(j, k - 1):
         act[col], lam[col] = act[col + 1], lam[col + 1]
-    for i in range(k):  # row by row: contiguous
-        for col in range(j, k - 1):
-            R[i, col] = R[i, col + 1]
+    for col in range(j, k - 1):  # columns of R are rows of Rt: contiguous
+        for i in range(col + 2):
+            Rt[col, i] = Rt[col + 1, i]
     for i in range(j, k - 1):
-        a, b = R[i, i], R[i + 1, i]
+        a, b = Rt[i, i], Rt[i, i + 1]
         if b == 0.0:
             continue
         hi = 1.0 / math.sqrt(a * a + b * b)
         c, s = a * hi, b * hi
         for col in range(i, k - 1):
-            ra, rb = R[i, col], R[i + 1, col]
-            R[i, col] = c * ra + s * rb
-            R[i + 1, col] = c * rb - s * ra
-        R[i + 1, i] = 0.0
+            ra, rb = Rt[col, i], Rt[col, i + 1]
+            Rt[col, i] = c * ra + s * rb
+            Rt[col, i + 1] = c * rb - s * ra
+        Rt[i, i + 1] = 0.0
         for row in range(r):
             qa, qb = Q[i, row], Q[i + 1, row]
             Q[i, row] = c * qa + s * qb
             Q[i + 1, row] = c * qb - s * qa
         da, db = d[i], d[i + 1]
         d[i], d[i + 1] = c * da + s * db, c * db - s * da
+    for i in range(j, k - 1):
+        ri[i] = 1.0 / Rt[i, i]
 
 
 @_njit
@@ -167,22 +172,32 @@ def _rsolve(R, k, x):
 
 
 @_njit
-def _rtsolve(R, k, x):
-    """x[:k] ← R⁻ᵀx[:k] (by rows of R)."""
-    for i in range(k):
-        xi = x[i] / R[i, i]
+def _rsolve_t(Rt, ri, k, x):
+    """x[:k] ← R⁻¹x[:k] from Rt = Rᵀ and ri = 1/diag(R) (by contiguous columns of R)."""
+    for i in range(k - 1, -1, -1):
+        xi = x[i] * ri[i]
         x[i] = xi
-        for j in range(i + 1, k):
-            x[j] -= R[i, j] * xi
+        for j in range(i):
+            x[j] -= Rt[i, j] * xi
 
 
 @_njit
-def _eqp(Q, R, k, act, w0, hh, y, lam, t):
+def _rtsolve(Rt, ri, k, x):
+    """x[:k] ← R⁻ᵀx[:k] (dot products with the contiguous columns of R)."""
+    for i in range(k):
+        v = x[i]
+        for j in range(i):
+            v -= Rt[i, j] * x[j]
+        x[i] = v * ri[i]
+
+
+@_njit
+def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
     """The optimum on the active set: y = w₀ − Q₁(Q₁ᵀw₀ − R⁻ᵀh_A), λ_A = R⁻¹Q₁ᵀ(w₀ − y)."""
     r = Q.shape[0]
     for a in range(k):
         t[a] = hh[act[a]]
-    _rtsolve(R, k, t)
+    _rtsolve(Rt, ri, k, t)
     for a in range(k):
         s = 0.0
         for i in range(r):
@@ -195,7 +210,7 @@ def _eqp(Q, R, k, act, w0, hh, y, lam, t):
         ta = t[a]
         for i in range(r):
             y[i] -= Q[a, i] * ta
-    _rsolve(R, k, lam)
+    _rsolve_t(Rt, ri, k, lam)
 
 
 @_njit
@@ -229,8 +244,8 @@ def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
 
 
 @_njit
-def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, R, act, y, lam,
-            live, d, dz, rr, t, s):
+def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act, y,
+            lam, live, d, dz, rr, t, s):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
     out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s: workspace (m)."""
     r = Ct.shape[1]
@@ -261,7 +276,7 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
             if i >= m:
                 status = DEGENERATE  # a dependent equality (redundant or inconsistent)
             continue
-        _add_col(Q, R, k, d, t)
+        _add_col(Q, Rt, ri, k, d, t)
         act[k] = i
         live[i] = 0.0
         k += 1
@@ -269,7 +284,7 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
         return status, k, 0
     steps = 0
     if k:
-        _eqp(Q, R, k, act, w0, hh, y, lam, t)
+        _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
         while True:  # leave rows with a negative multiplier, most negative first
             jw = -1
             worst = 0.0
@@ -282,10 +297,10 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
             if jw < 0:
                 break
             live[act[jw]] = 1.0
-            _drop_col(Q, R, k, jw, act, lam, d)
+            _drop_col(Q, Rt, ri, k, jw, act, lam, d)
             k -= 1
             steps += 1
-            _eqp(Q, R, k, act, w0, hh, y, lam, t)
+            _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
         for a in range(k):
             if act[a] < m and lam[a] < 0.0:
                 lam[a] = 0.0
@@ -307,7 +322,7 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
                     s2 += d[j] * d[j]
                 for a in range(k):
                     rr[a] = d[a]
-                _rsolve(R, k, rr)
+                _rsolve_t(Rt, ri, k, rr)
                 t1 = np.inf  # the ratio test, with selects (as the scan); t: workspace
                 for a in range(k):
                     ra = rr[a]
@@ -329,7 +344,7 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
                 if t2 == np.inf and t1 == np.inf:
                     return INFEASIBLE, k, steps
                 if t2 <= t1:  # full step: p joins; dz = α·Q[k] after the reflection
-                    alpha = _add_col(Q, R, k, d, t)
+                    alpha = _add_col(Q, Rt, ri, k, d, t)
                     ta = t2 * alpha
                     for i in range(r):
                         y[i] -= ta * Q[k, i]
@@ -352,10 +367,10 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
                     lam[a] -= t1 * rr[a]
                 lam_p += t1
                 live[act[jdrop]] = 1.0
-                _drop_col(Q, R, k, jdrop, act, lam, d)
+                _drop_col(Q, Rt, ri, k, jdrop, act, lam, d)
                 k -= 1
         if k:
-            _eqp(Q, R, k, act, w0, hh, y, lam, t)
+            _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
         if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     return status, k, steps
