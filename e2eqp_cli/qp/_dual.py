@@ -93,7 +93,7 @@ class _Factor:
         GP = G64 @ P
         c = lambda x: np.ascontiguousarray(x.numpy())
         self.n, self.r, self.m, self.p = n, T.shape[1], m, p
-        self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T))
+        self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T), c(Ct @ Ct[:m].T))
         self.cn = np.maximum(np.linalg.norm(self.tuple[7], axis=1), 1e-300) if Ct.shape[0] else np.ones(0)
 
 

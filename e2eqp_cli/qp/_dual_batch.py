@@ -10,8 +10,8 @@ Everything runs in float64; a float32 batch arrives upcast (exactly) and, with `
 z, λ, ν are rounded to float32 before the residuals are taken, so these are the residuals of
 the answer returned.
 
-`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc) of `_dual._Factor` (Cc = Ctᵀ of the
-inequality rows).
+`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc, Mc) of `_dual._Factor` (Cc = Ctᵀ of the
+inequality rows, Mc = Ct Cc).
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
 @_njit
 def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
                  Qs, Rs, acts, kk, z, lam_out, status, steps, pres, dres, active, lo, hi):
-    H, G, T, GP, Ct, Cc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8]
+    H, G, T, GP, Ct, Cc, Mc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8], fac[9]
     n, r = T.shape
     p = b.shape[1]
     mk = m + pk
@@ -136,7 +136,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     for i in range(m):
         icn[i] = 1.0 / cn[i]
     d, dz, rr, t = np.empty(big), np.empty(big), np.empty(big), np.empty(big)
-    sc = np.empty(big)
+    sc, s0 = np.empty(big), np.empty(m)
     nu = np.empty(p)
     Hz = np.empty(n)
     rd = np.empty(n)
@@ -159,8 +159,8 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             qi = qm[i]
             for j in range(r):
                 w0[j] -= T[i, j] * qi
-        st, k, it = _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
-                            use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc)
+        st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
+                            use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc, s0)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

@@ -214,19 +214,11 @@ def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
 
 
 @_njit
-def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
-    """The inequality most violated at y, scaled by |c_i| (−1: none beyond the rounding of c_iᵀy
-    and of h_i, thr_i = 100ε(1 + scale of h_i)); s ← Cy − h as one column-oriented product
-    (Cc = Cᵀ, (r, m)), then s_i ← the scaled violation of row i (0 for a row in the set,
-    live_i = 0, or within the rounding). Selects, not branches: the comparisons are data-dependent
-    and a mispredicted branch per row cost more than the product."""
-    r, m = Cc.shape
-    for i in range(m):
-        s[i] = -hh[i]
-    ynorm = 0.0
-    for j in range(r):
-        ynorm = max(ynorm, abs(y[j]))
-    _acc_rows(Cc, 0, r, y, s)
+def _pick(m, cn, icn, thr, live, s, eps, ynorm):
+    """The row most violated by s = Cy − h, scaled by |c_i| (−1: none beyond the rounding of c_iᵀy
+    and of h_i, thr_i = 100ε(1 + scale of h_i)); s_i ← the scaled violation of row i (0 for a row
+    in the set, live_i = 0, or within the rounding). Selects, not branches: the comparisons are
+    data-dependent and a mispredicted branch per row cost more than the product."""
     c = 100.0 * eps * ynorm
     best = 0.0
     for i in range(m):
@@ -244,10 +236,51 @@ def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
 
 
 @_njit
-def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act, y,
-            lam, live, d, dz, rr, t, s):
+def _ynorm(y):
+    v = 0.0
+    for j in range(y.shape[0]):
+        v = max(v, abs(y[j]))
+    return v
+
+
+@_njit
+def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
+    """`_pick` at y, s ← Cy − h as one column-oriented product (Cc = Cᵀ, (r, m))."""
+    r, m = Cc.shape
+    for i in range(m):
+        s[i] = -hh[i]
+    _acc_rows(Cc, 0, r, y, s)
+    return _pick(m, cn, icn, thr, live, s, eps, _ynorm(y))
+
+
+@_njit
+def _dual_violated(Mc, s0, cn, icn, thr, act, lam, k, y, live, s, eps):
+    """`_pick` from the multipliers: y = w₀ − C_Aᵀλ_A (stationarity), so Cy − h = s₀ − Σ_a λ_a M[act_a]
+    with s₀ = Cw₀ − h and M = [C; C_E]Cᵀ (batch-shared): k rows of length m instead of r. For the
+    choice of a row only: the chosen row is checked at y, and the final set is checked at y."""
+    m = s0.shape[0]
+    for i in range(m):
+        s[i] = s0[i]
+    a = 0
+    while a + 4 <= k:
+        i0, i1, i2, i3 = act[a], act[a + 1], act[a + 2], act[a + 3]
+        l0, l1, l2, l3 = lam[a], lam[a + 1], lam[a + 2], lam[a + 3]
+        for i in range(m):
+            s[i] -= Mc[i0, i] * l0 + Mc[i1, i] * l1 + Mc[i2, i] * l2 + Mc[i3, i] * l3
+        a += 4
+    while a < k:
+        ia, la = act[a], lam[a]
+        for i in range(m):
+            s[i] -= Mc[ia, i] * la
+        a += 1
+    return _pick(m, cn, icn, thr, live, s, eps, _ynorm(y))
+
+
+@_njit
+def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act,
+            y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
-    out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s: workspace (m)."""
+    out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s, s0: workspaces (m)."""
     r = Ct.shape[1]
     mp = m + pk
     for i in range(mp):
@@ -306,9 +339,21 @@ def _member(Ct, Cc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps,
                 lam[a] = 0.0
     # the dual iteration; then the exact solve on the final set, and, where that solve (rounding
     # accumulated over many steps) leaves a row violated, the iteration again
+    for i in range(m):  # s₀ = Cw₀ − h, for the scans from the multipliers
+        s0[i] = -hh[i]
+    _acc_rows(Cc, 0, r, w0, s0)
     for _round in range(4):
         while True:
-            p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
+            if _round == 0:
+                p_ = _dual_violated(Mc, s0, cn, icn, thr, act, lam, k, y, live, s, eps)
+                if p_ >= 0:  # the chosen row must be violated at y too (rounding of the two forms)
+                    sp = -hh[p_]
+                    for j in range(r):
+                        sp += Ct[p_, j] * y[j]
+                    if not sp > thr[p_] + 100.0 * eps * cn[p_] * _ynorm(y):
+                        p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
+            else:
+                p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
             if p_ < 0:
                 break
             lam_p = 0.0
