@@ -1,13 +1,14 @@
 """The compiled dual path beyond the bench families: random dense or sparse QPs of other sizes,
-e2eqp against moreau side by side (run by hand, under bench-lock).
+e2eqp against moreau and proxsuite side by side (run by hand, under bench-lock).
 
     PYTHONPATH=. python bench/dual_sizes.py [--sizes 20,40,4 60,150,10 40,80,0] [--density 1.0]
-        [--batches 256 4096] [--reps 3] [--threads 1]
+        [--batches 256 4096] [--reps 3] [--threads 1] [--peers moreau proxsuite] [--seed 0]
 
 Each problem is qp_families' random family with the given n, m, p (H, G, E shared; q, h, b per
 member; feasible by construction) and, with --density < 1, G with that fraction of nonzeros.
 fwd+bwd medians (L = Σ wᵢᵀzᵢ, gradients in q, h, b), interleaved, one process; e2eqp's z and
-gradient errors against the exact reference on the first 4 members.
+gradient errors against the exact reference on the first 4 members. The peers are those of
+bench/qp_peer_fns.py (same settings as bench/qp.py --peers).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import qp_peers  # noqa: E402
@@ -47,27 +50,35 @@ def main():
     ap.add_argument("--batches", type=int, nargs="+", default=[256, 4096])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--peers", nargs="*", default=["moreau", "proxsuite"])
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     qp_peers.set_threads(args.threads)
     import qp_families as fam
     import torch
+    from qp_peer_fns import PEERS
 
+    import e2eqp_cli
     from e2eqp_cli.qp import solve_qp
 
     torch.set_num_threads(args.threads)
-    print("| n, m, p | density | B | e2eqp fwd+bwd ms | moreau fwd+bwd ms | moreau/e2eqp | e2eqp z err | e2eqp grad err | path |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"e2eqp from {Path(e2eqp_cli.__file__).parent}")
+    cols = "".join(f" {x} fwd+bwd ms | {x}/e2eqp |" for x in args.peers)
+    print(f"| n, m, p | density | B | e2eqp fwd+bwd ms |{cols} e2eqp z err | e2eqp grad err | path |")
+    print("|---|---|---|---|" + "---|---|" * len(args.peers) + "---|---|---|")
     for size in args.sizes:
         n, m, p = (int(x) for x in size.split(","))
         for M in args.batches:
-            data = problem(M, n, m, p, args.density)
+            data = problem(M, n, m, p, args.density, args.seed)
             H, q, G, h, E, b = data
             w = torch.randn(M, n, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-            zr, gqr, ghr, gbr, _ = fam.reference(data, 4, w)
-            peers = {"e2eqp": qp_peers._peer_ours(data, M, torch.float64)[0],
-                     "moreau": qp_peers._peer_moreau(data, M, torch.float64)[0]}
+            try:
+                zr, gqr, ghr, gbr, _ = fam.reference(data, 4, w)
+            except np.linalg.LinAlgError:  # a degenerate member (more active rows than n − p)
+                zr = None
+            peers = {lbl: PEERS[lbl](data, M, torch.float64)[0] for lbl in ["e2eqp"] + args.peers}
             times = {k: [] for k in peers}
-            errs = None
+            errs = (float("nan"), float("nan"))
             for rep in range(args.reps + 1):
                 for lbl, f in peers.items():
                     qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
@@ -78,14 +89,16 @@ def main():
                     el = time.perf_counter() - t
                     if rep:
                         times[lbl].append(el)
-                    elif lbl == "e2eqp":
+                    elif lbl == "e2eqp" and zr is not None:
                         g = [qq.grad[:4], hh.grad[:4]] + ([bb.grad[:4]] if bb is not None else [])
                         gr = [gqr, ghr] + ([gbr] if bb is not None else [])
                         errs = (qp_peers._rel(z[:4].detach(), zr), max(qp_peers._rel(a, c) for a, c in zip(g, gr)))
             _, info = solve_qp(H, q, G, h, E, b, return_info=True)
             fb = 0 if info.fallback is None else int(info.fallback.sum())
-            te, tm = statistics.median(times["e2eqp"]), statistics.median(times["moreau"])
-            print(f"| {n}, {m}, {p} | {args.density} | {M} | {te * 1e3:.2f} | {tm * 1e3:.2f} | {tm / te:.2f} | "
+            te = statistics.median(times["e2eqp"])
+            cells = "".join(f" {statistics.median(times[x]) * 1e3:.2f} | {statistics.median(times[x]) / te:.2f} |"
+                            for x in args.peers)
+            print(f"| {n}, {m}, {p} | {args.density} | {M} | {te * 1e3:.2f} |{cells} "
                   f"{errs[0]:.1e} | {errs[1]:.1e} | {info.path} ({fb} to fallback) |", flush=True)
 
 
