@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _njit, _pjit, _rsolve, prange
+from e2eqp_cli.qp._dual_kernel import _rsolve
+from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
 
 
 @_njit

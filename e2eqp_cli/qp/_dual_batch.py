@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _member, _njit, _pjit, prange
+from e2eqp_cli.qp._dual_kernel import _member
+from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
 
 
 @_njit

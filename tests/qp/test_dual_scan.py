@@ -12,6 +12,7 @@ from test_dual_reduced import _kkt_grads, _qp, _rel
 
 import e2eqp_cli.qp._dual as _dual
 import e2eqp_cli.qp._dual_kernel as K
+import e2eqp_cli.qp._dual_scan as S
 from e2eqp_cli.qp import SOLVED, SolverOptions, solve_qp
 from e2eqp_cli.qp._checks import validate
 
@@ -44,7 +45,7 @@ def test_pick_is_the_largest_scaled_violation_of_a_row_out_of_the_set():
             s[int(rng.integers(m))] = np.nan  # never chosen
         ynorm = float(rng.random())
         want = _pick_reference(s, cn, thr, live, ynorm)
-        got = K._pick(m, cn, 1 / cn, thr, live, s.copy(), EPS, ynorm)
+        got = S._pick(m, cn, 1 / cn, thr, live, s.copy(), EPS, ynorm)
         assert got == want, (trial, got, want)
 
 
@@ -71,10 +72,10 @@ def test_scan_from_the_multipliers_equals_the_scan_at_y():
     _, _, _, _, _, _, _, Ct, Cc, Mc = f.tuple
     m = Cc.shape[1]
     s0 = -hh.copy()
-    K._acc_rows(Cc, 0, Cc.shape[0], w0, s0)
+    S._acc_rows(Cc, 0, Cc.shape[0], w0, s0)
     a, b = np.empty(m), np.empty(m)
-    pa = K._dual_violated(Mc, s0, f.cn, 1 / f.cn, thr, act, lam, k, y, live, a, EPS)
-    pb = K._most_violated(Cc, f.cn, 1 / f.cn, hh, thr, y, live, b, EPS)
+    pa = S._dual_violated(Mc, s0, f.cn, 1 / f.cn, thr, act, lam, k, y, live, a, EPS)
+    pb = S._most_violated(Cc, f.cn, 1 / f.cn, hh, thr, y, live, b, EPS)
     direct = np.where(live[:m] > 0, Ct[:m] @ y - hh, 0.0) / f.cn
     assert (direct > 1e-3).sum() >= 3
     assert pa == pb == int(np.argmax(direct))
