@@ -10,15 +10,16 @@ Everything runs in float64; a float32 batch arrives upcast (exactly) and, with `
 z, λ, ν are rounded to float32 before the residuals are taken, so these are the residuals of
 the answer returned.
 
-`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc) of `_dual._Factor` (Cc = Ctᵀ of the
-inequality rows).
+`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc, Mc) of `_dual._Factor` (Cc = Ctᵀ of the
+inequality rows, Mc = Ct Cc).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _member, _njit, _pjit, prange
+from e2eqp_cli.qp._dual_kernel import _member
+from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
 
 
 @_njit
@@ -118,26 +119,30 @@ def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
 @_njit
 def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
                  Qs, Rs, acts, kk, z, lam_out, status, steps, pres, dres, active, lo, hi):
-    H, G, T, GP, Ct, Cc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8]
+    H, G, T, GP, Ct, Cc, Mc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8], fac[9]
     n, r = T.shape
     p = b.shape[1]
     mk = m + pk
     big = max(r, m, n, 1)
     Q = np.empty((r, r))
-    R = np.empty((r, r))
+    Rt = np.empty((r, r))
+    ri = np.empty(max(r, 1))
     act = np.empty(max(r, 1), dtype=np.int64)
     y = np.empty(r)
     lam = np.empty(max(r, 1))
     w0 = np.empty(r)
     hh = np.empty(max(mk, 1))
-    ha = np.empty(max(m, 1))
+    thr = np.empty(max(m, 1))
+    icn = np.empty(max(m, 1))
+    for i in range(m):
+        icn[i] = 1.0 / cn[i]
     d, dz, rr, t = np.empty(big), np.empty(big), np.empty(big), np.empty(big)
-    sc = np.empty(big)
+    sc, s0 = np.empty(big), np.empty(m)
     nu = np.empty(p)
     Hz = np.empty(n)
     rd = np.empty(n)
     sg = np.empty(max(m, 1))
-    inact = np.empty(max(mk, 1), dtype=np.bool_)
+    live = np.empty(max(mk, 1))
     for mi in range(lo, hi):
         qm, hm, bm = q[mi], h[mi], b[mi]
         for i in range(m):  # h' = h − (GP)b, and the scale of its rounding
@@ -146,7 +151,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
                 gb = GP[i, j] * bm[j]
                 v -= gb
                 va += abs(gb)
-            hh[i], ha[i] = v, va
+            hh[i], thr[i] = v, 100.0 * eps * (1.0 + va)
         for i in range(pk):
             hh[m + i] = bm[i]
         for j in range(r):
@@ -155,15 +160,15 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
             qi = qm[i]
             for j in range(r):
                 w0[j] -= T[i, j] * qi
-        st, k, it = _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm[mi if use_warm else 0], use_warm,
-                            max_steps, eps, Q, R, act, y, lam, inact, d, dz, rr, t, sc)
+        st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
+                            use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc, s0)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]
             for i in range(r):
                 Qs[mi, a, i] = Q[a, i]
             for i in range(a + 1):
-                Rs[mi, i, a] = R[i, a]
+                Rs[mi, i, a] = Rt[a, i]
         zm, lm = z[mi], lam_out[mi]
         _outputs(fac, m, pe, qm, hm, bm, y, lam, k, act, round32, zm, lm, nu, rd)
         pr, dr = _residuals(H, G, fac[2], qm, hm, bm, zm, lm[:m], nu, Hz, rd, sg)

@@ -15,7 +15,8 @@ active multiplier reaches zero (that constraint leaves, "partial step"), else p 
 step"). Adding updates the QR factors of N with one Householder reflection of Q₂ (after which
 dz is α times its first row: no product), dropping with Givens rotations (O(r²) per step), never
 refactoring. The objective increases monotonically, so a set never repeats (barring ties). The
-violations C w − h' are one column-oriented product per full step.
+violations C w − h' are scanned by `_dual_scan` (from the multipliers during the iteration, at
+w for the final check).
 
 A warm start W (e.g. the previous rollout step's active set) is used as in a DAQP-style start:
 its independent rows are added to the factorization directly, the equality-constrained optimum
@@ -37,51 +38,19 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
+from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _njit, _ynorm
 
 OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
-prange = numba.prange if HAVE_NUMBA else range
-
-
-# reassociation lets the dot products vectorize (results stay deterministic: the same code runs
-# for a member whatever the thread split); no "nnan"/"ninf": the method compares against inf
-_FAST = {"reassoc", "contract"}
-
-
-def _njit(f):
-    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f)
-            if HAVE_NUMBA else f)
-
-
-def _pjit(f):
-    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
-            if HAVE_NUMBA else f)
 
 
 # Q is stored transposed (row j holds column j of the orthogonal factor): the reflections, the
-# rotations and the products with Q run over contiguous memory.
+# rotations and the products with Q run over contiguous memory. So is R (Rt[a] holds column a of
+# the triangle, Rt[a, i] = R[i, a]), with ri[a] = 1/R[a, a]: the back substitution R⁻¹x, once
+# per step, then runs by contiguous columns with no division on its critical path.
 
 
 @_njit
-def _acc_rows(A, lo, hi, coef, out):
-    """out ← out + Σ_{lo ≤ j < hi} coef[j]·A[j] (rows four at a time: out is loaded and stored a
-    quarter as often)."""
-    n = out.shape[0]
-    j = lo
-    while j + 4 <= hi:
-        c0, c1, c2, c3 = coef[j], coef[j + 1], coef[j + 2], coef[j + 3]
-        for i in range(n):
-            out[i] += A[j, i] * c0 + A[j + 1, i] * c1 + A[j + 2, i] * c2 + A[j + 3, i] * c3
-        j += 4
-    while j < hi:
-        cj = coef[j]
-        for i in range(n):
-            out[i] += A[j, i] * cj
-        j += 1
-
-
-@_njit
-def _add_col(Q, R, k, d, w):
+def _add_col(Q, Rt, ri, k, d, w):
     """Append the column whose Qᵀ-image is d to N = Q₁R: one Householder reflection of Q's
     columns k..r−1 (which leaves Q₁ and R untouched) maps d[k:] to (α, 0, …); R[:k+1, k] =
     d[:k+1]. Returns α (then Q₂Q₂ᵀc = α·Q[k] for the column c added). w: workspace (r)."""
@@ -112,37 +81,40 @@ def _add_col(Q, R, k, d, w):
             d[j] = 0.0
     d[k] = alpha
     for i in range(k + 1):
-        R[i, k] = d[i]
+        Rt[k, i] = d[i]
+    ri[k] = 1.0 / alpha
     return alpha
 
 
 @_njit
-def _drop_col(Q, R, k, j, act, lam, d):
+def _drop_col(Q, Rt, ri, k, j, act, lam, d):
     """Remove column j of N (k columns): shift R's columns left, restore the triangle with
     Givens rotations on rows (i, i+1), applied to Q's columns and to d = Qᵀc; shift act, lam."""
     r = Q.shape[0]
     for col in range(j, k - 1):
         act[col], lam[col] = act[col + 1], lam[col + 1]
-    for i in range(k):  # row by row: contiguous
-        for col in range(j, k - 1):
-            R[i, col] = R[i, col + 1]
+    for col in range(j, k - 1):  # columns of R are rows of Rt: contiguous
+        for i in range(col + 2):
+            Rt[col, i] = Rt[col + 1, i]
     for i in range(j, k - 1):
-        a, b = R[i, i], R[i + 1, i]
+        a, b = Rt[i, i], Rt[i, i + 1]
         if b == 0.0:
             continue
         hi = 1.0 / math.sqrt(a * a + b * b)
         c, s = a * hi, b * hi
         for col in range(i, k - 1):
-            ra, rb = R[i, col], R[i + 1, col]
-            R[i, col] = c * ra + s * rb
-            R[i + 1, col] = c * rb - s * ra
-        R[i + 1, i] = 0.0
+            ra, rb = Rt[col, i], Rt[col, i + 1]
+            Rt[col, i] = c * ra + s * rb
+            Rt[col, i + 1] = c * rb - s * ra
+        Rt[i, i + 1] = 0.0
         for row in range(r):
             qa, qb = Q[i, row], Q[i + 1, row]
             Q[i, row] = c * qa + s * qb
             Q[i + 1, row] = c * qb - s * qa
         da, db = d[i], d[i + 1]
         d[i], d[i + 1] = c * da + s * db, c * db - s * da
+    for i in range(j, k - 1):
+        ri[i] = 1.0 / Rt[i, i]
 
 
 @_njit
@@ -167,22 +139,32 @@ def _rsolve(R, k, x):
 
 
 @_njit
-def _rtsolve(R, k, x):
-    """x[:k] ← R⁻ᵀx[:k] (by rows of R)."""
-    for i in range(k):
-        xi = x[i] / R[i, i]
+def _rsolve_t(Rt, ri, k, x):
+    """x[:k] ← R⁻¹x[:k] from Rt = Rᵀ and ri = 1/diag(R) (by contiguous columns of R)."""
+    for i in range(k - 1, -1, -1):
+        xi = x[i] * ri[i]
         x[i] = xi
-        for j in range(i + 1, k):
-            x[j] -= R[i, j] * xi
+        for j in range(i):
+            x[j] -= Rt[i, j] * xi
 
 
 @_njit
-def _eqp(Q, R, k, act, w0, hh, y, lam, t):
+def _rtsolve(Rt, ri, k, x):
+    """x[:k] ← R⁻ᵀx[:k] (dot products with the contiguous columns of R)."""
+    for i in range(k):
+        v = x[i]
+        for j in range(i):
+            v -= Rt[i, j] * x[j]
+        x[i] = v * ri[i]
+
+
+@_njit
+def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
     """The optimum on the active set: y = w₀ − Q₁(Q₁ᵀw₀ − R⁻ᵀh_A), λ_A = R⁻¹Q₁ᵀ(w₀ − y)."""
     r = Q.shape[0]
     for a in range(k):
         t[a] = hh[act[a]]
-    _rtsolve(R, k, t)
+    _rtsolve(Rt, ri, k, t)
     for a in range(k):
         s = 0.0
         for i in range(r):
@@ -195,41 +177,18 @@ def _eqp(Q, R, k, act, w0, hh, y, lam, t):
         ta = t[a]
         for i in range(r):
             y[i] -= Q[a, i] * ta
-    _rsolve(R, k, lam)
+    _rsolve_t(Rt, ri, k, lam)
 
 
 @_njit
-def _most_violated(Cc, cn, hh, ha, y, inact, s, eps):
-    """The inequality most violated at y, scaled by |c_i| (−1: none beyond the rounding of
-    c_iᵀy and of h_i, whose scale is ha_i); s ← Cy − h as one column-oriented product (Cc = Cᵀ,
-    (r, m))."""
-    r, m = Cc.shape
-    for i in range(m):
-        s[i] = -hh[i]
-    ynorm = 0.0
-    for j in range(r):
-        ynorm = max(ynorm, abs(y[j]))
-    _acc_rows(Cc, 0, r, y, s)
-    p = -1
-    best = 0.0
-    for i in range(m):
-        si = s[i]
-        if not inact[i] and si > 100.0 * eps * (1.0 + ha[i] + cn[i] * ynorm):
-            v = si / cn[i]
-            if v > best:
-                best, p = v, i
-    return p
-
-
-@_njit
-def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R, act, y, lam, inact,
-            d, dz, rr, t, s):
-    """One member: returns (status, number of active rows k, steps). d, dz, rr, t: workspaces (r),
-    s: workspace (m)."""
+def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act,
+            y, lam, live, d, dz, rr, t, s, s0):
+    """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
+    out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s, s0: workspaces (m)."""
     r = Ct.shape[1]
     mp = m + pk
     for i in range(mp):
-        inact[i] = False
+        live[i] = 1.0
     for i in range(r):
         y[i] = w0[i]
         for j in range(r):
@@ -254,15 +213,15 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
             if i >= m:
                 status = DEGENERATE  # a dependent equality (redundant or inconsistent)
             continue
-        _add_col(Q, R, k, d, t)
+        _add_col(Q, Rt, ri, k, d, t)
         act[k] = i
-        inact[i] = True
+        live[i] = 0.0
         k += 1
     if status != OK:
         return status, k, 0
     steps = 0
     if k:
-        _eqp(Q, R, k, act, w0, hh, y, lam, t)
+        _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
         while True:  # leave rows with a negative multiplier, most negative first
             jw = -1
             worst = 0.0
@@ -274,19 +233,31 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                     worst, jw = lam[a], a
             if jw < 0:
                 break
-            inact[act[jw]] = False
-            _drop_col(Q, R, k, jw, act, lam, d)
+            live[act[jw]] = 1.0
+            _drop_col(Q, Rt, ri, k, jw, act, lam, d)
             k -= 1
             steps += 1
-            _eqp(Q, R, k, act, w0, hh, y, lam, t)
+            _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
         for a in range(k):
             if act[a] < m and lam[a] < 0.0:
                 lam[a] = 0.0
     # the dual iteration; then the exact solve on the final set, and, where that solve (rounding
     # accumulated over many steps) leaves a row violated, the iteration again
+    for i in range(m):  # s₀ = Cw₀ − h, for the scans from the multipliers
+        s0[i] = -hh[i]
+    _acc_rows(Cc, 0, r, w0, s0)
     for _round in range(4):
         while True:
-            p_ = _most_violated(Cc, cn, hh, ha, y, inact, s, eps)
+            if _round == 0:
+                p_ = _dual_violated(Mc, s0, cn, icn, thr, act, lam, k, y, live, s, eps)
+                if p_ >= 0:  # the chosen row must be violated at y too (rounding of the two forms)
+                    sp = -hh[p_]
+                    for j in range(r):
+                        sp += Ct[p_, j] * y[j]
+                    if not sp > thr[p_] + 100.0 * eps * cn[p_] * _ynorm(y):
+                        p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
+            else:
+                p_ = _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps)
             if p_ < 0:
                 break
             lam_p = 0.0
@@ -300,14 +271,20 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                     s2 += d[j] * d[j]
                 for a in range(k):
                     rr[a] = d[a]
-                _rsolve(R, k, rr)
-                t1 = np.inf
-                jdrop = -1
+                _rsolve_t(Rt, ri, k, rr)
+                t1 = np.inf  # the ratio test, with selects (as the scan); t: workspace
                 for a in range(k):
-                    if act[a] < m and rr[a] > 0.0:
-                        tq = lam[a] / rr[a]
-                        if tq < t1:
-                            t1, jdrop = tq, a
+                    ra = rr[a]
+                    tq = lam[a] / ra
+                    tq = tq if (ra > 0.0) & (act[a] < m) else np.inf
+                    t[a] = tq
+                    t1 = min(t1, tq)
+                jdrop = -1
+                if t1 < np.inf:
+                    for a in range(k):
+                        if t[a] == t1:
+                            jdrop = a
+                            break
                 sp = -hh[p_]
                 for j in range(r):
                     sp += Ct[p_, j] * y[j]
@@ -316,14 +293,14 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                 if t2 == np.inf and t1 == np.inf:
                     return INFEASIBLE, k, steps
                 if t2 <= t1:  # full step: p joins; dz = α·Q[k] after the reflection
-                    alpha = _add_col(Q, R, k, d, t)
+                    alpha = _add_col(Q, Rt, ri, k, d, t)
                     ta = t2 * alpha
                     for i in range(r):
                         y[i] -= ta * Q[k, i]
                     for a in range(k):
                         lam[a] -= t2 * rr[a]
                     act[k], lam[k] = p_, lam_p + t2
-                    inact[p_] = True
+                    live[p_] = 0.0
                     k += 1
                     break
                 if full:  # partial step: dz = Q₂Q₂ᵀc_p, then row jdrop leaves
@@ -338,11 +315,11 @@ def _member(Ct, Cc, cn, m, pk, w0, hh, ha, warm, use_warm, max_steps, eps, Q, R,
                 for a in range(k):
                     lam[a] -= t1 * rr[a]
                 lam_p += t1
-                inact[act[jdrop]] = False
-                _drop_col(Q, R, k, jdrop, act, lam, d)
+                live[act[jdrop]] = 1.0
+                _drop_col(Q, Rt, ri, k, jdrop, act, lam, d)
                 k -= 1
         if k:
-            _eqp(Q, R, k, act, w0, hh, y, lam, t)
-        if _most_violated(Cc, cn, hh, ha, y, inact, s, eps) < 0:
+            _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
+        if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     return status, k, steps
