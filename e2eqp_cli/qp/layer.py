@@ -8,7 +8,7 @@ import os
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _eliminate, _refine
+from e2eqp_cli.qp import _eliminate, _fast, _refine
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._general import GeneralPath
 from e2eqp_cli.qp.options import SolverOptions
@@ -216,6 +216,9 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
         raise TypeError(f"options: expected a SolverOptions, got {type(opts).__name__}")
     if tol is not None or max_iter is not None:
         opts = opts.replace(**{k: v for k, v in (("tol", tol), ("max_iter", max_iter)) if v is not None})
+    fast = _fast.solve(H, q, G, h, E, b, warm_start, opts, return_info)  # a shared-H bound batch
+    if fast is not None:
+        return fast
     d = validate(H, q, G, h, E, b, warm_start)
     if d.M == 0:
         return _empty(d, return_info)

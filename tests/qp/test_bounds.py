@@ -9,17 +9,27 @@ from reference import batch_reference
 
 import e2eqp_cli.qp._bounds as _bounds
 import e2eqp_cli.qp._bounds_kernel as _bounds_kernel
+import e2eqp_cli.qp._fast as _fast
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions
 from e2eqp_cli.qp import solve_qp as _solve_qp
 from e2eqp_cli.qp._bounds import bound_structure
 from e2eqp_cli.qp._checks import validate
 
 f64 = torch.float64
+
+
+def _counted(result, calls):
+    """The fast entry's result, counted in `calls` when it took the call (not None)."""
+    if result is not None:
+        calls.append(1)
+    return result
+
 OPTS = SolverOptions()  # bound per test by the `impl` fixture
 solve_qp = _solve_qp  # likewise (with options=OPTS)
 
 
 @pytest.fixture(params=["torch", "kernel"], autouse=True)
+
 def impl(request, monkeypatch):
     """Every test of this module runs on both implementations of the path: the batched torch
     one (the reference, CUDA's) and the compiled CPU kernel (shared H only): `solve_qp` and
@@ -28,8 +38,10 @@ def impl(request, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "OPTS", opts)
     monkeypatch.setattr(sys.modules[__name__], "solve_qp", functools.partial(_solve_qp, options=opts))
     calls = []
-    real = _bounds_kernel.bound_kernel
+    real, fast = _bounds_kernel.bound_kernel, _fast.solve
     monkeypatch.setattr(_bounds_kernel, "bound_kernel", lambda *a: calls.append(1) or real(*a))
+    # the fast entry runs the same kernel (`qp/_fast.py`): a call it takes counts as the kernel's
+    monkeypatch.setattr(_fast, "solve", lambda *a: _counted(fast(*a), calls))
     yield request.param
     if request.param == "torch":
         assert not calls  # the torch path really ran (tests/qp/test_kernel.py: the kernel does)

@@ -1,0 +1,171 @@
+"""The fast entry of `solve_qp` for a shared-H bound batch: one autograd node, few Python/torch calls.
+
+A call with a shared positive-definite, non-diagonal H (n, n), a shared bound-only G (m, n)
+(`_separable.bound_rows`), h (M, m) or (m,), no E, on CPU in float32/64 with the kernels on,
+is the bound-kernel path (`_bounds_kernel`): the same member code, verification and adjoint
+(answers equal to rounding, `_fast_batch`). What the general route spends around the kernel on such a call (measured
+at the double-integrator MPC, n = 10, M = 128: ~0.2 ms of a 0.58 ms fwd+bwd) is cut:
+
+- validation: the shape, dtype and device checks are a few attribute reads; what depends on the
+  values of H or G alone (the symmetry and finiteness checks, the diagonal test that sends a
+  separable H to the clamp, H's Cholesky factor and inverse, G's bound structure) is one memo
+  each, hit by one torch.equal against a private copy (values only: an in-place change, also
+  through .data, is seen); the finiteness of q and h is checked inside the kernel;
+- the boxes, their noise margins and the warm start's variable sets are built per member inside
+  the compiled driver (`_fast_batch`) from the raw h, instead of ~20 torch ops;
+- one compiled call forward, one backward, on fresh numpy buffers; no QPData, path choice,
+  PathResult or general-path state; the backward is the layer's formulas on the adjoint.
+
+Anything else declines (returns None) before any work, and the general route takes the call,
+with its full validation and error messages. A call whose batch has a member that is not
+verified (unsettled, an empty box, NaN or inf in q or h) is also handed over, whole, after the
+kernel: the general route solves it again from scratch, so every status flag, fallback and error
+is exactly its own (at the price of one wasted kernel pass on such a call).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch.autograd.function import once_differentiable
+
+from e2eqp_cli.qp import _bound_batch, _fast_batch, _kernel
+from e2eqp_cli.qp._bounds import _g_structure, _h_factor
+from e2eqp_cli.qp._bounds_kernel import _MARGIN, _NP_DTYPE, ready
+from e2eqp_cli.qp._checks import _check_finite, _check_h, _Memo
+from e2eqp_cli.qp._separable import _positive_diagonal
+from e2eqp_cli.qp._threads import run
+from e2eqp_cli.qp.solver import QPInfo
+
+_H_MEMO, _G_MEMO = _Memo(values_only=True), _Memo(values_only=True)
+_NO_WARM = np.zeros((1, 1), dtype=np.bool_)
+
+
+def _h_entry(H):
+    """(H, H⁻¹) as private numpy arrays for a symmetric, finite, positive-definite, non-diagonal
+    H; None otherwise (the general route then raises, or takes the clamp or the torch path)."""
+    try:
+        _check_h(H)
+    except ValueError:
+        return None
+    if _positive_diagonal(H):
+        return None
+    f = _h_factor(H)
+    return None if f is None else (H.clone().numpy(), f[1].contiguous().numpy())
+
+
+def _g_entry(G):
+    """(col, coef) as numpy arrays for a finite bound-only G, else None."""
+    try:
+        _check_finite("G", G)
+    except ValueError:
+        return None
+    gs = _g_structure(G)
+    return None if gs is None else (gs[0].contiguous().numpy(), gs[1].contiguous().numpy())
+
+
+def _arr(x):
+    return x.detach().contiguous().numpy()
+
+
+def solve(H, q, G, h, E, b, warm, opts, return_info):
+    """z (or (z, info)) of `solve_qp` through the fast entry, or None when it does not apply."""
+    T = torch.Tensor
+    if E is not None or b is not None or not (isinstance(q, T) and isinstance(H, T) and isinstance(G, T)
+                                              and isinstance(h, T)):
+        return None
+    dt = q.dtype
+    npd = _NP_DTYPE.get(dt)
+    if (npd is None or q.dim() != 2 or H.dim() != 2 or G.dim() != 2 or not 1 <= h.dim() <= 2
+            or H.dtype != dt or G.dtype != dt or h.dtype != dt
+            or not (q.is_cpu and H.is_cpu and G.is_cpu and h.is_cpu)):
+        return None
+    M, n = q.shape
+    m = G.shape[0]
+    if (M == 0 or n == 0 or m == 0 or H.shape != (n, n) or G.shape[1] != n
+            or h.shape != ((M, m) if h.dim() == 2 else (m,))):
+        return None
+    if not (opts.kernel and opts.bounds_fast_path and _kernel.HAVE_NUMBA and ready(npd)):
+        return None
+    if warm is not None and not (isinstance(warm, T) and warm.dtype == torch.bool and warm.shape == (M, m)
+                                 and warm.is_cpu):
+        return None
+    he = _H_MEMO.get(H, _h_entry)
+    if he is None:
+        return None
+    ge = _G_MEMO.get(G, _g_entry)
+    if ge is None:
+        return None
+    Hn, Hinvn = he
+    col, coef = ge
+    tol = opts.tol if dt == torch.float64 or opts.tol >= 1e-5 else 1e-5  # as `layer._forward`
+    noise, cut = 100 * float(np.finfo(npd).eps), 1.0
+    if noise > _MARGIN * tol:  # float32: the margins cut to a tenth of tol (`_bounds_kernel`)
+        cut = _MARGIN * tol / noise
+    k = max(n // 2, 1)
+    z, lam, active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
+    held, useA, kk = np.empty((M, n), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64)
+    idx, L, iters = np.empty((M, k), np.int64), np.empty((M, k, k), npd), np.empty(M, np.int64)
+    pres, dres, ok = np.empty(M, npd), np.empty(M, npd), np.empty(M, np.bool_)
+    hn = _arr(h) if h.dim() == 2 else h.detach().expand(M, m).contiguous().numpy()
+    wn = _NO_WARM if warm is None else warm.contiguous().numpy()
+    steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
+    threads = opts.thread_count()
+    run(_fast_batch.solve, _fast_batch.solve_parallel,
+        (Hn, Hinvn, _arr(q), hn, wn, warm is not None, col, coef, noise, cut, opts.kernel_pdas_iter,
+         steps, tol, z, lam, active, held, useA, kk, idx, L, iters, pres, dres, ok), threads, M)
+    if not ok.all():
+        return None  # a member not verified: the general route decides the whole call
+    st = (Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, z, threads)
+    if torch.is_grad_enabled() and (q.requires_grad or h.requires_grad or H.requires_grad or G.requires_grad):
+        zt = _FastBound.apply(st, H, q, G, h)
+    else:
+        zt = torch.from_numpy(z)
+    if not return_info:
+        return zt
+    status = torch.zeros(M, dtype=torch.long)  # every member SOLVED
+    t = torch.from_numpy
+    info = QPInfo(status, t(iters), t(pres), t(dres), t(lam), torch.zeros(M, 0, dtype=dt), t(active),
+                  "bounds-kernel", torch.zeros(M, dtype=torch.bool))
+    return zt, info
+
+
+class _FastBound(torch.autograd.Function):
+    """One node: forward returns the kernel's z, backward the layer's gradients (see
+    `layer.solve_qp`) on the compiled adjoint (`_bound_batch.adjoint`)."""
+
+    @staticmethod
+    def forward(ctx, st, H, q, G, h):
+        ctx.st, ctx.h1 = st, h.dim() == 1
+        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
+        return torch.from_numpy(st[11])
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gz):
+        Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, z, threads = ctx.st
+        g = gz.detach().contiguous().numpy()
+        M, n = g.shape
+        u, v, ok = np.empty((M, n), g.dtype), np.empty((M, col.shape[0]), g.dtype), np.empty(M, np.bool_)
+        run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
+            (Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok), threads, M)
+        if not (ok.all() and math.isfinite(u.sum()) and math.isfinite(v.sum())):
+            # a member whose set's factor failed (or overflowed) contributes exactly zero
+            keep = (ok & np.isfinite(u).all(1) & np.isfinite(v).all(1))[:, None]
+            u, v = np.where(keep, u, 0.0), np.where(keep, v, 0.0)
+            z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
+        ut, vt = torch.from_numpy(u), torch.from_numpy(v)
+        need = ctx.needs_input_grad
+        gH = gq = gG = gh = None
+        if need[1]:
+            uz = ut.T @ torch.from_numpy(z)
+            gH = -0.5 * (uz + uz.T)
+        if need[2]:
+            gq = -ut
+        if need[3]:
+            gG = -(torch.from_numpy(lam).T @ ut + vt.T @ torch.from_numpy(z))
+        if need[4]:
+            gh = vt.sum(0) if ctx.h1 else vt
+        return None, gH, gq, gG, gh

@@ -1,0 +1,129 @@
+"""The fast entry's batch driver (numba): a shared-H bound batch from the raw h, in one call.
+
+`_bound_batch.solve` takes the per-member boxes (lo, hi, their noise margins, eligibility) and the
+warm start as variable-level sets, all built beforehand by torch ops (`_bounds._boxes`,
+`BoundStructure.vars_from_rows`); here each member builds its own from its row of h (and of the
+warm start's rows) in compiled code, then runs the same `_kernel.forward_member` and
+`_kernel.verify_member`. The boxes are the same numbers as `_bounds._boxes` gives (lo = h/c on a
+lower row, hi = h/c on an upper row, ±inf elsewhere; margins noise·(1 + |bound|), scaled by
+`cut` where float32's margins would exceed the tolerance, `_bounds_kernel`). The answers agree
+with `_bound_batch.solve`'s to rounding (the same active sets and iterations; z within 1e-14 at
+the double-integrator MPC: numba compiles the same member code in another context), and float32
+gave the same bits there.
+
+A member is eligible when its q and h rows are finite and its box is strictly nonempty; the
+others get ok = False (the fast entry then hands the whole call to the general route, which
+raises on NaN or inf and flags infeasible members). Members are independent and run the same
+code whatever the split: the same bits for every thread count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from e2eqp_cli.qp import _kernel
+from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
+
+prange = numba.prange if HAVE_NUMBA else range
+
+
+def _njit(f):
+    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
+
+
+def _pjit(f):
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
+            if HAVE_NUMBA else f)
+
+
+@_njit
+def _scratch(M, n, dt):
+    """Four (M, n) scratch arrays of dtype dt (written before read)."""
+    return np.empty((M, n), dt), np.empty((M, n), dt), np.empty((M, n), dt), np.empty((M, n), dt)
+
+
+@_njit
+def _box_member(q, h, warm, use_warm, col, coef, noise, cut, lo, hi, los, his, wlo, whi, m):
+    """Member m's box, margins and warm sets (rows m of lo … whi); whether it is eligible."""
+    n = q.shape[1]
+    fin = True
+    for i in range(n):
+        lo[m, i] = -np.inf
+        hi[m, i] = np.inf
+        wlo[m, i] = False
+        whi[m, i] = False
+        if not np.isfinite(q[m, i]):
+            fin = False
+    for j in range(col.shape[0]):
+        hv = h[m, j]
+        if not np.isfinite(hv):
+            fin = False
+        c = col[j]
+        if coef[j] > 0:
+            hi[m, c] = hv / coef[j]
+            if use_warm:
+                whi[m, c] = warm[m, j]
+        else:
+            lo[m, c] = hv / coef[j]
+            if use_warm:
+                wlo[m, c] = warm[m, j]
+    elig = fin
+    for i in range(n):
+        los[m, i] = noise * (1.0 + abs(lo[m, i]))
+        his[m, i] = noise * (1.0 + abs(hi[m, i]))
+        if cut != 1.0:
+            los[m, i] *= cut
+            his[m, i] *= cut
+        if not lo[m, i] < hi[m, i]:
+            elig = False
+    return elig
+
+
+@_njit
+def _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+           active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
+           ahi, elig, conv, m0, m1):
+    n = q.shape[1]
+    dt = q.dtype
+    zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
+    held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
+    z0, hz = np.empty(n, dt), np.empty(n, dt)
+    ncut = noise * cut  # the margin the iteration compares multipliers with
+    floor = 0.1 * ncut  # the rounding floor of a residual, see `_kernel._refine`
+    for m in range(m0, m1):
+        useA[m], kk[m] = False, 0
+        elig[m] = _box_member(q, h, warm, use_warm, col, coef, noise, cut, lo, hi, los, his, wlo,
+                              whi, m)
+        have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
+                                         ncut, max_iter, pas_iter, z, alo, ahi, iters, conv, useA,
+                                         kk, idx, L, m, zb, r, mu, tmp, held, nlo, nhi, z0, hz, floor)
+        for j in range(n):
+            fheld[m, j] = held[j] if elig[m] else True
+        _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
+                              dres, ok, m, hz, r, have_hz)
+
+
+@_njit
+def solve(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+          active, fheld, useA, kk, idx, L, iters, pres, dres, ok):
+    """Boxes, forward and verification of every member, one thread (outputs in place)."""
+    M, n = q.shape
+    lo, hi, los, his = _scratch(M, n, q.dtype)
+    wlo, whi, alo, ahi = _scratch(M, n, np.bool_)
+    _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+           active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
+           ahi, np.empty(M, np.bool_), np.empty(M, np.bool_), 0, M)
+
+
+@_pjit
+def solve_parallel(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
+                   lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, chunks):
+    """`solve` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+    M, n = q.shape
+    lo, hi, los, his = _scratch(M, n, q.dtype)
+    wlo, whi, alo, ahi = _scratch(M, n, np.bool_)
+    elig, conv = np.empty(M, np.bool_), np.empty(M, np.bool_)
+    for c in prange(chunks):
+        _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
+               lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo,
+               whi, alo, ahi, elig, conv, (M * c) // chunks, (M * (c + 1)) // chunks)
