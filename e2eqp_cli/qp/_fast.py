@@ -1,10 +1,13 @@
 """The fast entry of `solve_qp` for a shared-H bound batch: one autograd node, few Python/torch calls.
 
-A call with a shared positive-definite, non-diagonal H (n, n), a shared bound-only G (m, n)
+A call with a shared positive-definite H (n, n), a shared bound-only G (m, n)
 (`_separable.bound_rows`), h (M, m) or (m,), no E, on CPU in float32/64 with the kernels on,
-is the bound-kernel path (`_bounds_kernel`): the same member code, verification and adjoint
-(answers equal to rounding, `_fast_batch`). What the general route spends around the kernel on such a call (measured
-at the double-integrator MPC, n = 10, M = 128: ~0.2 ms of a 0.58 ms fwd+bwd) is cut:
+is the bound-kernel path (`_bounds_kernel`: the same member code, verification and adjoint,
+answers equal to rounding, `_fast_batch`), or, for a positive diagonal H, the clamp of
+`_separable` in compiled code (`_fast_batch.separable`: the same numbers, one pass per member
+instead of ~30 batched torch ops). What the general route spends around the kernel on such a
+call (measured at the double-integrator MPC, n = 10, M = 128: ~0.15 ms of a 0.57 ms fwd+bwd)
+is cut:
 
 - validation: the shape, dtype and device checks are a few attribute reads; what depends on the
   values of H or G alone (the symmetry and finiteness checks, the diagonal test that sends a
@@ -44,14 +47,15 @@ _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
 
 
 def _h_entry(H):
-    """(H, H⁻¹) as private numpy arrays for a symmetric, finite, positive-definite, non-diagonal
-    H; None otherwise (the general route then raises, or takes the clamp or the torch path)."""
+    """(diag(H), None) for a positive diagonal H (the clamp), (H, H⁻¹) for another positive-definite
+    one, as private numpy arrays; None for an H that is not symmetric, finite and positive definite
+    (the general route then raises, or takes the torch path)."""
     try:
         _check_h(H)
     except ValueError:
         return None
     if _positive_diagonal(H):
-        return None
+        return torch.diagonal(H).clone().numpy(), None
     f = _h_factor(H)
     return None if f is None else (H.clone().numpy(), f[1].contiguous().numpy())
 
@@ -104,53 +108,84 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     noise, cut = 100 * float(np.finfo(npd).eps), 1.0
     if noise > _MARGIN * tol:  # float32: the margins cut to a tenth of tol (`_bounds_kernel`)
         cut = _MARGIN * tol / noise
-    k = max(n // 2, 1)
-    z, lam, active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
-    held, useA, kk = np.empty((M, n), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64)
-    idx, L, iters = np.empty((M, k), np.int64), np.empty((M, k, k), npd), np.empty(M, np.int64)
-    pres, dres, ok = np.empty(M, npd), np.empty(M, npd), np.empty(M, np.bool_)
     hn = _arr(h) if h.dim() == 2 else h.detach().expand(M, m).contiguous().numpy()
+    st = _FastState()
+    st.z, st.lam, st.active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
+    st.H, st.Hinv, st.col, st.coef, st.h1 = Hn, Hinvn, col, coef, h.dim() == 1
+    pres, dres = np.empty(M, npd), np.empty(M, npd)
+    if Hinvn is None:  # diagonal H: the clamp (which ignores a warm start, as `_separable`)
+        if _fast_batch.separable(Hn, _arr(q), hn, col, coef, tol, st.z, st.lam, st.active, pres, dres):
+            return None  # an empty box or an overflow: the general route flags it
+        return _finish(st, H, q, G, h, np.ones(M, np.int64), pres, dres, return_info)
+    k = max(n // 2, 1)
+    st.held, st.useA, st.kk = np.empty((M, n), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64)
+    st.idx, st.L, iters = np.empty((M, k), np.int64), np.empty((M, k, k), npd), np.empty(M, np.int64)
+    ok = np.empty(M, np.bool_)
     wn = _NO_WARM if warm is None else warm.contiguous().numpy()
     steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
-    threads = opts.thread_count()
+    st.threads = opts.thread_count()
     run(_fast_batch.solve, _fast_batch.solve_parallel,
         (Hn, Hinvn, _arr(q), hn, wn, warm is not None, col, coef, noise, cut, opts.kernel_pdas_iter,
-         steps, tol, z, lam, active, held, useA, kk, idx, L, iters, pres, dres, ok), threads, M)
+         steps, tol, st.z, st.lam, st.active, st.held, st.useA, st.kk, st.idx, st.L, iters, pres, dres,
+         ok), st.threads, M)
     if not ok.all():
         return None  # a member not verified: the general route decides the whole call
-    st = (Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, z, threads)
+    return _finish(st, H, q, G, h, iters, pres, dres, return_info)
+
+
+class _FastState:
+    """The forward's numpy arrays the backward reads: z, λ, the active rows, H (its diagonal d
+    for the clamp, Hinv None) and H⁻¹, G's rows (col, coef), whether h is shared; for the kernel
+    path also the final sets' factors (held, useA, kk, idx, L) and the thread count."""
+
+    __slots__ = ("z", "lam", "active", "H", "Hinv", "col", "coef", "h1", "held", "useA", "kk", "idx",
+                 "L", "threads")
+
+
+def _finish(st, H, q, G, h, iters, pres, dres, return_info):
+    """z on the autograd graph (one `_FastBound` node) when a gradient is wanted, and the info."""
     if torch.is_grad_enabled() and (q.requires_grad or h.requires_grad or H.requires_grad or G.requires_grad):
         zt = _FastBound.apply(st, H, q, G, h)
     else:
-        zt = torch.from_numpy(z)
+        zt = torch.from_numpy(st.z)
     if not return_info:
         return zt
-    status = torch.zeros(M, dtype=torch.long)  # every member SOLVED
+    M = st.z.shape[0]
     t = torch.from_numpy
-    info = QPInfo(status, t(iters), t(pres), t(dres), t(lam), torch.zeros(M, 0, dtype=dt), t(active),
-                  "bounds-kernel", torch.zeros(M, dtype=torch.bool))
+    sep = st.Hinv is None  # every member SOLVED; the clamp has no fallback (None), the kernel path does
+    info = QPInfo(torch.zeros(M, dtype=torch.long), t(iters), t(pres), t(dres), t(st.lam),
+                  torch.zeros(M, 0, dtype=q.dtype), t(st.active), "separable" if sep else "bounds-kernel",
+                  None if sep else torch.zeros(M, dtype=torch.bool))
     return zt, info
 
 
 class _FastBound(torch.autograd.Function):
-    """One node: forward returns the kernel's z, backward the layer's gradients (see
-    `layer.solve_qp`) on the compiled adjoint (`_bound_batch.adjoint`)."""
+    """One node: forward returns the fast entry's z, backward the layer's gradients (see
+    `layer.solve_qp`) on the compiled adjoint (`_bound_batch.adjoint`, or the clamp's,
+    `_fast_batch.separable_adjoint`)."""
 
     @staticmethod
     def forward(ctx, st, H, q, G, h):
-        ctx.st, ctx.h1 = st, h.dim() == 1
+        ctx.st = st
         # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
-        return torch.from_numpy(st[11])
+        return torch.from_numpy(st.z)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, gz):
-        Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, z, threads = ctx.st
+        st = ctx.st
         g = gz.detach().contiguous().numpy()
         M, n = g.shape
-        u, v, ok = np.empty((M, n), g.dtype), np.empty((M, col.shape[0]), g.dtype), np.empty(M, np.bool_)
-        run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
-            (Hn, Hinvn, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok), threads, M)
+        z, lam = st.z, st.lam
+        u, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
+        if st.Hinv is None:
+            _fast_batch.separable_adjoint(st.H, st.active, lam, st.col, st.coef, g, u, v)
+            ok = np.ones(M, np.bool_)
+        else:
+            ok = np.empty(M, np.bool_)
+            run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
+                (st.H, st.Hinv, st.held, st.useA, st.kk, st.idx, st.L, st.active, lam, st.col, st.coef,
+                 g, u, v, ok), st.threads, M)
         if not (ok.all() and math.isfinite(u.sum()) and math.isfinite(v.sum())):
             # a member whose set's factor failed (or overflowed) contributes exactly zero
             keep = (ok & np.isfinite(u).all(1) & np.isfinite(v).all(1))[:, None]
@@ -167,5 +202,5 @@ class _FastBound(torch.autograd.Function):
         if need[3]:
             gG = -(torch.from_numpy(lam).T @ ut + vt.T @ torch.from_numpy(z))
         if need[4]:
-            gh = vt.sum(0) if ctx.h1 else vt
+            gh = vt.sum(0) if st.h1 else vt
         return None, gH, gq, gG, gh

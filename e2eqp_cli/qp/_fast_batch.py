@@ -127,3 +127,79 @@ def solve_parallel(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_ite
         _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
                lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo,
                whi, alo, ahi, elig, conv, (M * c) // chunks, (M * (c + 1)) // chunks)
+
+
+@_njit
+def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
+    """A diagonal H = diag(d) (`_separable.separable_solve` per member, one thread): z =
+    clamp(−q/d, lo, hi), the rows within 10·tol of their bound active, λ from stationarity, and the
+    relative residuals of `solver.residuals`. Returns how many members are infeasible (an empty
+    box, lo > hi) or not finite: the fast entry then hands the call to the general route."""
+    M, n = q.shape
+    mr = col.shape[0]
+    lo, hi, gl = np.empty(n, q.dtype), np.empty(n, q.dtype), np.empty(n, q.dtype)
+    bad = 0
+    for m in range(M):
+        for i in range(n):
+            lo[i], hi[i], gl[i] = -np.inf, np.inf, 0.0
+        for j in range(mr):
+            if coef[j] > 0:
+                hi[col[j]] = h[m, j] / coef[j]
+            else:
+                lo[col[j]] = h[m, j] / coef[j]
+        fine = True
+        for i in range(n):
+            v = -q[m, i] / d[i]
+            z[m, i] = min(max(v, lo[i]), hi[i])
+            if not (lo[i] <= hi[i] and np.isfinite(z[m, i])):
+                fine = False
+        gzmax, hmax, viol = 0.0, 0.0, 0.0
+        for j in range(mr):
+            c = col[j]
+            gz = coef[j] * z[m, c]
+            a = gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j]))
+            active[m, j] = a
+            lj = max(-(d[c] * z[m, c] + q[m, c]) / coef[j], 0.0) if a else 0.0
+            lam[m, j] = lj
+            gl[c] += coef[j] * lj
+            gzmax, hmax, viol = max(gzmax, abs(gz)), max(hmax, abs(h[m, j])), max(viol, gz - h[m, j])
+        pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
+        den, rmax = 0.0, 0.0
+        for i in range(n):
+            hz = d[i] * z[m, i]
+            den = max(den, abs(hz), abs(q[m, i]), abs(gl[i]))
+            rmax = max(rmax, abs(hz + q[m, i] + gl[i]))
+        dres[m] = rmax / (1.0 + den)
+        if not fine:
+            bad += 1
+    return bad
+
+
+@_njit
+def separable_adjoint(d, active, lam, col, coef, g, u, v):
+    """`_separable.SeparablePath.adjoint` per member: u = g/d on free variables, 0 on held ones;
+    v_j = g_i / c_j on the row j that owns variable i (of two active rows on one variable, the one
+    with the larger λ, the upper on a tie: `_separable.owning_rows`)."""
+    M, n = g.shape
+    mr = col.shape[0]
+    cnt, lmax = np.empty(n, g.dtype), np.empty(n, g.dtype)
+    for m in range(M):
+        for i in range(n):
+            cnt[i], lmax[i] = 0.0, 0.0
+        for j in range(mr):
+            if active[m, j]:
+                cnt[col[j]] += 1.0
+                lmax[col[j]] += lam[m, j]
+        for i in range(n):
+            u[m, i] = 0.0 if cnt[i] > 0 else g[m, i] / d[i]
+        for j in range(mr):
+            v[m, j] = 0.0
+            if not active[m, j]:
+                continue
+            c = col[j]
+            own = True
+            if cnt[c] >= 2.0:
+                other = lmax[c] - lam[m, j]
+                own = lam[m, j] >= other if coef[j] > 0 else lam[m, j] > other
+            if own:
+                v[m, j] = g[m, c] / coef[j]

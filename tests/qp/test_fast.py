@@ -10,7 +10,7 @@ import torch
 from reference import batch_reference
 
 from e2eqp_cli.errors import NonFiniteError, ShapeError
-from e2eqp_cli.qp import SOLVED, SolverOptions, _fast, layer, solve_qp
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, _fast, layer, solve_qp
 
 f64 = torch.float64
 
@@ -179,3 +179,52 @@ def test_in_place_changes_reach_the_fast_entry():
     z, info = solve_qp(H, q, G, h, return_info=True)
     assert info.path == "bounds-kernel"
     assert float((z - batch_reference(H, q, G, h)[0]).abs().max()) <= 1e-10
+
+
+def _diag_qp(M, n, seed):
+    """A positive diagonal H (the clamp), rows 2·e_i ≤ 2 and −e_i ≤ 0.5 (scaled, both sides)."""
+    g = torch.Generator().manual_seed(seed)
+    H = torch.diag(0.5 + torch.rand(n, generator=g, dtype=f64))
+    q = 2 * torch.randn(M, n, generator=g, dtype=f64)
+    I = torch.eye(n, dtype=f64)
+    h = torch.cat([2 * torch.ones(M, n, dtype=f64), 0.5 * torch.ones(M, n, dtype=f64)], 1)
+    return H, q, torch.cat([2 * I, -I]), h
+
+
+def test_diagonal_H_takes_the_compiled_clamp_exactly(general_route_off):
+    H, q, G, h = _diag_qp(30, 7, 10)
+    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
+    z, info = solve_qp(H, qq, G, hh, return_info=True)
+    assert info.path == "separable" and info.fallback is None and bool((info.status == SOLVED).all())
+    assert bool(info.active.any()) and bool((~info.active).any())
+    assert float((z.detach() - batch_reference(H, q, G, h)[0]).abs().max()) <= 1e-12
+    assert float(info.dual_residual.max()) <= 1e-14 and float(info.primal_residual.max()) <= 1e-14
+    w = torch.randn(30, 7, generator=torch.Generator().manual_seed(1), dtype=f64)
+    (z * w).sum().backward()
+    # closed form: dz/dq = −1/d on free variables, 0 on held ones; dz/dh = 1/c on the holding row
+    d = torch.diagonal(H)
+    held_up, held_lo = info.active[:, :7], info.active[:, 7:]
+    free = ~(held_up | held_lo)
+    assert torch.allclose(qq.grad, torch.where(free, -w / d, torch.zeros_like(w)), atol=1e-14, rtol=0)
+    gh = torch.cat([torch.where(held_up, w / 2, 0.0), torch.where(held_lo, -w, 0.0)], 1)
+    assert torch.allclose(hh.grad, gh, atol=1e-14, rtol=0)
+
+
+def test_diagonal_H_gradcheck_and_the_general_route_agree(monkeypatch):
+    H, q, G, h = _diag_qp(4, 5, 11)
+    with monkeypatch.context() as mp:
+        mp.setattr(layer, "validate", _boom)
+        assert solve_qp(H, q, G, h, return_info=True)[1].path == "separable"
+    ins = tuple(x.clone().requires_grad_() for x in (q, h))
+    assert torch.autograd.gradcheck(lambda q_, h_: solve_qp(H, q_, G, h_), ins, eps=1e-6, atol=1e-8)
+    za, ia = solve_qp(H, q, G, h, return_info=True)
+    zb, ib = _general(H, q, G, h, return_info=True)
+    assert torch.equal(za, zb) and torch.equal(ia.lam, ib.lam) and torch.equal(ia.active, ib.active)
+
+
+def test_diagonal_H_with_an_empty_box_is_flagged_by_the_general_route():
+    H, q, G, h = _diag_qp(3, 4, 12)
+    h = h.clone()
+    h[1, 0], h[1, 4] = -2.0, -1.5  # member 1: z_0 ≤ −1 and z_0 ≥ 1.5
+    z, info = solve_qp(H, q, G, h, return_info=True)
+    assert int(info.status[1]) == PRIMAL_INFEASIBLE and bool((info.status[[0, 2]] == SOLVED).all())
