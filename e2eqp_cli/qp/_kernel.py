@@ -42,7 +42,11 @@ _FAST = {"reassoc", "contract"}
 
 
 def _njit(f):
-    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
+    # _nrt=False: none of these per-member functions allocates, and without numba's reference
+    # counting a call passes its ~20 arrays without an atomic incref/decref each (measured: a call
+    # with 20 array arguments 235 ns → 29 ns; about half of a member's time at n = 5 went there)
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", _nrt=False)(f)
+            if HAVE_NUMBA else f)
 
 
 @_njit

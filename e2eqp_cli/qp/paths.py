@@ -24,6 +24,11 @@ chunks (the same bits for every split) and launched through `_threads.launch`, w
 torch's thread count as it was. float32 batches on the dual and general paths are solved in
 float64 and rounded.
 
+Before all of this, `_fast.solve` takes a CPU call with a shared positive-definite H and a shared
+bound-only G whole (the `BoundKernelPath` kernel, or `SeparablePath`'s clamp compiled, for a
+diagonal H), with its own autograd node and none of the machinery above; it hands anything else,
+and any batch with a member its kernel does not verify, to this choice unchanged.
+
 Before these, `layer.EliminatedPath` removes a shared full-rank E through untouched variables
 and solves the reduced QP through the same choice (its adjoint is autograd through the
 reduction, whose inner solve is one of the paths above).
