@@ -113,8 +113,13 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     st.z, st.lam, st.active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
     st.H, st.Hinv, st.col, st.coef, st.h1 = Hn, Hinvn, col, coef, h.dim() == 1
     pres, dres = np.empty(M, npd), np.empty(M, npd)
+    st.threads = opts.thread_count()
     if Hinvn is None:  # diagonal H: the clamp (which ignores a warm start, as `_separable`)
-        if _fast_batch.separable(Hn, _arr(q), hn, col, coef, tol, st.z, st.lam, st.active, pres, dres):
+        out = []
+        run(lambda *a: out.append(_fast_batch.separable(*a)),
+            lambda *a: out.append(_fast_batch.separable_parallel(*a)),
+            (Hn, _arr(q), hn, col, coef, tol, st.z, st.lam, st.active, pres, dres), st.threads, M)
+        if out[0]:
             return None  # an empty box or an overflow: the general route flags it
         return _finish(st, H, q, G, h, np.ones(M, np.int64), pres, dres, return_info)
     k = max(n // 2, 1)
@@ -123,7 +128,6 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     ok = np.empty(M, np.bool_)
     wn = _NO_WARM if warm is None else warm.contiguous().numpy()
     steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
-    st.threads = opts.thread_count()
     run(_fast_batch.solve, _fast_batch.solve_parallel,
         (Hn, Hinvn, _arr(q), hn, wn, warm is not None, col, coef, noise, cut, opts.kernel_pdas_iter,
          steps, tol, st.z, st.lam, st.active, st.held, st.useA, st.kk, st.idx, st.L, iters, pres, dres,

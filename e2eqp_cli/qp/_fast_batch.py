@@ -130,16 +130,13 @@ def solve_parallel(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_ite
 
 
 @_njit
-def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
-    """A diagonal H = diag(d) (`_separable.separable_solve` per member, one thread): z =
-    clamp(−q/d, lo, hi), the rows within 10·tol of their bound active, λ from stationarity, and the
-    relative residuals of `solver.residuals`. Returns how many members are infeasible (an empty
-    box, lo > hi) or not finite: the fast entry then hands the call to the general route."""
-    M, n = q.shape
+def _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, m0, m1):
+    """Members m0 … m1 − 1 of `separable`; returns how many of them are infeasible or not finite."""
+    n = q.shape[1]
     mr = col.shape[0]
     lo, hi, gl = np.empty(n, q.dtype), np.empty(n, q.dtype), np.empty(n, q.dtype)
     bad = 0
-    for m in range(M):
+    for m in range(m0, m1):
         for i in range(n):
             lo[i], hi[i], gl[i] = -np.inf, np.inf, 0.0
         for j in range(mr):
@@ -173,6 +170,26 @@ def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
         if not fine:
             bad += 1
     return bad
+
+
+@_njit
+def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
+    """A diagonal H = diag(d) (`_separable.separable_solve` per member, one thread): z =
+    clamp(−q/d, lo, hi), the rows within 10·tol of their bound active, λ from stationarity, and the
+    relative residuals of `solver.residuals`. Returns how many members are infeasible (an empty
+    box, lo > hi) or not finite: the fast entry then hands the call to the general route."""
+    return _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, 0, q.shape[0])
+
+
+@_pjit
+def separable_parallel(d, q, h, col, coef, tol, z, lam, active, pres, dres, chunks):
+    """`separable` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+    M = q.shape[0]
+    bad = np.zeros(chunks, np.int64)
+    for c in prange(chunks):
+        bad[c] = _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres,
+                                  (M * c) // chunks, (M * (c + 1)) // chunks)
+    return bad.sum()
 
 
 @_njit

@@ -106,8 +106,11 @@ def test_fast_entry_agrees_with_the_general_route():
 
 
 @pytest.mark.parametrize("dt", [torch.float64, torch.float32])
-def test_fast_entry_same_bits_for_every_thread_count(dt, general_route_off):
+@pytest.mark.parametrize("diagonal", [False, True])
+def test_fast_entry_same_bits_for_every_thread_count(dt, diagonal, general_route_off):
     H, q, G, h = _box_qp(301, 10, 4, dt=dt)
+    if diagonal:  # the compiled clamp, split over threads too
+        H = torch.diag(torch.diagonal(H))
     res = []
     for th in (1, 2, 3):
         qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
