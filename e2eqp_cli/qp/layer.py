@@ -166,7 +166,9 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     or the empty set, Schur complement over the active rows only) whose answer is verified,
     with a batched Mehrotra interior-point method as fallback for unverified members, polished
     by an exact solve on its active set. A positive-definite H shared by the batch is factored
-    once per call.
+    once per call. On CPU, a shared H with a shared bound-only G (kernels on) takes one fused
+    entry first (`_fast`: the compiled bound kernel or clamp, one autograd node, H's and G's
+    checks and factors memoized by value); a batch it does not verify comes here whole.
     float32 input on that general torch path (CUDA, a batched H, kernels off) is solved in
     float64 and rounded: z and the gradients come back in float32, at float32 accuracy.
 
