@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _njit, _pjit, _rsolve, prange
+from e2eqp_cli.qp._dual_kernel import _njit, _rsolve
+from e2eqp_cli.qp._threads import claim, piece
 
 
 @_njit
@@ -125,9 +126,12 @@ def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps):
     _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, 0, g.shape[0])
 
 
-@_pjit
-def adjoint_parallel(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, chunks):
-    M = g.shape[0]
-    for c in prange(chunks):
-        _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps,
-                       (M * c) // chunks, (M * (c + 1)) // chunks)
+@_njit
+def adjoint_pieces(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, counter, done, k):
+    """`adjoint` on the pieces of the batch this thread claims (`_threads.run`)."""
+    c = claim(counter)
+    while c < k:
+        lo, hi = piece(c, g.shape[0], k)
+        _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi)
+        claim(done)
+        c = claim(counter)

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _member, _njit, _pjit, prange
+from e2eqp_cli.qp._dual_kernel import _member, _njit
+from e2eqp_cli.qp._threads import claim, piece
 
 
 @_njit
@@ -183,12 +184,14 @@ def solve(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, roun
                  acts, kk, z, lam, status, steps, pres, dres, active, 0, q.shape[0])
 
 
-@_pjit
-def solve_parallel(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
-                   Rs, acts, kk, z, lam, status, steps, pres, dres, active, chunks):
-    """The batch split into `chunks` contiguous pieces, one per numba thread."""
-    M = q.shape[0]
-    for c in prange(chunks):
-        _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
-                     Rs, acts, kk, z, lam, status, steps, pres, dres, active,
-                     (M * c) // chunks, (M * (c + 1)) // chunks)
+@_njit
+def solve_pieces(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
+                 Rs, acts, kk, z, lam, status, steps, pres, dres, active, counter, done, k):
+    """`solve` on the pieces of the batch this thread claims (`_threads.run`)."""
+    c = claim(counter)
+    while c < k:
+        lo, hi = piece(c, q.shape[0], k)
+        _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
+                     Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active, lo, hi)
+        claim(done)
+        c = claim(counter)

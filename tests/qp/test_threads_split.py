@@ -1,0 +1,87 @@
+"""The split of a compiled batch over threads (`qp/_threads`): every piece is claimed exactly once
+when threads race for them, and a call does not wait for a worker that never starts (a busy
+machine): the calling thread then solves every piece, with the same bits as the serial kernel."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from e2eqp_cli.qp import SolverOptions, _threads, solve_qp
+from e2eqp_cli.qp._kernel import HAVE_NUMBA
+
+pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the split kernels need numba")
+f64 = torch.float64
+
+
+def _claimer():
+    import numba
+
+    @numba.njit(nogil=True)
+    def take(counter, owner, hits, n, me):
+        c = _threads.claim(counter)
+        while c < n:
+            owner[c] = me
+            hits[c] += 1
+            c = _threads.claim(counter)
+
+    return take
+
+
+def test_racing_threads_claim_every_piece_exactly_once():
+    take, n = _claimer(), 2_000_000
+    counter, owner, hits = np.zeros(1, np.int64), np.full(n, -1, np.int64), np.zeros(n, np.int64)
+    take(counter, owner, hits, 1, 0)  # compile before the race
+    counter[0], owner[0], hits[0] = 0, -1, 0
+    go = threading.Barrier(2)
+
+    def worker(me):
+        go.wait()
+        take(counter, owner, hits, n, me)
+
+    ts = [threading.Thread(target=worker, args=(i,)) for i in range(2)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert (hits == 1).all(), f"{int((hits != 1).sum())} pieces claimed twice or never"
+    assert counter[0] >= n and set(np.unique(owner)) <= {0, 1}
+
+
+def _problems(M):
+    g = torch.Generator().manual_seed(3)
+    n, m = 10, 16
+    A = torch.randn(n, n, generator=g, dtype=f64)
+    H = A @ A.T + n * torch.eye(n, dtype=f64)
+    q = torch.randn(M, n, generator=g, dtype=f64)
+    G = torch.randn(m, n, generator=g, dtype=f64)
+    h = torch.rand(M, m, generator=g, dtype=f64)
+    Gb = torch.cat([torch.eye(n), -torch.eye(n)]).to(f64)
+    hb = torch.full((M, 2 * n), 0.2, dtype=f64)
+    return {"dual-kernel": (H, q, G, h), "bounds-kernel": (H, q, Gb, hb)}
+
+
+def _solve(H, q, G, h, threads):
+    qx, hx = q.clone().requires_grad_(), h.clone().requires_grad_()
+    z, info = solve_qp(H, qx, G, hx, options=SolverOptions(threads=threads), return_info=True)
+    w = torch.linspace(-1, 1, z.numel(), dtype=f64).reshape(z.shape)
+    (z * w).sum().backward()
+    return info.path, (z.detach(), qx.grad, hx.grad, info.lam)
+
+
+def test_a_worker_that_never_starts_does_not_hold_the_call(monkeypatch):
+    serial = {k: _solve(*p, 1) for k, p in _problems(97).items()}
+    monkeypatch.setattr(_threads._POOL, "submit", lambda job: None)  # no worker ever runs
+    out = {}
+
+    def two_threads():
+        out.update({k: _solve(*p, 2) for k, p in _problems(97).items()})
+
+    t = threading.Thread(target=two_threads, daemon=True)
+    t.start()
+    t.join(120)
+    assert not t.is_alive(), "the 2-thread call waited for a worker that never started"
+    for k, (path, res) in serial.items():
+        assert path == k and out[k][0] == k
+        assert all(torch.equal(a, b) for a, b in zip(res, out[k][1]))
