@@ -1,5 +1,5 @@
 """The bound kernel's batch drivers (numba): forward + verification, and the adjoint, over a range
-of members, serial or on the contiguous pieces of the batch one thread claims (`_threads.run`).
+of members, serial or over numba threads that claim contiguous pieces of the batch (`_threads`).
 
 Members are independent and each runs the same code whatever the split, so the results are the
 same bits for every thread count. The per-member work is `_kernel.forward_member` (the
@@ -22,9 +22,16 @@ from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
 from e2eqp_cli.qp._threads import claim, piece
 
+prange = numba.prange if HAVE_NUMBA else range
+
 
 def _njit(f):
     return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
+
+
+def _pjit(f):
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
+            if HAVE_NUMBA else f)
 
 
 @_njit
@@ -57,19 +64,20 @@ def solve(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_ite
                  pres, dres, ok, 0, q.shape[0])
 
 
-@_njit
-def solve_pieces(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                 pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
-                 lam, active, pres, dres, ok, counter, done, k):
-    """`solve` on the pieces of the batch this thread claims (`_threads.run`)."""
-    c = claim(counter)
-    while c < k:
-        m0, m1 = piece(c, q.shape[0], k)
-        _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                     pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L,
-                     fheld, lam, active, pres, dres, ok, m0, m1)
-        claim(done)
+@_pjit
+def solve_parallel(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                   pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
+                   lam, active, pres, dres, ok, threads, k):
+    """`solve` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
         c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, q.shape[0], k)
+            _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                         pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L,
+                         fheld, lam, active, pres, dres, ok, m0, m1)
+            c = claim(counter)
 
 
 @_njit
@@ -140,13 +148,13 @@ def adjoint(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok
                    g.shape[0])
 
 
-@_njit
-def adjoint_pieces(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, counter,
-                   done, k):
-    """`adjoint` on the pieces of the batch this thread claims (`_threads.run`)."""
-    c = claim(counter)
-    while c < k:
-        m0, m1 = piece(c, g.shape[0], k)
-        _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1)
-        claim(done)
+@_pjit
+def adjoint_parallel(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, threads, k):
+    """`adjoint` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
         c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, g.shape[0], k)
+            _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1)
+            c = claim(counter)

@@ -44,7 +44,7 @@ class KernelFactor(BoundFactor):
         args = (self.Hn, self.Hinvn, self.heldn, self.useA, self.kk, self.idx, self.L,
                 active.contiguous().numpy(), lam.detach().contiguous().numpy(), bs.col.numpy(),
                 bs.coef.detach().numpy(), g, u, v, ok)
-        run(_batch.adjoint, _batch.adjoint_pieces, args, self.threads, M)
+        run(_batch.adjoint, _batch.adjoint_parallel, args, self.threads, M)
         return torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(ok)
 
 
@@ -85,7 +85,7 @@ def bound_kernel(d: QPData, bs: BoundStructure, warm, opts) -> BoundResult:
             np_(bs.coef), np_(d.h), opts.tol, z, a_lo, a_hi, iters, conv, useA, kk, idx, L, held,
             lam, active, pres, dres, ok)
     threads = opts.thread_count()
-    run(_batch.solve, _batch.solve_pieces, args, threads, M)
+    run(_batch.solve, _batch.solve_parallel, args, threads, M)
     fac = KernelFactor(bs, d.H, Hn, Hinvn, held, useA, kk, idx, L, M, threads)
     fac.weak_included = True  # `active` already holds the weakly active rows
     t = torch.from_numpy

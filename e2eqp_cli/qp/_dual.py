@@ -154,7 +154,7 @@ class DualFactor:
         v = np.empty((M, f.m + f.p))
         extra = np.ascontiguousarray(active.numpy()) if f.m else np.zeros((M, 0), dtype=np.bool_)
         args = (f.tuple, f.cn, f.m, f.pe, self.Qs, self.Rs, self.acts, self.kk, extra, g, u, v, _EPS)
-        run(KA.adjoint, KA.adjoint_pieces, args, threads, M)
+        run(KA.adjoint, KA.adjoint_parallel, args, threads, M)
         return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
 
 
@@ -200,7 +200,7 @@ def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int =
     round32 = d.q.dtype == torch.float32
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
-    run(KB.solve, KB.solve_pieces, args, threads, M)
+    run(KB.solve, KB.solve_parallel, args, threads, M)
     dt = d.q.dtype
     zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)

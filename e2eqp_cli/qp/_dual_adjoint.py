@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _njit, _rsolve
+from e2eqp_cli.qp._dual_kernel import _njit, _pjit, _rsolve, prange
 from e2eqp_cli.qp._threads import claim, piece
 
 
@@ -126,12 +126,13 @@ def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps):
     _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, 0, g.shape[0])
 
 
-@_njit
-def adjoint_pieces(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, counter, done, k):
-    """`adjoint` on the pieces of the batch this thread claims (`_threads.run`)."""
-    c = claim(counter)
-    while c < k:
-        lo, hi = piece(c, g.shape[0], k)
-        _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi)
-        claim(done)
+@_pjit
+def adjoint_parallel(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, threads, k):
+    """`adjoint` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
         c = claim(counter)
+        while c < k:
+            lo, hi = piece(c, g.shape[0], k)
+            _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi)
+            c = claim(counter)

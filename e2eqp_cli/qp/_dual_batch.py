@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_kernel import _member, _njit
+from e2eqp_cli.qp._dual_kernel import _member, _njit, _pjit, prange
 from e2eqp_cli.qp._threads import claim, piece
 
 
@@ -184,14 +184,15 @@ def solve(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, roun
                  acts, kk, z, lam, status, steps, pres, dres, active, 0, q.shape[0])
 
 
-@_njit
-def solve_pieces(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
-                 Rs, acts, kk, z, lam, status, steps, pres, dres, active, counter, done, k):
-    """`solve` on the pieces of the batch this thread claims (`_threads.run`)."""
-    c = claim(counter)
-    while c < k:
-        lo, hi = piece(c, q.shape[0], k)
-        _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
-                     Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active, lo, hi)
-        claim(done)
+@_pjit
+def solve_parallel(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
+                   Rs, acts, kk, z, lam, status, steps, pres, dres, active, threads, k):
+    """`solve` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
         c = claim(counter)
+        while c < k:
+            lo, hi = piece(c, q.shape[0], k)
+            _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
+                         Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active, lo, hi)
+            c = claim(counter)

@@ -40,6 +40,7 @@ import numpy as np
 from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
 
 OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
+prange = numba.prange if HAVE_NUMBA else range
 
 
 # reassociation lets the dot products vectorize (results stay deterministic: the same code runs
@@ -49,6 +50,11 @@ _FAST = {"reassoc", "contract"}
 
 def _njit(f):
     return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f)
+            if HAVE_NUMBA else f)
+
+
+def _pjit(f):
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
             if HAVE_NUMBA else f)
 
 

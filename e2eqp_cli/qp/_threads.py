@@ -1,39 +1,40 @@
-"""Splitting a compiled batch over threads: pieces claimed one at a time, no fork–join.
+"""Splitting a compiled batch over numba threads: contiguous pieces, claimed one at a time.
 
 Every compiled batch of the qp package (`_bounds_kernel`, `_dual`: forward and adjoint) goes
-through `run`, which calls the serial kernel, or cuts the batch into `pieces(M, threads)`
-contiguous pieces (`piece` gives their bounds) and lets the calling thread and `threads` − 1
-worker threads (Python threads, asleep between calls; the kernels release the GIL) each take the
-next unclaimed piece (`claim`, an atomic counter) until none is left. The call returns when every
-claimed piece is done (`settled`); it never waits for a worker to start. A member is solved by
-the same code whichever thread claims its piece, so the bits are the same for every thread count.
+through `run`, which calls the serial kernel or the parallel one (numba `parallel=True`, one
+prange iteration per thread). The parallel kernels cut the batch into `pieces(M, threads)`
+contiguous pieces (`piece` gives their bounds) and every thread takes the next unclaimed piece
+(`claim`, an atomic counter) until none is left, instead of one fixed half per thread: a thread
+whose core is slowed for a while (a short job of another process, the host) holds the call back
+by at most the piece it is on. A member is solved by the same code whichever thread claims its
+piece, so the bits are the same for every thread count.
 
-Why not numba's `parallel=True` (OpenMP), which the kernels used before (measured on this 2-vCPU
-KVM machine, bench/thread_profile.py, bench/thread_noise.py, bench/qp_thread_scaling.py):
-- numba's OpenMP layer binds to the libgomp torch loaded (one runtime for both), so its first
-  launch set torch's thread count (a 1-thread session ran torch on 2 threads afterwards);
-- a fork–join region ends only when every team thread has reached its barrier, and the thread
-  that got there first spins on its core: with a third process busy on one core, a 2-thread solve
-  of the double integrator at B = 128 took 30 ms instead of 1.5 ms at 1 thread;
-- with one fixed half per thread, a core that lost speed for a while (a short job of another
-  process, the host) held the whole region back.
-Here a worker that is late finds the pieces taken and the caller has done them: on a busy machine
-a 2-thread call costs about what a 1-thread call does.
+numba's OpenMP threading layer binds to the libgomp torch loaded (numba's own libgomp is loaded
+too, but its calls resolve to torch's: one runtime, one thread pool for both), and its first
+launch calls omp_set_num_threads: a 1-thread session then ran its torch ops on 2 threads after
+one `SolverOptions(threads=2)` call. `launch` puts the count back after the first parallel launch.
+
+What was measured, and why this is still OpenMP (docs in the round-5 note of `threads`;
+bench/thread_profile.py, bench/thread_noise.py, bench/qp_thread_scaling.py):
+- on a quiet machine the time outside the kernels does not grow at 2 threads (no sign of spinning
+  OpenMP workers slowing the torch ops in between), and a 2-thread solve is as fast as two
+  processes solving half the batch each at the same moment: the 1.0–1.9× swings of the dual
+  families come from the machine (two busy vCPUs slowing each other, up to 1.7× for seconds;
+  other processes taking a core while a benchmark holds bench-lock);
+- Python worker threads over the serial kernels (tried: no fork–join, robust when another process
+  holds a core) lost on the double integrator (1.49× against 2.15×): the parallel kernels run a
+  member faster than the serial ones, even on one thread (3.42 against 4.10 ms at B = 1024).
 """
 
 from __future__ import annotations
 
-import os
-import queue
-import threading
-
-import numpy as np
+import torch
 
 from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
 
-# a late or slowed thread holds the call back by at most the piece it is on; more pieces cost
-# more (DI MPC, B = 1024, forward kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82 ms with 2 / 8 /
-# 32 / 128 pieces, serial 3.9 ms; bench-lock, /tmp script in the round-5 note)
+_STARTED = [False]  # whether a parallel kernel has run in this process
+# more pieces cost more (DI MPC, B = 1024, forward kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82
+# ms with 2 / 8 / 32 / 128 pieces)
 PIECES_PER_THREAD = 4
 
 
@@ -42,80 +43,27 @@ def pieces(M: int, threads: int) -> int:
     return max(1, min(M, PIECES_PER_THREAD * threads))
 
 
-def run(serial, in_pieces, args, threads: int, M: int) -> None:
-    """serial(*args), or in_pieces(*args, counter, done, k) on the calling thread and
-    `threads` − 1 workers when there are at least 2 members per thread in the batch of `M`.
-    in_pieces claims piece c = claim(counter) while c < k, solves its members and marks it with
-    claim(done)."""
+def launch(parallel, args, threads: int, M: int) -> None:
+    """parallel(*args, threads, pieces(M, threads)), leaving torch.get_num_threads() as it was."""
+    k = pieces(M, threads)
+    if _STARTED[0]:
+        parallel(*args, threads, k)
+        return
+    nt = torch.get_num_threads()
+    try:
+        parallel(*args, threads, k)
+        _STARTED[0] = True
+    finally:
+        torch.set_num_threads(nt)
+
+
+def run(serial, parallel, args, threads: int, M: int) -> None:
+    """serial(*args), or parallel(*args, threads, k) when there are `threads` > 1 threads and at
+    least 2 members per thread in the batch of `M`."""
     if threads <= 1 or M < 2 * threads:
         serial(*args)
-        return
-    k = pieces(M, threads)
-    counter, done = np.zeros(1, np.int64), np.zeros(1, np.int64)
-    job = _Job(in_pieces, (*args, counter, done, k), done, k)
-    for _ in range(threads - 1):
-        _POOL.submit(job)
-    job.work()
-    job.wait()
-
-
-class _Job:
-    """One split call: the kernel and its arguments, and the wait for the claimed pieces."""
-
-    def __init__(self, fn, args, done, k):
-        self.fn, self.args, self.done, self.k = fn, args, done, k
-        self.cv = threading.Condition()
-        self.error: BaseException | None = None
-
-    def work(self):
-        try:
-            self.fn(*self.args)
-        except BaseException as e:  # a worker's error is raised by the caller
-            self.error = e
-        with self.cv:
-            self.cv.notify_all()
-
-    def wait(self):
-        with self.cv:
-            while self.error is None and not settled(self.done, self.k):
-                self.cv.wait(1.0)
-        if self.error is not None:
-            raise self.error
-
-
-class _Pool:
-    """Worker threads started on first use, one job at a time each; none after a fork."""
-
-    def __init__(self):
-        self.jobs: queue.SimpleQueue = queue.SimpleQueue()
-        self.workers: list[threading.Thread] = []
-        self.lock = threading.Lock()
-        self.idle = 0
-
-    def submit(self, job: _Job) -> None:
-        with self.lock:
-            if self.idle == 0:
-                t = threading.Thread(target=self._loop, name="e2eqp-qp-worker", daemon=True)
-                self.workers.append(t)
-                self.idle += 1
-                t.start()
-            self.idle -= 1
-        self.jobs.put(job)
-
-    def _loop(self):
-        while True:
-            job = self.jobs.get()
-            job.work()
-            with self.lock:
-                self.idle += 1
-
-    def reset(self):
-        self.__init__()
-
-
-_POOL = _Pool()
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_POOL.reset)
+    else:
+        launch(parallel, args, threads, M)
 
 
 def _fetch_add_py(a, v):
@@ -153,17 +101,9 @@ if HAVE_NUMBA:
         """counter[0] += 1, atomically; the value before (the next piece, or ≥ k: none left)."""
         return _fetch_add(counter, 1)
 
-    @numba.njit(cache=True, nogil=True)
-    def settled(done, k):
-        """Whether all k pieces are marked done (an atomic read)."""
-        return _fetch_add(done, 0) >= k
-
     piece = _jit(_piece_py)
-else:  # pragma: no cover - the split kernels are not used without numba
+else:  # pragma: no cover - the parallel kernels are not used without numba
     def claim(counter):
         return _fetch_add_py(counter, 1)
-
-    def settled(done, k):
-        return int(done[0]) >= k
 
     piece = _piece_py

@@ -1,8 +1,7 @@
-"""A 2-thread solve leaves torch's thread count alone and starts no OpenMP region (`qp/_threads`).
+"""A 2-thread solve leaves torch's thread count alone (`qp/_threads.launch`).
 
-numba's OpenMP layer (bound to torch's libgomp) set the process's thread count on its first
-parallel launch; the split now runs on worker threads and never starts numba's threading layer.
-The check runs in a fresh interpreter, where a first launch would be this one."""
+numba's OpenMP layer sets the process's thread count on its first parallel launch, so the
+check runs in a fresh interpreter, where that launch is the first one."""
 
 import subprocess
 import sys
@@ -28,11 +27,6 @@ SCRIPT = textwrap.dedent("""
             assert bool((info.status == 0).all())
             counts.append(torch.get_num_threads())
         print(info.path)
-    import numba
-    try:
-        print("threading layer", numba.threading_layer())
-    except ValueError:
-        print("no threading layer")
     print(counts)
 """)
 
@@ -42,5 +36,4 @@ def test_two_thread_solves_keep_torch_at_one_thread():
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.split()
     assert "dual-kernel" in out.stdout and "bounds-kernel" in out.stdout, out.stdout
-    assert "no threading layer" in out.stdout, out.stdout
     assert lines[-1] == "1]" and out.stdout.strip().splitlines()[-1] == "[1, 1, 1, 1, 1, 1]", out.stdout

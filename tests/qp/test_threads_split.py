@@ -1,6 +1,5 @@
 """The split of a compiled batch over threads (`qp/_threads`): every piece is claimed exactly once
-when threads race for them, and a call does not wait for a worker that never starts (a busy
-machine): the calling thread then solves every piece, with the same bits as the serial kernel."""
+when threads race for them, and every split gives the serial kernel's bits."""
 
 import threading
 
@@ -70,18 +69,13 @@ def _solve(H, q, G, h, threads):
     return info.path, (z.detach(), qx.grad, hx.grad, info.lam)
 
 
-def test_a_worker_that_never_starts_does_not_hold_the_call(monkeypatch):
-    serial = {k: _solve(*p, 1) for k, p in _problems(97).items()}
-    monkeypatch.setattr(_threads._POOL, "submit", lambda job: None)  # no worker ever runs
-    out = {}
-
-    def two_threads():
-        out.update({k: _solve(*p, 2) for k, p in _problems(97).items()})
-
-    t = threading.Thread(target=two_threads, daemon=True)
-    t.start()
-    t.join(120)
-    assert not t.is_alive(), "the 2-thread call waited for a worker that never started"
-    for k, (path, res) in serial.items():
-        assert path == k and out[k][0] == k
-        assert all(torch.equal(a, b) for a, b in zip(res, out[k][1]))
+@pytest.mark.parametrize("path", ["dual-kernel", "bounds-kernel"])
+def test_every_split_into_claimed_pieces_gives_the_serial_bits(path):
+    # M = 97 (prime): 2, 3 and 5 threads cut it into 8, 12 and 20 pieces of uneven sizes; a piece
+    # bound off by one leaves members unwritten (np.empty) or solved twice
+    problem = _problems(97)[path]
+    got_path, serial = _solve(*problem, 1)
+    assert got_path == path
+    for threads in (2, 3, 5):
+        _, res = _solve(*problem, threads)
+        assert all(torch.equal(a, b) for a, b in zip(serial, res)), threads
