@@ -14,8 +14,8 @@ too, but its calls resolve to torch's: one runtime, one thread pool for both), a
 launch calls omp_set_num_threads: a 1-thread session then ran its torch ops on 2 threads after
 one `SolverOptions(threads=2)` call. `launch` puts the count back after the first parallel launch.
 
-What was measured, and why this is still OpenMP (docs in the round-5 note of `threads`;
-bench/thread_profile.py, bench/thread_noise.py, bench/qp_thread_scaling.py):
+What was measured, and why this is still OpenMP (bench/thread_profile.py, bench/thread_noise.py,
+bench/qp_thread_scaling.py, under bench-lock):
 - on a quiet machine the time outside the kernels does not grow at 2 threads (no sign of spinning
   OpenMP workers slowing the torch ops in between), and a 2-thread solve is as fast as two
   processes solving half the batch each at the same moment: the 1.0–1.9× swings of the dual
@@ -33,8 +33,8 @@ import torch
 from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
 
 _STARTED = [False]  # whether a parallel kernel has run in this process
-# more pieces cost more (DI MPC, B = 1024, forward kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82
-# ms with 2 / 8 / 32 / 128 pieces)
+# more pieces cost more (measured with the worker threads tried before, DI MPC, B = 1024, forward
+# kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82 ms with 2 / 8 / 32 / 128 pieces)
 PIECES_PER_THREAD = 4
 
 

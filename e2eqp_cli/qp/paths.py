@@ -20,8 +20,8 @@ layer merges them, `QPInfo.fallback` says which). Tried in this order:
 
 The compiled paths' per-member work (forward, verification, adjoint) runs in numba batch drivers
 (`_bound_batch`, `_dual_batch`, `_dual_adjoint`), split over `SolverOptions.threads` by
-`_threads.run`: the calling thread and worker threads claim contiguous pieces of the batch (the
-same bits for every split; no OpenMP, torch's thread count untouched). float32 batches on the dual and general paths are solved in
+`_threads.run`: numba threads claim contiguous pieces of the batch one at a time (the same bits
+for every split), launched so that torch's thread count stays as it was. float32 batches on the dual and general paths are solved in
 float64 and rounded.
 
 Before these, `layer.EliminatedPath` removes a shared full-rank E through untouched variables
