@@ -1,5 +1,5 @@
 """The bound kernel's batch drivers (numba): forward + verification, and the adjoint, over a range
-of members, serial or with the batch split into contiguous chunks over numba threads.
+of members, serial or over numba threads that claim contiguous pieces of the batch (`_threads`).
 
 Members are independent and each runs the same code whatever the split, so the results are the
 same bits for every thread count. The per-member work is `_kernel.forward_member` (the
@@ -20,6 +20,7 @@ import numpy as np
 
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
+from e2eqp_cli.qp._threads import claim, piece
 
 prange = numba.prange if HAVE_NUMBA else range
 
@@ -66,13 +67,17 @@ def solve(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_ite
 @_pjit
 def solve_parallel(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
                    pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
-                   lam, active, pres, dres, ok, chunks):
-    """`solve` with the batch split into `chunks` contiguous pieces, one per numba thread."""
-    M = q.shape[0]
-    for c in prange(chunks):
-        _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                     pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld,
-                     lam, active, pres, dres, ok, (M * c) // chunks, (M * (c + 1)) // chunks)
+                   lam, active, pres, dres, ok, threads, k):
+    """`solve` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, q.shape[0], k)
+            _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
+                         pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L,
+                         fheld, lam, active, pres, dres, ok, m0, m1)
+            c = claim(counter)
 
 
 @_kernel._njit  # allocates nothing: no reference counting (`_kernel._njit`)
@@ -144,9 +149,12 @@ def adjoint(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok
 
 
 @_pjit
-def adjoint_parallel(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, chunks):
-    """`adjoint` with the batch split into `chunks` contiguous pieces, one per numba thread."""
-    M = g.shape[0]
-    for c in prange(chunks):
-        _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok,
-                       (M * c) // chunks, (M * (c + 1)) // chunks)
+def adjoint_parallel(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, threads, k):
+    """`adjoint` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, g.shape[0], k)
+            _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1)
+            c = claim(counter)

@@ -16,6 +16,7 @@ import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _rsolve
 from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
+from e2eqp_cli.qp._threads import claim, piece
 
 
 @_njit
@@ -127,8 +128,12 @@ def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps):
 
 
 @_pjit
-def adjoint_parallel(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, chunks):
-    M = g.shape[0]
-    for c in prange(chunks):
-        _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps,
-                       (M * c) // chunks, (M * (c + 1)) // chunks)
+def adjoint_parallel(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, threads, k):
+    """`adjoint` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            lo, hi = piece(c, g.shape[0], k)
+            _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi)
+            c = claim(counter)

@@ -20,6 +20,7 @@ import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _member
 from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
+from e2eqp_cli.qp._threads import claim, piece
 
 
 @_njit
@@ -190,10 +191,13 @@ def solve(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, roun
 
 @_pjit
 def solve_parallel(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
-                   Rs, acts, kk, z, lam, status, steps, pres, dres, active, chunks):
-    """The batch split into `chunks` contiguous pieces, one per numba thread."""
-    M = q.shape[0]
-    for c in prange(chunks):
-        _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs,
-                     Rs, acts, kk, z, lam, status, steps, pres, dres, active,
-                     (M * c) // chunks, (M * (c + 1)) // chunks)
+                   Rs, acts, kk, z, lam, status, steps, pres, dres, active, threads, k):
+    """`solve` over `threads` numba threads, each claiming the batch's next of k pieces (`_threads`)."""
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            lo, hi = piece(c, q.shape[0], k)
+            _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
+                         Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active, lo, hi)
+            c = claim(counter)

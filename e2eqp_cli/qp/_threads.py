@@ -1,37 +1,109 @@
-"""Launching a numba parallel kernel without changing torch's thread count.
+"""Splitting a compiled batch over numba threads: contiguous pieces, claimed one at a time.
 
-numba's OpenMP threading layer, started by the process's first parallel launch (compiled then,
-or loaded from numba's cache), sets the process's OpenMP thread count, and torch's with it: a
-1-thread session then ran its torch ops on 2 threads after one `SolverOptions(threads=2)` call.
 Every compiled batch of the qp package (`_bounds_kernel`, `_dual`: forward and adjoint) goes
-through `run`, which takes the serial kernel or the parallel one (the batch split into contiguous
-chunks, at least 2 members each), and `launch` puts the count back after the first parallel launch.
+through `run`, which calls the serial kernel or the parallel one (numba `parallel=True`, one
+prange iteration per thread). The parallel kernels cut the batch into `pieces(M, threads)`
+contiguous pieces (`piece` gives their bounds) and every thread takes the next unclaimed piece
+(`claim`, an atomic counter) until none is left, instead of one fixed half per thread: a thread
+whose core is slowed for a while (a short job of another process, the host) holds the call back
+by at most the piece it is on. A member is solved by the same code whichever thread claims its
+piece, so the bits are the same for every thread count.
+
+numba's OpenMP threading layer binds to the libgomp torch loaded (numba's own libgomp is loaded
+too, but its calls resolve to torch's: one runtime, one thread pool for both), and its first
+launch calls omp_set_num_threads: a 1-thread session then ran its torch ops on 2 threads after
+one `SolverOptions(threads=2)` call. `launch` puts the count back after the first parallel launch.
+
+What was measured, and why this is still OpenMP (bench/thread_profile.py, bench/thread_noise.py,
+bench/qp_thread_scaling.py, under bench-lock):
+- on a quiet machine the time outside the kernels does not grow at 2 threads (no sign of spinning
+  OpenMP workers slowing the torch ops in between), and a 2-thread solve is as fast as two
+  processes solving half the batch each at the same moment: the 1.0–1.9× swings of the dual
+  families come from the machine (two busy vCPUs slowing each other, up to 1.7× for seconds;
+  other processes taking a core while a benchmark holds bench-lock);
+- Python worker threads over the serial kernels (tried: no fork–join, robust when another process
+  holds a core) lost on the double integrator (1.49× against 2.15×): the parallel kernels run a
+  member faster than the serial ones, even on one thread (3.42 against 4.10 ms at B = 1024).
 """
 
 from __future__ import annotations
 
 import torch
 
+from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
+
 _STARTED = [False]  # whether a parallel kernel has run in this process
+# more pieces cost more (measured with the worker threads tried before, DI MPC, B = 1024, forward
+# kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82 ms with 2 / 8 / 32 / 128 pieces)
+PIECES_PER_THREAD = 4
 
 
-def launch(parallel, args, threads: int) -> None:
-    """parallel(*args, threads), leaving torch.get_num_threads() as it was."""
+def pieces(M: int, threads: int) -> int:
+    """How many pieces a batch of M members is cut into for `threads` threads."""
+    return max(1, min(M, PIECES_PER_THREAD * threads))
+
+
+def launch(parallel, args, threads: int, M: int) -> None:
+    """parallel(*args, threads, pieces(M, threads)), leaving torch.get_num_threads() as it was."""
+    k = pieces(M, threads)
     if _STARTED[0]:
-        parallel(*args, threads)
+        parallel(*args, threads, k)
         return
     nt = torch.get_num_threads()
     try:
-        parallel(*args, threads)
+        parallel(*args, threads, k)
         _STARTED[0] = True
     finally:
         torch.set_num_threads(nt)
 
 
 def run(serial, parallel, args, threads: int, M: int) -> None:
-    """serial(*args), or parallel(*args, threads) when there are `threads` > 1 chunks of at least
-    2 members in the batch of `M`."""
+    """serial(*args), or parallel(*args, threads, k) when there are `threads` > 1 threads and at
+    least 2 members per thread in the batch of `M`."""
     if threads <= 1 or M < 2 * threads:
         serial(*args)
     else:
-        launch(parallel, args, threads)
+        launch(parallel, args, threads, M)
+
+
+def _fetch_add_py(a, v):
+    c = int(a[0])
+    a[0] = c + v
+    return c
+
+
+def _piece_py(c, M, k):
+    """(first, end) members of piece c of the k pieces of a batch of M."""
+    return (M * c) // k, (M * (c + 1)) // k
+
+
+if HAVE_NUMBA:
+    from numba.core import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _fetch_add(typingctx, a, v):
+        """a[0] += v as one atomic (sequentially consistent) read-modify-write; the value before."""
+        if not (isinstance(a, types.Array) and a.dtype == types.int64 and isinstance(v, types.Integer)):
+            return None
+
+        def codegen(context, builder, sig, args):
+            ary = context.make_array(sig.args[0])(context, builder, args[0])
+            val = context.cast(builder, args[1], sig.args[1], types.int64)
+            return builder.atomic_rmw("add", ary.data, val, "seq_cst")
+
+        return types.int64(a, v), codegen
+
+    _jit = numba.njit(cache=True, nogil=True, inline="always")
+
+    @_jit
+    def claim(counter):
+        """counter[0] += 1, atomically; the value before (the next piece, or ≥ k: none left)."""
+        return _fetch_add(counter, 1)
+
+    piece = _jit(_piece_py)
+else:  # pragma: no cover - the parallel kernels are not used without numba
+    def claim(counter):
+        return _fetch_add_py(counter, 1)
+
+    piece = _piece_py
