@@ -23,6 +23,7 @@ import numpy as np
 
 from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
+from e2eqp_cli.qp._threads import claim, piece
 
 prange = numba.prange if HAVE_NUMBA else range
 
@@ -117,16 +118,22 @@ def solve(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_it
 
 @_pjit
 def solve_parallel(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
-                   lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, chunks):
-    """`solve` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+                   lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, threads, k):
+    """`solve` over `threads` numba threads, each claiming the batch's next of k pieces
+    (`_threads`); a member's scratch rows are written only by the thread that claimed it."""
     M, n = q.shape
     lo, hi, los, his = _scratch(M, n, q.dtype)
     wlo, whi, alo, ahi = _scratch(M, n, np.bool_)
     elig, conv = np.empty(M, np.bool_), np.empty(M, np.bool_)
-    for c in prange(chunks):
-        _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
-               lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo,
-               whi, alo, ahi, elig, conv, (M * c) // chunks, (M * (c + 1)) // chunks)
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, M, k)
+            _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z,
+                   lam, active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his,
+                   wlo, whi, alo, ahi, elig, conv, m0, m1)
+            c = claim(counter)
 
 
 @_njit
@@ -182,13 +189,18 @@ def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
 
 
 @_pjit
-def separable_parallel(d, q, h, col, coef, tol, z, lam, active, pres, dres, chunks):
-    """`separable` with the batch split into `chunks` contiguous pieces, one per numba thread."""
+def separable_parallel(d, q, h, col, coef, tol, z, lam, active, pres, dres, threads, k):
+    """`separable` over `threads` numba threads, each claiming the batch's next of k pieces
+    (`_threads`); the count of bad members of all pieces."""
     M = q.shape[0]
-    bad = np.zeros(chunks, np.int64)
-    for c in prange(chunks):
-        bad[c] = _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres,
-                                  (M * c) // chunks, (M * (c + 1)) // chunks)
+    counter = np.zeros(1, np.int64)
+    bad = np.zeros(k, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, M, k)
+            bad[c] = _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, m0, m1)
+            c = claim(counter)
     return bad.sum()
 
 
