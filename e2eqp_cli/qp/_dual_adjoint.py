@@ -15,8 +15,9 @@ import math
 import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _rsolve
-from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
-from e2eqp_cli.qp._threads import claim, piece
+from e2eqp_cli.qp._threads import claim, piece, prange
+from e2eqp_cli.qp._threads import njit as _njit
+from e2eqp_cli.qp._threads import pjit as _pjit
 
 
 @_njit

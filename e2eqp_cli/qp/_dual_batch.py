@@ -19,8 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _member
-from e2eqp_cli.qp._dual_scan import _njit, _pjit, prange
-from e2eqp_cli.qp._threads import claim, piece
+from e2eqp_cli.qp._threads import claim, piece, prange
+from e2eqp_cli.qp._threads import njit as _njit
+from e2eqp_cli.qp._threads import pjit as _pjit
 
 
 @_njit

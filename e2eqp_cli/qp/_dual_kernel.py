@@ -38,7 +38,8 @@ import math
 
 import numpy as np
 
-from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _njit, _ynorm
+from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _ynorm
+from e2eqp_cli.qp._threads import njit as _njit
 
 OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
 

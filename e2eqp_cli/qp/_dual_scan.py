@@ -1,4 +1,4 @@
-"""The violation scans of the compiled dual method (`_dual_kernel`), and its numba decorators.
+"""The violation scans of the compiled dual method (`_dual_kernel`).
 
 A scan forms s = Cy − h' for every inequality row of a member and picks the row of largest
 violation scaled by |c_i| (`_pick`, with selects instead of data-dependent branches). Two forms
@@ -10,24 +10,7 @@ The second only chooses rows: the chosen row is checked at y and the final set i
 
 from __future__ import annotations
 
-from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
-
-prange = numba.prange if HAVE_NUMBA else range
-
-
-# reassociation lets the dot products vectorize (results stay deterministic: the same code runs
-# for a member whatever the thread split); no "nnan"/"ninf": the method compares against inf
-_FAST = {"reassoc", "contract"}
-
-
-def _njit(f):
-    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f)
-            if HAVE_NUMBA else f)
-
-
-def _pjit(f):
-    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
-            if HAVE_NUMBA else f)
+from e2eqp_cli.qp._threads import njit as _njit
 
 
 @_njit

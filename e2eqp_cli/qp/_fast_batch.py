@@ -22,19 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp import _kernel
-from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
-from e2eqp_cli.qp._threads import claim, piece
-
-prange = numba.prange if HAVE_NUMBA else range
-
-
-def _njit(f):
-    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
-
-
-def _pjit(f):
-    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
-            if HAVE_NUMBA else f)
+from e2eqp_cli.qp._threads import claim, piece, prange
+from e2eqp_cli.qp._threads import njit as _njit
+from e2eqp_cli.qp._threads import pjit as _pjit
 
 
 @_njit

@@ -30,7 +30,20 @@ from __future__ import annotations
 
 import torch
 
-from e2eqp_cli.qp._kernel import HAVE_NUMBA, numba
+from e2eqp_cli.qp._kernel import _FAST, HAVE_NUMBA, numba
+
+prange = numba.prange if HAVE_NUMBA else range
+
+
+def njit(f):
+    """A compiled batch driver or helper of the qp kernels (cached, GIL released, `_kernel._FAST`)."""
+    return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
+
+
+def pjit(f):
+    """`njit` with parallel=True: a driver whose prange loop `run` launches over the threads."""
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", parallel=True)(f)
+            if HAVE_NUMBA else f)
 
 _STARTED = [False]  # whether a parallel kernel has run in this process
 # more pieces cost more (measured with the worker threads tried before, DI MPC, B = 1024, forward
