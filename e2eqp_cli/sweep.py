@@ -84,7 +84,10 @@ def gather(result: dict, out_root: Path) -> dict:
             i += 1
         tmp = dest.parent / f".{dest.name}.partial"
         tmp.mkdir(parents=True, exist_ok=True)
-        tar.extractall(tmp, members=members, filter="data")
+        if hasattr(tarfile, "data_filter"):  # Python ≥ 3.10.12 / 3.11.4
+            tar.extractall(tmp, members=members, filter="data")
+        else:  # older: no filters, but the members were vetted above (plain files and folders inside)
+            tar.extractall(tmp, members=members)
         (tmp / rel).rename(dest)
         import shutil
 
