@@ -102,23 +102,33 @@ def adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u
         for j in range(n):
             s -= H[i, j] * u[m, j]
         r[i] = s
-        zb[i] = 0.0  # the larger λ of an active row on variable i
-        tmp[i] = 0.0  # how many active rows hold variable i
+    owned_rows(active, lam, col, coef, m, r, tmp, zb, v)
+
+
+@_kernel._njit  # allocates nothing: no reference counting (`_kernel._njit`)
+def owned_rows(active, lam, col, coef, m, rhs, cnt, lsum, v):
+    """v[m, j] = rhs[col[j]] / coef[j] on the active row j that owns its variable, 0 on every other
+    row: of two active rows on one variable, the one with the larger λ, the upper on a tie
+    (`_separable.owning_rows`). Leaves in cnt how many active rows hold each variable, in lsum the
+    sum of their λ. rhs, cnt, lsum: (n,)."""
+    n, mr = cnt.shape[0], col.shape[0]
+    for i in range(n):
+        cnt[i], lsum[i] = 0.0, 0.0
     for j in range(mr):
         if active[m, j]:
-            tmp[col[j]] += 1.0
-            zb[col[j]] += lam[m, j]
+            cnt[col[j]] += 1.0
+            lsum[col[j]] += lam[m, j]
     for j in range(mr):
         v[m, j] = 0.0
         if not active[m, j]:
             continue
         c = col[j]
         own = True
-        if tmp[c] >= 2.0:
-            other = zb[c] - lam[m, j]
+        if cnt[c] >= 2.0:
+            other = lsum[c] - lam[m, j]
             own = lam[m, j] >= other if coef[j] > 0 else lam[m, j] > other
         if own:
-            v[m, j] = r[c] / coef[j]
+            v[m, j] = rhs[c] / coef[j]
 
 
 @_njit

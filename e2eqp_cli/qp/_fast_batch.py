@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp import _kernel
+from e2eqp_cli.qp._bound_batch import owned_rows
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
@@ -200,25 +201,10 @@ def separable_adjoint(d, active, lam, col, coef, g, u, v):
     v_j = g_i / c_j on the row j that owns variable i (of two active rows on one variable, the one
     with the larger λ, the upper on a tie: `_separable.owning_rows`)."""
     M, n = g.shape
-    mr = col.shape[0]
-    cnt, lmax = np.empty(n, g.dtype), np.empty(n, g.dtype)
+    cnt, lsum, gm = np.empty(n, g.dtype), np.empty(n, g.dtype), np.empty(n, g.dtype)
     for m in range(M):
         for i in range(n):
-            cnt[i], lmax[i] = 0.0, 0.0
-        for j in range(mr):
-            if active[m, j]:
-                cnt[col[j]] += 1.0
-                lmax[col[j]] += lam[m, j]
+            gm[i] = g[m, i]
+        owned_rows(active, lam, col, coef, m, gm, cnt, lsum, v)
         for i in range(n):
             u[m, i] = 0.0 if cnt[i] > 0 else g[m, i] / d[i]
-        for j in range(mr):
-            v[m, j] = 0.0
-            if not active[m, j]:
-                continue
-            c = col[j]
-            own = True
-            if cnt[c] >= 2.0:
-                other = lmax[c] - lam[m, j]
-                own = lam[m, j] >= other if coef[j] > 0 else lam[m, j] > other
-            if own:
-                v[m, j] = g[m, c] / coef[j]
