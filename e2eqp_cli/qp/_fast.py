@@ -183,7 +183,8 @@ class _FastBound(torch.autograd.Function):
         z, lam = st.z, st.lam
         u, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
         if st.Hinv is None:
-            _fast_batch.separable_adjoint(st.H, st.active, lam, st.col, st.coef, g, u, v)
+            run(_fast_batch.separable_adjoint, _fast_batch.separable_adjoint_parallel,
+                (st.H, st.active, lam, st.col, st.coef, g, u, v), st.threads, M)
             ok = np.ones(M, np.bool_)
         else:
             ok = np.empty(M, np.bool_)

@@ -196,15 +196,34 @@ def separable_parallel(d, q, h, col, coef, tol, z, lam, active, pres, dres, thre
 
 
 @_njit
-def separable_adjoint(d, active, lam, col, coef, g, u, v):
-    """`_separable.SeparablePath.adjoint` per member: u = g/d on free variables, 0 on held ones;
-    v_j = g_i / c_j on the row j that owns variable i (of two active rows on one variable, the one
-    with the larger λ, the upper on a tie: `_separable.owning_rows`)."""
-    M, n = g.shape
+def _separable_adjoint_range(d, active, lam, col, coef, g, u, v, m0, m1):
+    n = g.shape[1]
     cnt, lsum, gm = np.empty(n, g.dtype), np.empty(n, g.dtype), np.empty(n, g.dtype)
-    for m in range(M):
+    for m in range(m0, m1):
         for i in range(n):
             gm[i] = g[m, i]
         owned_rows(active, lam, col, coef, m, gm, cnt, lsum, v)
         for i in range(n):
             u[m, i] = 0.0 if cnt[i] > 0 else g[m, i] / d[i]
+
+
+@_njit
+def separable_adjoint(d, active, lam, col, coef, g, u, v):
+    """`_separable.SeparablePath.adjoint` per member: u = g/d on free variables, 0 on held ones;
+    v_j = g_i / c_j on the row j that owns variable i (of two active rows on one variable, the one
+    with the larger λ, the upper on a tie: `_separable.owning_rows`)."""
+    _separable_adjoint_range(d, active, lam, col, coef, g, u, v, 0, g.shape[0])
+
+
+@_pjit
+def separable_adjoint_parallel(d, active, lam, col, coef, g, u, v, threads, k):
+    """`separable_adjoint` over `threads` numba threads, each claiming the batch's next of k
+    pieces (`_threads`): the same numbers, member by member, for every split."""
+    M = g.shape[0]
+    counter = np.zeros(1, np.int64)
+    for _ in prange(threads):
+        c = claim(counter)
+        while c < k:
+            m0, m1 = piece(c, M, k)
+            _separable_adjoint_range(d, active, lam, col, coef, g, u, v, m0, m1)
+            c = claim(counter)

@@ -8,7 +8,7 @@ import os
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _eliminate, _fast, _refine
+from e2eqp_cli.qp import _eliminate, _fast, _refine, _scope
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._general import GeneralPath
 from e2eqp_cli.qp.options import SolverOptions
@@ -221,6 +221,18 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     fast = _fast.solve(H, q, G, h, E, b, warm_start, opts, return_info)  # a shared-H bound batch
     if fast is not None:
         return fast
+    k = opts.threads
+    if k is not None and k > torch.get_num_threads() and isinstance(q, torch.Tensor) and q.is_cpu:
+        # the torch ops of this call on `threads` threads too, forward and backward (`_scope`)
+        z, info = _scope.scoped(k, lambda *t: _route(*t, warm_start, opts, return_info), (H, q, G, h, E, b))
+    else:
+        z, info = _route(H, q, G, h, E, b, warm_start, opts, return_info)
+    return (z, info) if return_info else z
+
+
+def _route(H, q, G, h, E, b, warm_start, opts, return_info):
+    """(z, info) of `solve_qp` past the fast entry: validation, then a path (info None unless
+    return_info)."""
     d = validate(H, q, G, h, E, b, warm_start)
     if d.M == 0:
         return _empty(d, return_info)
@@ -237,7 +249,7 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     else:
         with torch.no_grad():
             z, info, _ = _forward(d, opts, warm_start)
-    return (z, info) if return_info else z
+    return z, info
 
 
 _DEFAULTS: dict = {}
@@ -256,7 +268,7 @@ def _empty(d: QPData, return_info):
     """M = 0: an empty z (on the autograd graph of q, so a backward gives empty gradients)."""
     z = d.q * 0.0
     if not return_info:
-        return z
+        return z, None
     e = lambda k, dt=d.q.dtype: torch.zeros(0, k, dtype=dt, device=d.q.device)
     v = lambda dt: torch.zeros(0, dtype=dt, device=d.q.device)
     return z, QPInfo(v(torch.long), v(torch.long), v(d.q.dtype), v(d.q.dtype), e(d.m), e(d.p),
@@ -295,7 +307,7 @@ class EliminatedPath:
                 zr = _refine.refine(dd, z.detach(), iy.lam, nu0, iy.active, solved, opts.tol)[0]
             z = z + (zr - z.detach()) if z.requires_grad else zr
         if not return_info:
-            return z
+            return z, None
         with torch.no_grad():
             nu = _eliminate.equality_multipliers(plan, d.H, d.q, d.G, z, iy.lam)
             pres, dres = residuals(dd, z.detach(), iy.lam, nu)

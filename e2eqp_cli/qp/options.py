@@ -36,7 +36,10 @@ class SolverOptions:
         fista_steps: accelerated projected-gradient steps of the torch bound path's cold start.
         warm_fista: on the torch bound path, a warm start seeds those steps (else it is tried
             as the first active set and FISTA runs from scratch when it fails).
-        threads: threads the compiled kernels split the batch over (None: torch's thread count).
+        threads: threads the compiled kernels split the batch over (None: torch's thread count);
+            past the fast bound entry, a count above torch's also runs the call's torch ops (the
+            elimination of E, the map back, their backward) at that many threads, torch's own
+            count restored after (`_scope`).
     """
 
     tol: float = 1e-9
