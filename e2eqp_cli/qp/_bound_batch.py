@@ -33,6 +33,16 @@ def _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, 
     zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
     held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
     z0, hz = np.empty(n, dt), np.empty(n, dt)
+    _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
+                   col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
+                   pres, dres, ok, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz)
+
+
+@_kernel._njit  # the member loop without reference counting: the scratch comes from `_solve_range`
+def _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
+                   col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
+                   pres, dres, ok, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz):
+    n = q.shape[1]
     floor = 0.1 * noise  # the rounding floor of a residual (10 eps in float64), see `_kernel._refine`
     for m in range(m0, m1):
         have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
@@ -136,6 +146,13 @@ def _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u
     n = g.shape[1]
     hn = np.empty(n, np.bool_)
     r, zb, tmp = np.empty(n, g.dtype), np.empty(n, g.dtype), np.empty(n, g.dtype)
+    _adjoint_members(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1, hn,
+                     r, zb, tmp)
+
+
+@_kernel._njit  # the member loop without reference counting: the scratch comes from `_adjoint_range`
+def _adjoint_members(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1,
+                     hn, r, zb, tmp):
     for m in range(m0, m1):
         adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m, hn,
                        r, zb, tmp)

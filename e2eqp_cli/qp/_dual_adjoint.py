@@ -15,12 +15,13 @@ import math
 import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _rsolve
+from e2eqp_cli.qp._kernel import _njit as _kjit
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_njit
+@_kjit
 def _extend(Q, R, k, c, cn_i, dep, d, e):
     """Append row c to the orthonormal rows Q[:k] (R gets the column); False when c is dependent."""
     r = Q.shape[1]
@@ -52,9 +53,7 @@ def _extend(Q, R, k, c, cn_i, dep, d, e):
 
 @_njit
 def _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi):
-    G, T, P, Ct = fac[1], fac[3], fac[4], fac[7]
-    n, r = T.shape
-    mp = v.shape[1]
+    n, r = fac[3].shape
     gw = np.empty(r)
     d = np.empty(max(r, 1))
     e = np.empty(r)
@@ -62,6 +61,14 @@ def _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi
     Q = np.empty((max(r, 1), r))
     R = np.empty((max(r, 1), max(r, 1)))
     act = np.empty(max(r, 1), dtype=np.int64)
+    _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, d, e, t, Q, R, act)
+
+
+@_kjit  # the member loop without reference counting: the scratch comes from `_adjoint_range`
+def _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, d, e, t, Q, R, act):
+    G, T, P, Ct = fac[1], fac[3], fac[4], fac[7]
+    n, r = T.shape
+    mp = v.shape[1]
     dep = 1e3 * eps
     for mi in range(lo, hi):
         k = kk[mi]

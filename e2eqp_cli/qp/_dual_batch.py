@@ -19,12 +19,13 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp._dual_kernel import _member
+from e2eqp_cli.qp._kernel import _njit as _kjit
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_njit
+@_kjit
 def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     """(pres, dres) of one member, as `solver.residuals`; s ← Gz (for the weakly active rows)."""
     n, m, p = H.shape[0], G.shape[0], E.shape[0]
@@ -77,7 +78,7 @@ def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     return pres, ar / (1.0 + den)
 
 
-@_njit
+@_kjit
 def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
     """z = P b + T y, λ and ν of one member (rounded to float32 with `round32`)."""
     G, T, P, S = fac[1], fac[3], fac[4], fac[6]
@@ -121,8 +122,7 @@ def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
 @_njit
 def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32,
                  Qs, Rs, acts, kk, z, lam_out, status, steps, pres, dres, active, lo, hi):
-    H, G, T, GP, Ct, Cc, Mc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8], fac[9]
-    n, r = T.shape
+    n, r = fac[3].shape
     p = b.shape[1]
     mk = m + pk
     big = max(r, m, n, 1)
@@ -145,6 +145,17 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
     rd = np.empty(n)
     sg = np.empty(max(m, 1))
     live = np.empty(max(mk, 1))
+    _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs, acts,
+             kk, z, lam_out, status, steps, pres, dres, active, lo, hi, Q, Rt, ri, act, y, lam, w0, hh,
+             thr, icn, d, dz, rr, t, sc, s0, nu, Hz, rd, sg, live)
+
+
+@_kjit  # the member loop without reference counting: the scratch comes from `_solve_range`
+def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs, acts,
+             kk, z, lam_out, status, steps, pres, dres, active, lo, hi, Q, Rt, ri, act, y, lam, w0, hh,
+             thr, icn, d, dz, rr, t, sc, s0, nu, Hz, rd, sg, live):
+    H, G, T, GP, Ct, Cc, Mc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8], fac[9]
+    n, r = T.shape
     for mi in range(lo, hi):
         qm, hm, bm = q[mi], h[mi], b[mi]
         for i in range(m):  # h' = h − (GP)b, and the scale of its rounding

@@ -39,7 +39,7 @@ import math
 import numpy as np
 
 from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _ynorm
-from e2eqp_cli.qp._threads import njit as _njit
+from e2eqp_cli.qp._kernel import _njit  # allocates nothing: no reference counting
 
 OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
 

@@ -10,7 +10,7 @@ The second only chooses rows: the chosen row is checked at y and the final set i
 
 from __future__ import annotations
 
-from e2eqp_cli.qp._threads import njit as _njit
+from e2eqp_cli.qp._kernel import _njit  # allocates nothing: no reference counting
 
 
 @_njit

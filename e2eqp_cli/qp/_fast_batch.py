@@ -80,6 +80,16 @@ def _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_i
     zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
     held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
     z0, hz = np.empty(n, dt), np.empty(n, dt)
+    _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+             active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
+             ahi, elig, conv, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz)
+
+
+@_kernel._njit  # no reference counting in the per-member loop (see `_kernel._njit`)
+def _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+             active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
+             ahi, elig, conv, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz):
+    n = q.shape[1]
     ncut = noise * cut  # the margin the iteration compares multipliers with
     floor = 0.1 * ncut  # the rounding floor of a residual, see `_kernel._refine`
     for m in range(m0, m1):
@@ -199,6 +209,12 @@ def separable_parallel(d, q, h, col, coef, tol, z, lam, active, pres, dres, thre
 def _separable_adjoint_range(d, active, lam, col, coef, g, u, v, m0, m1):
     n = g.shape[1]
     cnt, lsum, gm = np.empty(n, g.dtype), np.empty(n, g.dtype), np.empty(n, g.dtype)
+    _separable_adjoint_members(d, active, lam, col, coef, g, u, v, m0, m1, cnt, lsum, gm)
+
+
+@_kernel._njit  # the member loop without reference counting: the scratch comes from the caller
+def _separable_adjoint_members(d, active, lam, col, coef, g, u, v, m0, m1, cnt, lsum, gm):
+    n = g.shape[1]
     for m in range(m0, m1):
         for i in range(n):
             gm[i] = g[m, i]

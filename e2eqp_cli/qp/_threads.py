@@ -36,7 +36,12 @@ prange = numba.prange if HAVE_NUMBA else range
 
 
 def njit(f):
-    """A compiled batch driver or helper of the qp kernels (cached, GIL released, `_kernel._FAST`)."""
+    """A compiled batch driver or helper of the qp kernels (cached, GIL released, `_kernel._FAST`).
+
+    With reference counting: a driver allocates its scratch here, then hands it to a member loop
+    compiled by `_kernel._njit` (none): in a counted function every call that passes arrays and
+    every row view makes atomic increfs and decrefs, which took 37 % of a member's time at n = 5
+    (perf, the bound kernel; the loop split out made that kernel 1.8x faster at n = 5 to 20)."""
     return numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")(f) if HAVE_NUMBA else f
 
 
