@@ -381,6 +381,9 @@ def peers_main(argv):
     ap.add_argument("--proj-n", type=int, help=f"projection: n (default {fam.DEFAULT_SIZES['proj_n']})")
     ap.add_argument("--horizon", type=int, help="every MPC family's horizon N (default: di 20, sparse 30, chain 20)")
     ap.add_argument("--guard", type=float, default=10.0, help="skip a peer whose fwd+bwd call takes > this (s)")
+    ap.add_argument("--hang", type=float, default=300.0,
+                    help="end the run (exit 3, finished parts kept in --out) when one call has not returned "
+                         "after this many seconds (0: wait forever); qpax hangs at random on this machine")
     ap.add_argument("--slow", type=float, default=2.0, help="a peer whose first call takes > this (s) joins ...")
     ap.add_argument("--slow-reps", type=int, default=3, help="... only this many repetitions")
     ap.add_argument("--slow-max-batch", type=int, default=128, help="qpth, cvxpylayers: only at B <= this")

@@ -27,11 +27,21 @@ from __future__ import annotations
 import os
 import statistics
 import sys
+import threading
 import time
 
 SLOW_PEERS = ("qpth", "cvxpylayers", "cvxpylayers-moreau")
 PROBE = 8
-RUN = {"threads": 1, "verbose": False, "label": ""}  # the run's thread count; progress lines
+RUN = {"threads": 1, "verbose": False, "label": "", "hang": 0.0}  # thread count; progress lines
+
+
+def _hung():
+    """A call that never returned (qpax's XLA program waits forever at random on this machine, in a
+    process of its own too: bench/RESULTS.md "Round 11"): say which, and end the run, whose --out
+    already holds every finished part."""
+    print(f"bench: {RUN['label']} did not return within {RUN['hang']:g} s (hung); the finished parts "
+          "are in --out; exiting", file=sys.stderr, flush=True)
+    os._exit(3)
 PROBE_PEERS = SLOW_PEERS + ("qpax", "qpax-f32")
 
 
@@ -58,6 +68,10 @@ def _call(f, q, h, b, w, backward):
     if backward:
         q, h = q.clone().requires_grad_(), h.clone().requires_grad_()
         b = None if b is None else b.clone().requires_grad_()
+    dog = threading.Timer(RUN["hang"], _hung) if RUN["hang"] > 0 else None
+    if dog is not None:
+        dog.daemon = True
+        dog.start()
     c, t = time.process_time(), time.perf_counter()
     if backward:
         z = f(q, h, b)
@@ -66,6 +80,8 @@ def _call(f, q, h, b, w, backward):
         with torch.no_grad():
             z = f(q, h, b)
     el, cpu = time.perf_counter() - t, time.process_time() - c
+    if dog is not None:
+        dog.cancel()
     torch.set_num_threads(RUN["threads"])  # a peer may leave the process's thread count changed
     if RUN["verbose"]:
         print(f"    {RUN['label']}: {'fwd+bwd' if backward else 'fwd'} {el:.3f} s", file=sys.stderr, flush=True)
@@ -194,7 +210,7 @@ def run(args):
     import torch
 
     torch.set_num_threads(args.threads)
-    RUN.update(threads=args.threads, verbose=args.verbose)
+    RUN.update(threads=args.threads, verbose=args.verbose, hang=args.hang)
     dtype = getattr(torch, args.dtype)
     args.sizes = {"n": args.n, "m": args.m, "p": args.p, "proj_n": args.proj_n} | (
         {"di_N": args.horizon, "sparse_N": args.horizon, "chain_N": args.horizon} if args.horizon else {})
