@@ -9,7 +9,8 @@ runs one process per core. On the sparse MPC at M = 1024 those ops are about hal
 `scoped(k, fn, tensors)` runs `fn(*tensors)` with torch at k threads and restores the count after;
 when a gradient is wanted the call is one autograd node (`_Scoped`) whose forward builds fn's
 graph on detached leaves and whose backward runs `torch.autograd.grad` through it, again at k
-threads. The ops are the same ones, so only the thread count of the torch ops changes: their
+threads; that inner graph is freed by the backward unless the backward retains its graph, as
+autograd frees its own (a second backward then raises, as torch's does). The ops are the same ones, so only the thread count of the torch ops changes: their
 numbers are the same as with torch at k threads globally (a matmul's split over threads can
 change its last bits: a call's numbers are the same for the same `threads`, not across counts).
 """
@@ -47,6 +48,14 @@ def scoped(k: int, fn, tensors: tuple):
         return fn(*tensors)
 
 
+def _keep_graph() -> bool:
+    """Whether the backward running now retains its graph (retain_graph=True, as gradcheck's
+    repeated backward does): then the inner graph must survive too. torch's private query; where
+    it is missing, the inner graph is kept (freed with the call's output instead)."""
+    f = getattr(torch._C._autograd, "_get_current_graph_task_keep_graph", None)
+    return True if f is None else bool(f())
+
+
 class _Scoped(torch.autograd.Function):
     @staticmethod
     def forward(ctx, box, *tensors):
@@ -55,22 +64,26 @@ class _Scoped(torch.autograd.Function):
         with torch.enable_grad(), torch_threads(box["k"]):
             z, box["extra"] = box["fn"](*leaves)
         ctx.k, ctx.z, ctx.leaves = box["k"], z, leaves
-        return z.detach()
+        out = z.detach()
+        if not z.requires_grad:  # nothing that needs a gradient reaches z (as unscoped: no graph)
+            ctx.mark_non_differentiable(out)
+        return out
 
     @staticmethod
     @once_differentiable
     def backward(ctx, gz):
+        if ctx.z is None:
+            raise RuntimeError("solve_qp: backward through this call a second time, but its graph was "
+                               "freed; pass retain_graph=True to the first backward")
         want = [i for i, t in enumerate(ctx.leaves) if isinstance(t, torch.Tensor) and t.requires_grad]
         out = [None] * len(ctx.leaves)
-        if not ctx.z.requires_grad:  # no member solved: zero gradients, as the paths give them
-            for i in want:
-                out[i] = torch.zeros_like(ctx.leaves[i])
-        elif want:
+        if want:
+            keep = _keep_graph()
             with torch_threads(ctx.k):
-                # retain_graph: a caller may run backward through this node again (gradcheck does);
-                # the inner graph lives as long as the node, as the node's own state does
-                gs = torch.autograd.grad(ctx.z, [ctx.leaves[i] for i in want], gz, retain_graph=True,
+                gs = torch.autograd.grad(ctx.z, [ctx.leaves[i] for i in want], gz, retain_graph=keep,
                                          allow_unused=True)
             for i, g in zip(want, gs):
                 out[i] = g
+            if not keep:  # the inner graph is freed with the outer one, as autograd frees its own
+                ctx.z = ctx.leaves = None
         return (None, *out)

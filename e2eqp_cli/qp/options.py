@@ -39,7 +39,8 @@ class SolverOptions:
         threads: threads the compiled kernels split the batch over (None: torch's thread count);
             past the fast bound entry, a count above torch's also runs the call's torch ops (the
             elimination of E, the map back, their backward) at that many threads, torch's own
-            count restored after (`_scope`).
+            count restored after (`_scope`; torch keeps that count per Python thread, and a thread
+            started during such a call starts at it).
     """
 
     tol: float = 1e-9

@@ -106,3 +106,24 @@ def test_no_grad_call_at_two_threads(one_torch_thread):
     assert float((z1 - z2).abs().max()) <= 1e-12
     # the equality holds: x = C u + b
     assert float((z2 @ E.T - b).abs().max()) <= 1e-12
+
+
+def test_a_second_backward_needs_retain_graph_as_in_torch(one_torch_thread):
+    H, q, G, h, E, b = _eq_qp(5, seed=3)
+    opts = SolverOptions(threads=2)
+    qq = q.clone().requires_grad_()
+    loss = solve_qp(H, qq, G, h, E, b, options=opts).sum()  # sum saves nothing: only our node can refuse
+    loss.backward(retain_graph=True)
+    g1 = qq.grad.clone()
+    loss.backward()  # the graph was retained: the same gradient again, accumulated
+    assert float((qq.grad - 2 * g1).abs().max()) <= 1e-12
+    with pytest.raises(RuntimeError, match="solve_qp: backward through this call a second time"):
+        loss.backward()  # the inner graph was freed by the last one, as torch frees its own
+
+
+def test_nothing_reaching_z_gives_no_graph_as_unscoped(one_torch_thread):
+    H, q, G, h, E, b = _eq_qp(0)  # an empty batch: z = q·0 does not depend on H
+    HH = H.clone().requires_grad_()
+    for threads in (1, 2):
+        z = solve_qp(HH, q, G, h, E, b, options=SolverOptions(threads=threads))
+        assert z.shape == (0, 6) and not z.requires_grad
