@@ -62,7 +62,9 @@ def main():
     from e2eqp_cli.qp import solve_qp
 
     torch.set_num_threads(args.threads)
-    print(f"e2eqp from {Path(e2eqp_cli.__file__).parent}")
+    pkg = Path(e2eqp_cli.__file__).resolve().parent  # which checkout, without the machine's own paths
+    root = Path(__file__).resolve().parent.parent
+    print(f"e2eqp from {pkg.relative_to(root) if pkg.is_relative_to(root) else pkg.name + ' (another checkout)'}")
     cols = "".join(f" {x} fwd+bwd ms | {x}/e2eqp |" for x in args.peers)
     print(f"| n, m, p | density | B | e2eqp fwd+bwd ms |{cols} e2eqp z err | e2eqp grad err | path |")
     print("|---|---|---|---|" + "---|---|" * len(args.peers) + "---|---|---|")

@@ -16,3 +16,4 @@ python bench/qp_thread_scaling.py --rounds 2 --dtype float32 > $O/threads_f32.tx
 python bench/qp_threads.py --batches 128 1024 --reps 7 > $O/f32_vs_f64.txt
 # qpax in a process of its own, ended by --hang when its XLA program does not return
 python bench/qp.py --peers --batches 128 --families projection di_mpc chain_hard random --solvers e2eqp moreau qpax qpax-f32 --guard 20 --hang 120 --out $O/qpax.md || echo "qpax run ended with exit $? (3: a call hung)"
+python bench/cold_calls.py > $O/cold_calls.txt
