@@ -14,14 +14,14 @@ import math
 
 import numpy as np
 
+from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._dual_kernel import _rsolve
-from e2eqp_cli.qp._kernel import _njit as _kjit
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_kjit
+@_kernel._njit
 def _extend(Q, R, k, c, cn_i, dep, d, e):
     """Append row c to the orthonormal rows Q[:k] (R gets the column); False when c is dependent."""
     r = Q.shape[1]
@@ -64,7 +64,7 @@ def _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi
     _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, d, e, t, Q, R, act)
 
 
-@_kjit  # the member loop without reference counting: the scratch comes from `_adjoint_range`
+@_kernel._njit  # the member loop without reference counting: the scratch comes from `_adjoint_range`
 def _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, d, e, t, Q, R, act):
     G, T, P, Ct = fac[1], fac[3], fac[4], fac[7]
     n, r = T.shape

@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._dual_kernel import _member
-from e2eqp_cli.qp._kernel import _njit as _kjit
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_kjit
+@_kernel._njit
 def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     """(pres, dres) of one member, as `solver.residuals`; s ← Gz (for the weakly active rows)."""
     n, m, p = H.shape[0], G.shape[0], E.shape[0]
@@ -78,7 +78,7 @@ def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     return pres, ar / (1.0 + den)
 
 
-@_kjit
+@_kernel._njit
 def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
     """z = P b + T y, λ and ν of one member (rounded to float32 with `round32`)."""
     G, T, P, S = fac[1], fac[3], fac[4], fac[6]
@@ -150,7 +150,7 @@ def _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, to
              thr, icn, d, dz, rr, t, sc, s0, nu, Hz, rd, sg, live)
 
 
-@_kjit  # the member loop without reference counting: the scratch comes from `_solve_range`
+@_kernel._njit  # the member loop without reference counting: the scratch comes from `_solve_range`
 def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs, acts,
              kk, z, lam_out, status, steps, pres, dres, active, lo, hi, Q, Rt, ri, act, y, lam, w0, hh,
              thr, icn, d, dz, rr, t, sc, s0, nu, Hz, rd, sg, live):

@@ -10,9 +10,10 @@ runs one process per core. On the sparse MPC at M = 1024 those ops are about hal
 when a gradient is wanted the call is one autograd node (`_Scoped`) whose forward builds fn's
 graph on detached leaves and whose backward runs `torch.autograd.grad` through it, again at k
 threads; that inner graph is freed by the backward unless the backward retains its graph, as
-autograd frees its own (a second backward then raises, as torch's does). The ops are the same ones, so only the thread count of the torch ops changes: their
-numbers are the same as with torch at k threads globally (a matmul's split over threads can
-change its last bits: a call's numbers are the same for the same `threads`, not across counts).
+autograd frees its own (a second backward then raises, as torch's does). The ops are the same
+ones, so only the thread count of the torch ops changes: their numbers are the same as with torch
+at k threads globally (a matmul's split over threads can change its last bits: a call's numbers
+are the same for the same `threads`, not across counts).
 """
 
 from __future__ import annotations
