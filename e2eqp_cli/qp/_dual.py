@@ -186,21 +186,33 @@ def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, thread
     return _run(d, f, warm, tol, max_steps, threads)
 
 
-def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
-    M, n, m, p, r = d.M, d.n, d.m, d.p, f.r
-    q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
+def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32: bool, threads: int = 1):
+    """The compiled dual method over a batch of float64 (M, ·) numpy arrays q, h, b (warm: an (M, m)
+    bool numpy array or None), in place into fresh buffers: (z, λν, active, status, steps, pres,
+    dres, Qs, Rs, acts, kk), all numpy. The one kernel call of both `_run` and the fused entry."""
+    M, n = q.shape
+    m, r = f.m, f.r
     use_warm = warm is not None and m > 0
-    wn = np.ascontiguousarray(warm.numpy()) if use_warm else np.zeros((1, 1), dtype=np.bool_)
+    wn = warm if use_warm else np.zeros((1, 1), dtype=np.bool_)
     Qs, Rs = np.empty((M, r, r)), np.empty((M, r, r))
     acts = np.empty((M, max(r, 1)), dtype=np.int64)
     kk, status, steps = (np.empty(M, dtype=np.int64) for _ in range(3))
-    z, lam = np.empty((M, n)), np.empty((M, m + p))
+    z, lam = np.empty((M, n)), np.empty((M, m + f.p))
     pres, dres = np.empty(M), np.empty(M)
     active = np.empty((M, m), dtype=np.bool_)
-    round32 = d.q.dtype == torch.float32
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
     run(KB.solve, KB.solve_parallel, args, threads, M)
+    return z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk
+
+
+def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
+    M, n, m, p = d.M, d.n, d.m, d.p
+    q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
+    wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m > 0 else None
+    round32 = d.q.dtype == torch.float32
+    z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk = kernel_solve(
+        f, q, h, b, wn, tol, max_steps, round32, threads)
     dt = d.q.dtype
     zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)

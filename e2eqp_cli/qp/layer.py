@@ -8,7 +8,7 @@ import os
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _eliminate, _fast, _refine, _scope
+from e2eqp_cli.qp import _eliminate, _fast, _fast_dual, _refine, _scope
 from e2eqp_cli.qp._checks import QPData, validate
 from e2eqp_cli.qp._general import GeneralPath
 from e2eqp_cli.qp.options import SolverOptions
@@ -168,7 +168,9 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     by an exact solve on its active set. A positive-definite H shared by the batch is factored
     once per call. On CPU, a shared H with a shared bound-only G (kernels on) takes one fused
     entry first (`_fast`: the compiled bound kernel or clamp, one autograd node, H's and G's
-    checks and factors memoized by value); a batch it does not verify comes here whole.
+    checks and factors memoized by value); a batch it does not verify comes here whole. A shared H, G, E
+    batch with general rows that would take the compiled dual path takes its fused entry
+    likewise (`_fast_dual`).
     float32 input on that general torch path (CUDA, a batched H, kernels off) is solved in
     float64 and rounded: z and the gradients come back in float32, at float32 accuracy.
 
@@ -219,6 +221,8 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     if tol is not None or max_iter is not None:
         opts = opts.replace(**{k: v for k, v in (("tol", tol), ("max_iter", max_iter)) if v is not None})
     fast = _fast.solve(H, q, G, h, E, b, warm_start, opts, return_info)  # a shared-H bound batch
+    if fast is None:  # a shared H, G, E batch with general rows
+        fast = _fast_dual.solve(H, q, G, h, E, b, warm_start, opts, return_info)
     if fast is not None:
         return fast
     k = opts.threads

@@ -28,6 +28,8 @@ Before all of this, `_fast.solve` takes a CPU call with a shared positive-defini
 bound-only G whole (the `BoundKernelPath` kernel, or `SeparablePath`'s clamp compiled, for a
 diagonal H), with its own autograd node and none of the machinery above; it hands anything else,
 and any batch with a member its kernel does not verify, to this choice unchanged.
+`_fast_dual.solve` then does the same for a batch this choice would give `DualKernelPath` (the
+route's decisions memoized per value of H, G, E; the same kernel call, the same bits).
 
 Before these, `layer.EliminatedPath` removes a shared full-rank E through untouched variables
 and solves the reduced QP through the same choice (its adjoint is autograd through the

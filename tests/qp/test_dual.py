@@ -29,8 +29,8 @@ def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64):
 
 def _spy(monkeypatch):
     calls = []
-    real = _dual.dual_forward
-    monkeypatch.setattr(_dual, "dual_forward", lambda *a: calls.append(a[0].M) or real(*a))
+    real = _dual.kernel_solve  # the kernel call of the fused entry and of the general route
+    monkeypatch.setattr(_dual, "kernel_solve", lambda *a: calls.append(a[1].shape[0]) or real(*a))
     return calls
 
 

@@ -1,0 +1,208 @@
+"""The fused entry of `solve_qp` for a shared H, G, E batch with general rows: one autograd node.
+
+A CPU call with H, G and E all shared (2-D), float32/64, kernels on, that the general route
+would hand to the compiled dual method (`_dual.DualKernelPath`) comes here first. It runs the
+same kernel on the same inputs (`_dual.kernel_solve`), so the answer, the info and the gradients
+are those of the general route; what that route spends around the kernel is cut (measured at
+the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
+
+- validation and the path choice are decided once per value of (H, G, E) (`_Decision`: three
+  torch.equal against private copies): H symmetric and finite, G and E finite, not a bound-only
+  G without E (a bound path's), not an E the layer eliminates through untouched variables
+  (`_eliminate.plan_for`), not a float64 E-problem whose H is ill-conditioned enough for
+  `_refine`, and H positive definite (the factor `_dual._Factor`, kept with the decision);
+- no QPData, PathResult, QPInfo unless asked for, or general-path state; one kernel call
+  forward, one backward (`_dual.DualFactor.adjoint`), then the layer's formulas.
+
+Anything else declines (returns None) before any work, and the general route takes the call
+with its full validation and error messages: also NaN or inf in q, h or b (checked before the
+kernel: an infinite h can leave a member that verifies), and, after the kernel, a batch with a
+member it does not verify (infeasible, degenerate, the step limit), handed over whole as `_fast`
+does: the general route solves it again, so every status flag, fallback and error is its own.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch.autograd.function import once_differentiable
+
+from e2eqp_cli.qp import _dual, _eliminate, _kernel, _refine
+from e2eqp_cli.qp._bounds import _g_structure
+from e2eqp_cli.qp._checks import _check_finite, _check_h
+from e2eqp_cli.qp.solver import QPInfo
+
+_FLOATS = (torch.float64, torch.float32)
+
+
+def _decide(H, G, E, eliminate: bool):
+    """The `_dual._Factor` of (H, G, E) when the general route would take the compiled dual
+    path with it, else None (then the general route decides, and raises where it must)."""
+    try:
+        _check_h(H)
+        if G is not None:
+            _check_finite("G", G)
+        if E is not None:
+            _check_finite("E", E)
+    except ValueError:
+        return None
+    if E is None and _g_structure(G) is not None:
+        return None  # bound-only G: a bound path's (or the clamp's)
+    if E is not None:
+        if eliminate and _eliminate.plan_for(E, G) is not None:
+            return None  # the layer's elimination through untouched variables
+        if H.dtype == torch.float64 and _refine._COND_MEMO.get(H, _refine._cond) > _refine.REFINE_COND:
+            return None  # `_refine` polishes this one
+    f = _dual._Factor(H, G, E)
+    return f if f.ok else None
+
+
+def _same(copy, x) -> bool:
+    if copy is None or x is None:
+        return copy is None and x is None
+    return copy.shape == x.shape and copy.dtype == x.dtype and torch.equal(copy, x)
+
+
+class _Decision:
+    """`_decide` for the last values of (H, G, E) seen, reused while a call passes the same
+    values (a rollout); the copies are private, so an in-place change is always seen."""
+
+    def __init__(self):
+        self.key, self.value = None, None
+
+    def get(self, H, G, E, eliminate: bool):
+        xs = tuple(None if x is None else x.detach() for x in (H, G, E))
+        k = self.key
+        if k is not None and k[3] == eliminate and all(_same(a, b) for a, b in zip(k[:3], xs)):
+            return self.value
+        self.value = _decide(*xs, eliminate)
+        self.key = tuple(None if x is None else x.clone() for x in xs) + (eliminate,)
+        return self.value
+
+
+_DECISION = _Decision()
+
+
+def _rows(A, rhs, M, n, dt):
+    """The row count of a shared (r, n) A with rhs (M, r) or (r,), else None (0 when both None)."""
+    T = torch.Tensor
+    if A is None and rhs is None:
+        return 0
+    if not (isinstance(A, T) and isinstance(rhs, T)) or A.dim() != 2 or A.dtype != dt or rhs.dtype != dt:
+        return None
+    r = A.shape[0]
+    if r == 0 or A.shape[1] != n or not (A.is_cpu and rhs.is_cpu):
+        return None
+    return r if rhs.shape == (M, r) or rhs.shape == (r,) else None
+
+
+def _f64(x, M, k):
+    """(M, k) float64 contiguous numpy of a per-member (M, k) or shared (k,) tensor, or zeros."""
+    if x is None:
+        return np.zeros((M, 0))
+    x = x.detach()
+    if x.dtype != torch.float64:
+        x = x.to(torch.float64)
+    return np.ascontiguousarray((x.expand(M, k) if x.dim() == 1 else x).numpy())
+
+
+def solve(H, q, G, h, E, b, warm, opts, return_info):
+    """z (or (z, info)) of `solve_qp` through the fused dual entry, or None when it does not apply."""
+    T = torch.Tensor
+    if not (isinstance(q, T) and isinstance(H, T)) or (G is None and E is None):
+        return None
+    dt = q.dtype
+    if dt not in _FLOATS or q.dim() != 2 or H.dim() != 2 or H.dtype != dt or not (q.is_cpu and H.is_cpu):
+        return None
+    M, n = q.shape
+    if M == 0 or n == 0 or H.shape != (n, n):
+        return None
+    m, p = _rows(G, h, M, n, dt), _rows(E, b, M, n, dt)
+    if m is None or p is None or p > n:
+        return None
+    if not (opts.kernel and _kernel.HAVE_NUMBA and _dual.ready()):
+        return None
+    if warm is not None and not (isinstance(warm, T) and warm.dtype == torch.bool and warm.shape == (M, m)
+                                 and warm.is_cpu):
+        return None
+    f = _DECISION.get(H, G, E, opts.eliminate)
+    if f is None:
+        return None
+    tol = opts.tol if dt == torch.float64 or opts.tol >= 1e-5 else 1e-5  # as `layer._forward`
+    steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * (m + p) + 20  # `_dual._steps`
+    wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m else None
+    threads = opts.thread_count()
+    qn, hn, bn = _f64(q, M, n), _f64(h, M, m), _f64(b, M, p)
+    if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
+        return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
+    z, lam, active, status, its, pres, dres, Qs, Rs, acts, kk = _dual.kernel_solve(
+        f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads)
+    if status.any() or not (pres.max() <= tol and dres.max() <= tol and math.isfinite(z.sum())):
+        return None  # a member not verified: the general route decides the whole call
+    st = _DualState()
+    st.fac, st.threads = _dual.DualFactor(f, Qs, Rs, acts, kk, dt), threads
+    t = torch.from_numpy
+    st.z, st.lam = t(z), t(lam)
+    if dt != torch.float64:
+        st.z, st.lam = st.z.to(dt), st.lam.to(dt)
+    st.active, st.m, st.h1, st.b1 = t(active), m, h is not None and h.dim() == 1, b is not None and b.dim() == 1
+    tensors = (H, q, G, h, E, b)
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
+        zt = _FastDual.apply(st, *tensors)
+    else:
+        zt = st.z.view_as(st.z)
+    if not return_info:
+        return zt
+    c = (lambda x: t(x)) if dt == torch.float64 else (lambda x: t(x).to(dt))
+    info = QPInfo(torch.zeros(M, dtype=torch.long), t(its) + 1, c(pres), c(dres), st.lam[:, :m],
+                  st.lam[:, m:], st.active, "dual-kernel", torch.zeros(M, dtype=torch.bool))
+    return zt, info
+
+
+class _DualState:
+    """The forward's answer the backward reads: z, [λ ν], the active rows, the final factors, m,
+    whether h and b are shared, the thread count."""
+
+    __slots__ = ("fac", "threads", "z", "lam", "active", "m", "h1", "b1")
+
+
+class _FastDual(torch.autograd.Function):
+    """One node: forward returns the kernel's z, backward the layer's gradients (`layer.solve_qp`)
+    on the compiled adjoint (`_dual.DualFactor.adjoint`)."""
+
+    @staticmethod
+    def forward(ctx, st, H, q, G, h, E, b):
+        ctx.st = st
+        # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
+        return st.z.view_as(st.z)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gz):
+        st = ctx.st
+        u, v = st.fac.adjoint(gz.contiguous(), st.active, st.threads)
+        z, lam, m = st.z, st.lam, st.m
+        if not (math.isfinite(float(u.sum())) and math.isfinite(float(v.sum()))):
+            # a member whose adjoint overflowed contributes exactly zero (as the layer)
+            keep = (torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
+            u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
+            z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
+        need = ctx.needs_input_grad
+        gH = gq = gG = gh = gE = gb = None
+        if need[1]:
+            uz = u.T @ z
+            gH = -0.5 * (uz + uz.T)
+        if need[2]:
+            gq = -u
+        vG, vE = v[:, :m], v[:, m:]
+        if need[3]:
+            gG = -(lam[:, :m].T @ u + vG.T @ z)
+        if need[4]:
+            gh = vG.sum(0) if st.h1 else vG
+        if need[5]:
+            gE = -(lam[:, m:].T @ u + vE.T @ z)
+        if need[6]:
+            gb = vE.sum(0) if st.b1 else vE
+        return None, gH, gq, gG, gh, gE, gb

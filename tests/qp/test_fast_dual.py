@@ -1,0 +1,176 @@
+"""The fused dual entry of `solve_qp` (`qp/_fast_dual.py`): taken where the general route would
+take the compiled dual path, exact against Clarabel + KKT, the same bits as the general route
+(z, info, every gradient), and declined wherever the general route decides otherwise."""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+import pytest
+import torch
+from reference import batch_reference
+from test_dual import _exact_grad, _qp
+
+from e2eqp_cli.errors import NonFiniteError
+from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, _fast_dual, layer, solve_qp
+
+f64 = torch.float64
+KERNEL = SolverOptions(kernel=True)
+
+
+def _boom(*a, **k):
+    raise AssertionError("the general route was taken")
+
+
+@pytest.fixture
+def general_route_off(monkeypatch):
+    """Make the general route raise: a call that succeeds went through a fused entry."""
+    monkeypatch.setattr(layer, "validate", _boom)
+
+
+def _taken(*args, **kw) -> bool:
+    """Whether the fused entry takes this call (the general route raises inside)."""
+    orig = layer.validate
+    layer.validate = _boom
+    try:
+        solve_qp(*args, **kw)
+        return True
+    except AssertionError:
+        return False
+    finally:
+        layer.validate = orig
+
+
+def _general(*args, **kw):
+    """The same call through the general route (the fused entry declines)."""
+    orig = _fast_dual.solve
+    _fast_dual.solve = lambda *a, **k: None
+    try:
+        return solve_qp(*args, **kw)
+    finally:
+        _fast_dual.solve = orig
+
+
+def test_fused_entry_takes_the_call_and_is_exact(general_route_off):
+    H, q, G, h, E, b = _qp(12, seed=21)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
+    qx, hx, bx = (x.clone().requires_grad_() for x in (q, h, b))
+    z, info = solve_qp(H, qx, G, hx, E, bx, return_info=True, options=KERNEL)
+    assert info.path == "dual-kernel" and bool((info.status == SOLVED).all()) and not bool(info.fallback.any())
+    assert bool(info.active.any(1).all()) and bool((~info.active).any(1).all())
+    zr, _ = batch_reference(H, q, G, h, E, b)
+    assert float(((z.detach() - zr).abs().amax(1) / (1 + zr.abs().amax(1))).max()) <= 1e-10
+    (z * w).sum().backward()
+    for i in range(12):
+        gq, gh, gb = _exact_grad(*(x.numpy() for x in (H, q[i], G, h[i], E, b[i])), w[i].numpy())
+        for got, ref in ((qx.grad[i], gq), (hx.grad[i], gh), (bx.grad[i], gb)):
+            assert float((got - torch.as_tensor(ref)).abs().max()) <= 1e-8 * (1 + float(np.abs(ref).max()))
+
+
+@pytest.mark.parametrize("shared_rhs", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_same_bits_as_the_general_route(shared_rhs, dtype):
+    H, q, G, h, E, b = _qp(9, seed=22, dtype=dtype)
+    if shared_rhs:  # one h and b for the whole batch: their gradients are sums over it
+        h, b = h[0], b[0]
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(3), dtype=f64).to(dtype)
+    assert _taken(H, q, G, h, E, b, options=KERNEL)
+    out = []
+    for call in (solve_qp, _general):
+        args = [x.clone().requires_grad_() for x in (H, q, G, h, E, b)]
+        z, info = call(*args, return_info=True, options=KERNEL)
+        (z * w).sum().backward()
+        out.append([z.detach(), info.status, info.iterations, info.primal_residual, info.dual_residual,
+                    info.lam, info.nu, info.active, info.fallback] + [a.grad for a in args])
+        assert info.path == "dual-kernel" and z.dtype == dtype
+    for a, c in zip(*out):
+        assert a.dtype == c.dtype and a.shape == c.shape and torch.equal(a, c)
+
+
+@pytest.mark.parametrize("wrt", ["H", "q", "G", "h", "E", "b"])
+def test_gradcheck_through_the_fused_entry(wrt):
+    H, q, G, h, E, b = _qp(3, n=5, m=7, p=1, seed=25)
+    args = dict(H=H, q=q, G=G, h=h, E=E, b=b)
+    assert _taken(*args.values(), options=KERNEL)
+    x0 = args[wrt].clone().requires_grad_()
+
+    def f(x):
+        a = dict(args)
+        a[wrt] = 0.5 * (x + x.T) if wrt == "H" else x
+        return solve_qp(*a.values(), options=KERNEL)
+
+    assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_in_place_changes_of_shared_matrices_are_seen(general_route_off):
+    H, q, G, h, E, b = _qp(6, seed=26)
+    H, G, E = H.clone(), G.clone(), E.clone()
+    solve_qp(H, q, G, h, E, b, options=KERNEL)
+    for A, i, j, s in ((G, 0, 1, 0.7), (E, 0, 2, -0.4), (H, 1, 1, 0.5)):
+        A[i, j] += s  # the same tensors, new values (also behind autograd's version counter)
+        z = solve_qp(H, q, G, h, E, b, options=KERNEL)
+        zr, _ = batch_reference(H, q, G, h, E, b)
+        assert float((z - zr).abs().max()) <= 1e-9
+
+
+def test_warm_start_and_two_threads_through_the_fused_entry(general_route_off):
+    H, q, G, h, E, b = _qp(40, seed=27)
+    z0, i0 = solve_qp(H, q, G, h, E, b, return_info=True, options=KERNEL)
+    z1, i1 = solve_qp(H, q, G, h, E, b, warm_start=i0.active, return_info=True, options=KERNEL)
+    assert bool((i1.iterations < i0.iterations).all()) and float((z1 - z0).abs().max()) <= 1e-12
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(5), dtype=f64)
+    grads = []
+    for t in (1, 2):
+        qx = q.clone().requires_grad_()
+        (solve_qp(H, qx, G, h, E, b, options=KERNEL.replace(threads=t)) * w).sum().backward()
+        grads.append(qx.grad)
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_declines_where_the_general_route_decides():
+    H, q, G, h, E, b = _qp(5, seed=28)
+    assert _taken(H, q, G, h, E, b, options=KERNEL)
+    # NaN or inf in a right-hand side: the general route's error, naming it
+    hn = h.clone()
+    hn[2, 3] = float("inf")
+    assert not _taken(H, q, G, hn, E, b, options=KERNEL)
+    with pytest.raises(NonFiniteError, match=r"h: contains NaN or inf"):
+        solve_qp(H, q, G, hn, E, b, options=KERNEL)
+    # an infeasible member: handed over whole, flagged by the general route
+    Gi = torch.cat([G, -G[:1]])
+    hi = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)
+    hi[3, -1] = -hi[3, 0] - 1.0
+    assert not _taken(H, q, Gi, hi, E, b, options=KERNEL)
+    _, info = solve_qp(H, q, Gi, hi, E, b, return_info=True, options=KERNEL)
+    assert int(info.status[3]) == PRIMAL_INFEASIBLE and bool(info.fallback[3])
+    # an ill-conditioned H with equalities: `_refine` polishes it on the general route
+    ev, V = torch.linalg.eigh(H)
+    Hc = V @ torch.diag(torch.logspace(-3, 3, H.shape[0], dtype=f64)) @ V.T
+    Hc = 0.5 * (Hc + Hc.T)
+    assert not _taken(Hc, q, G, h, E, b, options=KERNEL)
+    assert _taken(Hc, q, G, h, None, None, options=KERNEL)  # without equalities no refinement
+    # an E the layer eliminates through variables no inequality touches
+    Gz = G.clone()
+    Gz[:, 0] = 0.0
+    Ez = torch.zeros(1, G.shape[1], dtype=f64)
+    Ez[0, 0] = 1.0
+    assert not _taken(H, q, Gz, h, Ez, b[:, :1], options=KERNEL)
+    assert solve_qp(H, q, Gz, h, Ez, b[:, :1], return_info=True, options=KERNEL)[1].path.startswith("eliminated/")
+    # bound-only G without E is a bound path's; kernels off is the torch path's
+    n = H.shape[0]
+    Gb = torch.cat([torch.eye(n, dtype=f64), -torch.eye(n, dtype=f64)])
+    assert not _fast_dual.solve(H, q, Gb, torch.ones(2 * n, dtype=f64), None, None, None, KERNEL, False)
+    assert not _taken(H, q, G, h, E, b, options=SolverOptions(kernel=False))
+
+
+def test_no_state_is_kept_after_backward():
+    H, q, G, h, E, b = _qp(8, seed=29)
+    gc.collect()
+    before = sum(1 for o in gc.get_objects() if isinstance(o, _fast_dual._DualState))
+    for _ in range(3):
+        qx = q.clone().requires_grad_()
+        solve_qp(H, qx, G, h, E, b, options=KERNEL).sum().backward()
+    del qx
+    gc.collect()
+    assert sum(1 for o in gc.get_objects() if isinstance(o, _fast_dual._DualState)) == before
