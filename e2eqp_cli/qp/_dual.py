@@ -210,10 +210,14 @@ def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int =
     M, n, m, p = d.M, d.n, d.m, d.p
     q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m > 0 else None
-    round32 = d.q.dtype == torch.float32
-    z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk = kernel_solve(
-        f, q, h, b, wn, tol, max_steps, round32, threads)
-    dt = d.q.dtype
+    outs = kernel_solve(f, q, h, b, wn, tol, max_steps, d.q.dtype == torch.float32, threads)
+    return kernel_result(f, outs, d.q.dtype, tol)
+
+
+def kernel_result(f: _Factor, outs, dt, tol: float) -> DualResult:
+    """The DualResult of `kernel_solve`'s arrays (answers in the batch's dtype)."""
+    z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk = outs
+    m = f.m
     zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)
     pr, dr = torch.from_numpy(pres).to(dt), torch.from_numpy(dres).to(dt)
@@ -244,15 +248,31 @@ class DualKernelPath:
 
     @staticmethod
     def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
-        r = dual_forward(d, f, warm, opts.tol, _steps(d, opts), opts.thread_count())
-        status = torch.where(r.ok, SOLVED, MAX_ITER)
-        return PathResult(r.z, r.lam, r.nu, r.active, r.iters, status, r.residuals,
-                          DualState(r.fac, opts.thread_count()))
+        return path_result(dual_forward(d, f, warm, opts.tol, _steps(d, opts), opts.thread_count()),
+                           opts.thread_count())
 
     @staticmethod
     def adjoint(st: DualState, gz, active, lam) -> Adjoint:
         u, v = st.fac.adjoint(gz, active, st.threads)
         return Adjoint(u, v, torch.ones(gz.shape[0], dtype=torch.bool, device=gz.device))
+
+
+def path_result(r: DualResult, threads: int) -> PathResult:
+    """The PathResult of a DualResult: unverified members MAX_ITER (the layer hands them over)."""
+    status = torch.where(r.ok, SOLVED, MAX_ITER)
+    return PathResult(r.z, r.lam, r.nu, r.active, r.iters, status, r.residuals, DualState(r.fac, threads))
+
+
+class Solved:
+    """`DualKernelPath` with its forward already run (the fused entry's kernel pass, handed to the
+    layer with the members it did not verify): the structure is the PathResult itself."""
+
+    name, fallback = DualKernelPath.name, True
+    adjoint = DualKernelPath.adjoint
+
+    @staticmethod
+    def forward(d: QPData, res: PathResult, opts, warm) -> PathResult:
+        return res
 
 
 def _steps(d: QPData, opts) -> int:

@@ -16,14 +16,16 @@ the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
 
 Anything else declines (returns None) before any work, and the general route takes the call
 with its full validation and error messages: also NaN or inf in q, h or b (checked before the
-kernel: an infinite h can leave a member that verifies), and, after the kernel, a batch with a
-member it does not verify (infeasible, degenerate, the step limit), handed over whole as `_fast`
-does: the general route solves it again, so every status flag, fallback and error is its own.
+kernel: an infinite h can leave a member that verifies). A batch with a member the kernel does
+not verify (infeasible, degenerate, the step limit) goes to the general route with this kernel
+pass (`Handover`: `_dual.Solved` as its path), which hands those members to the torch path as it
+does its own, so every status flag, fallback and error is its own, without a second kernel pass.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -137,10 +139,11 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     qn, hn, bn = _f64(q, M, n), _f64(h, M, m), _f64(b, M, p)
     if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
         return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
-    z, lam, active, status, its, pres, dres, Qs, Rs, acts, kk = _dual.kernel_solve(
-        f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads)
+    outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads)
+    z, lam, active, status, its, pres, dres, Qs, Rs, acts, kk = outs
     if status.any() or not (pres.max() <= tol and dres.max() <= tol and math.isfinite(z.sum())):
-        return None  # a member not verified: the general route decides the whole call
+        # a member not verified: the general route takes the call with this kernel pass
+        return Handover((_dual.Solved, _dual.path_result(_dual.kernel_result(f, outs, dt, tol), threads)))
     st = _DualState()
     st.fac, st.threads = _dual.DualFactor(f, Qs, Rs, acts, kk, dt), threads
     t = torch.from_numpy
@@ -159,6 +162,13 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     info = QPInfo(torch.zeros(M, dtype=torch.long), t(its) + 1, c(pres), c(dres), st.lam[:, :m],
                   st.lam[:, m:], st.active, "dual-kernel", torch.zeros(M, dtype=torch.bool))
     return zt, info
+
+
+class Handover(NamedTuple):
+    """A call for the general route with the kernel pass already made: `chosen` is the (path,
+    structure) pair `layer._forward` uses instead of `paths.choose` (`_dual.Solved`)."""
+
+    chosen: tuple
 
 
 class _DualState:

@@ -30,11 +30,12 @@ class _State:
     __slots__ = ("d", "z", "lam", "nu", "active", "solved", "all_solved", "path", "state", "rest")
 
 
-def _forward(d: QPData, opts: SolverOptions, warm):
-    """One path for the batch (`paths.choose`), its unverified members through the general path."""
+def _forward(d: QPData, opts: SolverOptions, warm, chosen=None):
+    """One path for the batch (`paths.choose`, or `chosen`: a (path, structure) decided before),
+    its unverified members through the general path."""
     if d.q.dtype != torch.float64 and opts.tol < 1e-5:
         opts = opts.replace(tol=1e-5)
-    path, structure = choose(d, opts)
+    path, structure = chosen if chosen is not None else choose(d, opts)
     r = path.forward(d, structure, opts, warm)
     z, lam, nu, active, iters, status = r.z, r.lam, r.nu, r.active, r.iters, r.status
     res, rest, fallback, failed = r.residuals, None, None, True
@@ -80,8 +81,8 @@ def _adjoint(st: _State, gz):
 class _QPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, box, H, q, G, h, E, b):
-        d, opts, warm = box["args"]
-        z, info, st = _forward(d, opts, warm)
+        d, opts, warm, chosen = box["args"]
+        z, info, st = _forward(d, opts, warm, chosen)
         box["info"] = info
         ctx.st = st
         ctx.shapes = tuple(None if x is None else x.shape for x in (H, q, G, h, E, b))
@@ -221,38 +222,42 @@ def solve_qp(H, q, G=None, h=None, E=None, b=None, *, tol=None, max_iter=None, w
     if tol is not None or max_iter is not None:
         opts = opts.replace(**{k: v for k, v in (("tol", tol), ("max_iter", max_iter)) if v is not None})
     fast = _fast.solve(H, q, G, h, E, b, warm_start, opts, return_info)  # a shared-H bound batch
+    chosen = None
     if fast is None:  # a shared H, G, E batch with general rows
         fast = _fast_dual.solve(H, q, G, h, E, b, warm_start, opts, return_info)
+        if isinstance(fast, _fast_dual.Handover):  # its kernel pass, with members it did not verify
+            chosen, fast = fast.chosen, None
     if fast is not None:
         return fast
     k = opts.threads
     if k is not None and k > torch.get_num_threads() and isinstance(q, torch.Tensor) and q.is_cpu:
         # the torch ops of this call on `threads` threads too, forward and backward (`_scope`)
-        z, info = _scope.scoped(k, lambda *t: _route(*t, warm_start, opts, return_info), (H, q, G, h, E, b))
+        z, info = _scope.scoped(k, lambda *t: _route(*t, warm_start, opts, return_info, chosen),
+                                (H, q, G, h, E, b))
     else:
-        z, info = _route(H, q, G, h, E, b, warm_start, opts, return_info)
+        z, info = _route(H, q, G, h, E, b, warm_start, opts, return_info, chosen)
     return (z, info) if return_info else z
 
 
-def _route(H, q, G, h, E, b, warm_start, opts, return_info):
+def _route(H, q, G, h, E, b, warm_start, opts, return_info, chosen=None):
     """(z, info) of `solve_qp` past the fast entry: validation, then a path (info None unless
-    return_info)."""
+    return_info; `chosen`: the path and structure a fused entry already decided, and ran)."""
     d = validate(H, q, G, h, E, b, warm_start)
     if d.M == 0:
         return _empty(d, return_info)
     if d.G is None:
         warm_start = None
-    elim = EliminatedPath.detect(d, opts)
+    elim = EliminatedPath.detect(d, opts) if chosen is None else None
     if elim is not None:
         return EliminatedPath.forward(d, elim, opts, warm_start, return_info)
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
-        box = {"args": (d, opts, warm_start)}
+        box = {"args": (d, opts, warm_start, chosen)}
         z = _QPFunction.apply(box, *tensors)
         info = box["info"]
     else:
         with torch.no_grad():
-            z, info, _ = _forward(d, opts, warm_start)
+            z, info, _ = _forward(d, opts, warm_start, chosen)
     return z, info
 
 

@@ -13,7 +13,15 @@ from reference import batch_reference
 from test_dual import _exact_grad, _qp
 
 from e2eqp_cli.errors import NonFiniteError
-from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, _fast_dual, layer, solve_qp
+from e2eqp_cli.qp import (
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    SolverOptions,
+    _dual,
+    _fast_dual,
+    layer,
+    solve_qp,
+)
 
 f64 = torch.float64
 KERNEL = SolverOptions(kernel=True)
@@ -174,3 +182,32 @@ def test_no_state_is_kept_after_backward():
     del qx
     gc.collect()
     assert sum(1 for o in gc.get_objects() if isinstance(o, _fast_dual._DualState)) == before
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_batch_with_an_unverified_member_is_handed_over_with_one_kernel_pass(monkeypatch, threads):
+    H, q, G, h, E, b = _qp(6, seed=30)
+    G = torch.cat([G, -G[:1]])
+    h = torch.cat([h, torch.full((6, 1), 1e3, dtype=f64)], 1)
+    h[4, -1] = -h[4, 0] - 1.0  # member 4 infeasible
+    opts = KERNEL.replace(threads=threads)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(6), dtype=f64)
+    out = []
+    for call in (solve_qp, _general):
+        calls = []
+        real = _dual.kernel_solve
+        monkeypatch.setattr(_dual, "kernel_solve", lambda *a, real=real: calls.append(1) or real(*a))
+        qx, hx = q.clone().requires_grad_(), h.clone().requires_grad_()
+        z, info = call(H, qx, G, hx, E, b, return_info=True, options=opts)
+        (z * w).sum().backward()
+        monkeypatch.setattr(_dual, "kernel_solve", real)
+        assert len(calls) == 1  # the fused entry's pass is the general route's: not run twice
+        assert info.path == "dual-kernel" and int(info.status[4]) == PRIMAL_INFEASIBLE
+        assert bool(info.fallback[4]) and int(info.fallback.sum()) == 1
+        out.append([z.detach(), info.status, info.iterations, info.lam, info.active, qx.grad, hx.grad])
+    for a, c in zip(*out):
+        assert torch.equal(a, c)
+    ok = [0, 1, 2, 3, 5]
+    zr, _ = batch_reference(H, q[ok], G, h[ok], E, b[ok])
+    assert float((out[0][0][ok] - zr).abs().max()) <= 1e-9
+    assert float(out[0][5][4].abs().max()) == 0.0  # the infeasible member: a zero gradient
