@@ -64,15 +64,17 @@ class _Factor:
 
     def __init__(self, H, G, E, elim_cond: float = ELIM_COND):
         f64 = torch.float64
-        H64 = H.detach().to(f64)
+        # private copies (`copy=True`): the kernels verify against these, and a float64 caller's
+        # tensor changed in place must not change a factor memoized by its old values
+        H64 = H.detach().to(f64, copy=True)
         L, info = torch.linalg.cholesky_ex(H64)
         self.ok = int(info) == 0
         if not self.ok:
             return
         n = H.shape[0]
         Linv = torch.linalg.solve_triangular(L, torch.eye(n, dtype=f64), upper=False)
-        G64 = G.detach().to(f64) if G is not None else torch.zeros(0, n, dtype=f64)
-        E64 = E.detach().to(f64) if E is not None else torch.zeros(0, n, dtype=f64)
+        G64 = G.detach().to(f64, copy=True) if G is not None else torch.zeros(0, n, dtype=f64)
+        E64 = E.detach().to(f64, copy=True) if E is not None else torch.zeros(0, n, dtype=f64)
         m, p = G64.shape[0], E64.shape[0]
         T = Linv.T
         P, S = torch.zeros(n, 0, dtype=f64), torch.zeros(0, 0, dtype=f64)

@@ -68,20 +68,29 @@ def _same(copy, x) -> bool:
 
 
 class _Decision:
-    """`_decide` for the last values of (H, G, E) seen, reused while a call passes the same
-    values (a rollout); the copies are private, so an in-place change is always seen."""
+    """`_decide` for the last few values of (H, G, E) seen (most recent first), reused while calls
+    pass the same values (a rollout). More than one: a call the layer eliminates (declined here)
+    solves its reduced problem through `solve_qp` again, so a rollout alternates two (H, G, E);
+    one entry rebuilt the reduced problem's factor on every call. The copies are private, so an
+    in-place change is always seen; the list is replaced whole, never edited in place."""
+
+    SIZE = 4
 
     def __init__(self):
-        self.key, self.value = None, None
+        self.entries = ()  # ((H, G, E copies, eliminate), decision), most recent first
 
     def get(self, H, G, E, eliminate: bool):
         xs = tuple(None if x is None else x.detach() for x in (H, G, E))
-        k = self.key
-        if k is not None and k[3] == eliminate and all(_same(a, b) for a, b in zip(k[:3], xs)):
-            return self.value
-        self.value = _decide(*xs, eliminate)
-        self.key = tuple(None if x is None else x.clone() for x in xs) + (eliminate,)
-        return self.value
+        entries = self.entries
+        for i, (k, value) in enumerate(entries):
+            if k[3] == eliminate and all(_same(a, b) for a, b in zip(k[:3], xs)):
+                if i:
+                    self.entries = (entries[i],) + entries[:i] + entries[i + 1:]
+                return value
+        value = _decide(*xs, eliminate)
+        key = tuple(None if x is None else x.clone() for x in xs) + (eliminate,)
+        self.entries = ((key, value),) + entries[:self.SIZE - 1]
+        return value
 
 
 _DECISION = _Decision()

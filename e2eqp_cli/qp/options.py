@@ -37,8 +37,9 @@ class SolverOptions:
         warm_fista: on the torch bound path, a warm start seeds those steps (else it is tried
             as the first active set and FISTA runs from scratch when it fails).
         threads: threads the compiled kernels split the batch over (None: torch's thread count);
-            past the fast bound entry, a count above torch's also runs the call's torch ops (the
-            elimination of E, the map back, their backward) at that many threads, torch's own
+            past the fused entries (`_fast`, `_fast_dual`: compiled forward and adjoint, a few
+            torch ops at torch's count after them), a count above torch's also runs the call's
+            torch ops (the elimination of E, the map back, their backward) at that many threads, torch's own
             count restored after (`_scope`; torch keeps that count per Python thread, and a thread
             started during such a call starts at it).
     """

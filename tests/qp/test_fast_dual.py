@@ -211,3 +211,33 @@ def test_a_batch_with_an_unverified_member_is_handed_over_with_one_kernel_pass(m
     zr, _ = batch_reference(H, q[ok], G, h[ok], E, b[ok])
     assert float((out[0][0][ok] - zr).abs().max()) <= 1e-9
     assert float(out[0][5][4].abs().max()) == 0.0  # the infeasible member: a zero gradient
+
+
+def test_an_eliminated_call_and_its_reduced_solve_keep_their_factors(monkeypatch):
+    # the layer eliminates E through the variables G leaves untouched and solves the reduced QP
+    # through solve_qp again: the outer decision (decline) must not evict the inner factor
+    H, q, G, h, E, b = _qp(5, n=6, m=9, p=2, seed=31)
+    G = G.clone()
+    G[:, :2] = 0.0
+    zf = b @ torch.linalg.pinv(E).T  # E zf = b: h from a point that satisfies the equalities
+    h = zf @ G.T + torch.rand(h.shape, generator=torch.Generator().manual_seed(3), dtype=f64) * (h > h.median())
+    builds = []
+    real = _dual._Factor.__init__
+    monkeypatch.setattr(_dual._Factor, "__init__", lambda self, *a, **k: builds.append(1) or real(self, *a, **k))
+    for _ in range(5):
+        z, info = solve_qp(H, q, G, h, E, b, return_info=True, options=KERNEL)
+    assert info.path == "eliminated/dual-kernel" and len(builds) == 1
+    zr, _ = batch_reference(H, q, G, h, E, b)
+    assert float((z - zr).abs().max()) <= 1e-9
+
+
+def test_a_factor_does_not_alias_the_callers_matrices():
+    # the factor memoized by the values of A must not see A's later in-place changes: the next call
+    # with an equal-valued B verifies against B's values (every member solved by the kernel)
+    H, q, G, h, E, b = _qp(6, seed=32)
+    A, B = H.clone(), H.clone()
+    z0, i0 = solve_qp(A, q, G, h, E, b, return_info=True, options=KERNEL)
+    A.mul_(100.0)
+    z1, i1 = solve_qp(B, q, G, h, E, b, return_info=True, options=KERNEL)
+    assert not bool(i1.fallback.any()) and torch.equal(i1.iterations, i0.iterations)
+    assert torch.equal(z1, z0)
