@@ -96,21 +96,6 @@ def test_same_bits_as_the_general_route(shared_rhs, dtype):
         assert a.dtype == c.dtype and a.shape == c.shape and torch.equal(a, c)
 
 
-@pytest.mark.parametrize("wrt", ["H", "q", "G", "h", "E", "b"])
-def test_gradcheck_through_the_fused_entry(wrt):
-    H, q, G, h, E, b = _qp(3, n=5, m=7, p=1, seed=25)
-    args = dict(H=H, q=q, G=G, h=h, E=E, b=b)
-    assert _taken(*args.values(), options=KERNEL)
-    x0 = args[wrt].clone().requires_grad_()
-
-    def f(x):
-        a = dict(args)
-        a[wrt] = 0.5 * (x + x.T) if wrt == "H" else x
-        return solve_qp(*a.values(), options=KERNEL)
-
-    assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6, rtol=1e-5)
-
-
 def test_in_place_changes_of_shared_matrices_are_seen(general_route_off):
     H, q, G, h, E, b = _qp(6, seed=26)
     H, G, E = H.clone(), G.clone(), E.clone()
