@@ -250,7 +250,7 @@ class DualKernelPath:
 
     @staticmethod
     def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
-        return path_result(dual_forward(d, f, warm, opts.tol, _steps(d, opts), opts.thread_count()),
+        return path_result(dual_forward(d, f, warm, opts.tol, step_limit(d.m, d.p, opts), opts.thread_count()),
                            opts.thread_count())
 
     @staticmethod
@@ -277,10 +277,11 @@ class Solved:
         return res
 
 
-def _steps(d: QPData, opts) -> int:
+def step_limit(m: int, p: int, opts) -> int:
     """Add and drop steps of the compiled dual active-set method before a member is handed to
-    the torch path (default: each row may enter about three times)."""
-    return opts.kernel_steps if opts.kernel_steps is not None else 3 * (d.m + d.p) + 20
+    the torch path, for m inequality and p equality rows (default: each row may enter about
+    three times)."""
+    return opts.kernel_steps if opts.kernel_steps is not None else 3 * (m + p) + 20
 
 
 def _smoke() -> bool:

@@ -109,16 +109,6 @@ def _rows(A, rhs, M, n, dt):
     return r if rhs.shape == (M, r) or rhs.shape == (r,) else None
 
 
-def _f64(x, M, k):
-    """(M, k) float64 contiguous numpy of a per-member (M, k) or shared (k,) tensor, or zeros."""
-    if x is None:
-        return np.zeros((M, 0))
-    x = x.detach()
-    if x.dtype != torch.float64:
-        x = x.to(torch.float64)
-    return np.ascontiguousarray((x.expand(M, k) if x.dim() == 1 else x).numpy())
-
-
 def solve(H, q, G, h, E, b, warm, opts, return_info):
     """z (or (z, info)) of `solve_qp` through the fused dual entry, or None when it does not apply."""
     T = torch.Tensor
@@ -142,10 +132,10 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     if f is None:
         return None
     tol = opts.tol if dt == torch.float64 or opts.tol >= 1e-5 else 1e-5  # as `layer._forward`
-    steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * (m + p) + 20  # `_dual._steps`
+    steps = _dual.step_limit(m, p, opts)
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m else None
     threads = opts.thread_count()
-    qn, hn, bn = _f64(q, M, n), _f64(h, M, m), _f64(b, M, p)
+    qn, hn, bn = _dual._np64(q, M, n), _dual._np64(h, M, m), _dual._np64(b, M, p)
     if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
         return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
     outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads)

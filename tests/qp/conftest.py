@@ -6,6 +6,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+from routes import no_route  # noqa: E402
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
@@ -15,3 +17,11 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture
+def general_route_off(monkeypatch):
+    """Make the general route raise: a call that succeeds went through a fused entry."""
+    from e2eqp_cli.qp import layer
+
+    monkeypatch.setattr(layer, "validate", no_route)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 from reference import batch_reference, exact_reference
+from routes import no_route
 
 import e2eqp_cli.qp._dual as _dual
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, layer, solve_qp
@@ -32,10 +33,6 @@ def _spy(monkeypatch):
     real = _dual.kernel_solve  # the kernel call of the fused entry and of the general route
     monkeypatch.setattr(_dual, "kernel_solve", lambda *a: calls.append(a[1].shape[0]) or real(*a))
     return calls
-
-
-def _no_route(*a, **k):
-    raise AssertionError("the general route was taken")
 
 
 def _exact_grad(H, q, G, h, E, b, w):
@@ -87,7 +84,7 @@ def test_gradcheck(monkeypatch, wrt):
     H, q, G, h, E, b = _qp(3, n=5, m=7, p=1, seed=5)
     args = dict(H=H, q=q, G=G, h=h, E=E, b=b)
     with monkeypatch.context() as mp:  # the unperturbed call takes the fused entry (`_fast_dual`)
-        mp.setattr(layer, "validate", _no_route)
+        mp.setattr(layer, "validate", no_route)
         solve_qp(*args.values(), options=KERNEL)
     x0 = args[wrt].clone().requires_grad_()
 

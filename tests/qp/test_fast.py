@@ -8,6 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 from reference import batch_reference
+from routes import no_route, without
 
 from e2eqp_cli.errors import NonFiniteError, ShapeError
 from e2eqp_cli.qp import PRIMAL_INFEASIBLE, SOLVED, SolverOptions, _fast, layer, solve_qp
@@ -29,24 +30,9 @@ def _box_qp(M, n, seed, dt=f64, scale=3.0):
     return tuple(x.to(dt) for x in (H, q, G, h))
 
 
-def _boom(*a, **k):
-    raise AssertionError("the general route was taken")
-
-
-@pytest.fixture
-def general_route_off(monkeypatch):
-    """Make the general route raise: a call that succeeds went through the fast entry."""
-    monkeypatch.setattr(layer, "validate", _boom)
-
-
 def _general(*args, **kw):
     """The same call through the general route (the fast entry declines)."""
-    orig = _fast.solve
-    _fast.solve = lambda *a, **k: None
-    try:
-        return solve_qp(*args, **kw)
-    finally:
-        _fast.solve = orig
+    return without(_fast, *args, **kw)
 
 
 def test_fast_entry_is_exact_and_matches_finite_differences(general_route_off):
@@ -74,7 +60,7 @@ def test_fast_entry_is_exact_and_matches_finite_differences(general_route_off):
 def test_fast_entry_gradcheck_in_H_q_G_h(monkeypatch):
     H, q, G, h = _box_qp(3, 5, 2, scale=2.0)
     with monkeypatch.context() as mp:  # the unperturbed call takes the fast entry
-        mp.setattr(layer, "validate", _boom)
+        mp.setattr(layer, "validate", no_route)
         _, info = solve_qp(H, q, G, h, return_info=True)
     assert bool(info.active.any()) and bool((~info.active).any())
     # (gradcheck's perturbations of G's zero entries leave the bound structure: those calls take
@@ -216,7 +202,7 @@ def test_diagonal_H_takes_the_compiled_clamp_exactly(general_route_off):
 def test_diagonal_H_gradcheck_and_the_general_route_agree(monkeypatch):
     H, q, G, h = _diag_qp(4, 5, 11)
     with monkeypatch.context() as mp:
-        mp.setattr(layer, "validate", _boom)
+        mp.setattr(layer, "validate", no_route)
         assert solve_qp(H, q, G, h, return_info=True)[1].path == "separable"
     ins = tuple(x.clone().requires_grad_() for x in (q, h))
     assert torch.autograd.gradcheck(lambda q_, h_: solve_qp(H, q_, G, h_), ins, eps=1e-6, atol=1e-8)

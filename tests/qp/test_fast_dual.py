@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from reference import batch_reference
+from routes import taken, without
 from test_dual import _exact_grad, _qp
 
 from e2eqp_cli.errors import NonFiniteError
@@ -19,7 +20,6 @@ from e2eqp_cli.qp import (
     SolverOptions,
     _dual,
     _fast_dual,
-    layer,
     solve_qp,
 )
 
@@ -27,37 +27,9 @@ f64 = torch.float64
 KERNEL = SolverOptions(kernel=True)
 
 
-def _boom(*a, **k):
-    raise AssertionError("the general route was taken")
-
-
-@pytest.fixture
-def general_route_off(monkeypatch):
-    """Make the general route raise: a call that succeeds went through a fused entry."""
-    monkeypatch.setattr(layer, "validate", _boom)
-
-
-def _taken(*args, **kw) -> bool:
-    """Whether the fused entry takes this call (the general route raises inside)."""
-    orig = layer.validate
-    layer.validate = _boom
-    try:
-        solve_qp(*args, **kw)
-        return True
-    except AssertionError:
-        return False
-    finally:
-        layer.validate = orig
-
-
 def _general(*args, **kw):
     """The same call through the general route (the fused entry declines)."""
-    orig = _fast_dual.solve
-    _fast_dual.solve = lambda *a, **k: None
-    try:
-        return solve_qp(*args, **kw)
-    finally:
-        _fast_dual.solve = orig
+    return without(_fast_dual, *args, **kw)
 
 
 def test_fused_entry_takes_the_call_and_is_exact(general_route_off):
@@ -83,7 +55,7 @@ def test_same_bits_as_the_general_route(shared_rhs, dtype):
     if shared_rhs:  # one h and b for the whole batch: their gradients are sums over it
         h, b = h[0], b[0]
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(3), dtype=f64).to(dtype)
-    assert _taken(H, q, G, h, E, b, options=KERNEL)
+    assert taken(H, q, G, h, E, b, options=KERNEL)
     out = []
     for call in (solve_qp, _general):
         args = [x.clone().requires_grad_() for x in (H, q, G, h, E, b)]
@@ -123,38 +95,38 @@ def test_warm_start_and_two_threads_through_the_fused_entry(general_route_off):
 
 def test_declines_where_the_general_route_decides():
     H, q, G, h, E, b = _qp(5, seed=28)
-    assert _taken(H, q, G, h, E, b, options=KERNEL)
+    assert taken(H, q, G, h, E, b, options=KERNEL)
     # NaN or inf in a right-hand side: the general route's error, naming it
     hn = h.clone()
     hn[2, 3] = float("inf")
-    assert not _taken(H, q, G, hn, E, b, options=KERNEL)
+    assert not taken(H, q, G, hn, E, b, options=KERNEL)
     with pytest.raises(NonFiniteError, match=r"h: contains NaN or inf"):
         solve_qp(H, q, G, hn, E, b, options=KERNEL)
     # an infeasible member: handed over whole, flagged by the general route
     Gi = torch.cat([G, -G[:1]])
     hi = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)
     hi[3, -1] = -hi[3, 0] - 1.0
-    assert not _taken(H, q, Gi, hi, E, b, options=KERNEL)
+    assert not taken(H, q, Gi, hi, E, b, options=KERNEL)
     _, info = solve_qp(H, q, Gi, hi, E, b, return_info=True, options=KERNEL)
     assert int(info.status[3]) == PRIMAL_INFEASIBLE and bool(info.fallback[3])
     # an ill-conditioned H with equalities: `_refine` polishes it on the general route
     ev, V = torch.linalg.eigh(H)
     Hc = V @ torch.diag(torch.logspace(-3, 3, H.shape[0], dtype=f64)) @ V.T
     Hc = 0.5 * (Hc + Hc.T)
-    assert not _taken(Hc, q, G, h, E, b, options=KERNEL)
-    assert _taken(Hc, q, G, h, None, None, options=KERNEL)  # without equalities no refinement
+    assert not taken(Hc, q, G, h, E, b, options=KERNEL)
+    assert taken(Hc, q, G, h, None, None, options=KERNEL)  # without equalities no refinement
     # an E the layer eliminates through variables no inequality touches
     Gz = G.clone()
     Gz[:, 0] = 0.0
     Ez = torch.zeros(1, G.shape[1], dtype=f64)
     Ez[0, 0] = 1.0
-    assert not _taken(H, q, Gz, h, Ez, b[:, :1], options=KERNEL)
+    assert not taken(H, q, Gz, h, Ez, b[:, :1], options=KERNEL)
     assert solve_qp(H, q, Gz, h, Ez, b[:, :1], return_info=True, options=KERNEL)[1].path.startswith("eliminated/")
     # bound-only G without E is a bound path's; kernels off is the torch path's
     n = H.shape[0]
     Gb = torch.cat([torch.eye(n, dtype=f64), -torch.eye(n, dtype=f64)])
     assert not _fast_dual.solve(H, q, Gb, torch.ones(2 * n, dtype=f64), None, None, None, KERNEL, False)
-    assert not _taken(H, q, G, h, E, b, options=SolverOptions(kernel=False))
+    assert not taken(H, q, G, h, E, b, options=SolverOptions(kernel=False))
 
 
 def test_no_state_is_kept_after_backward():
