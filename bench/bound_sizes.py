@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -89,17 +88,13 @@ def main():
             zs, errs = {}, None
             for rep in range(args.reps + 1):
                 for lbl, f in peers.items():
-                    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
-                    t = time.perf_counter()
-                    z = f(qq, hh, None)
-                    (z * w).sum().backward()
-                    el = time.perf_counter() - t
+                    el, _, z, (qq, hh, _) = qp_peers._call(f, q, h, None, w, backward=True)
                     if rep:
                         times[lbl].append(el)
                     else:
-                        zs[lbl] = z.detach()
+                        zs[lbl] = z
                         if lbl == "e2eqp":
-                            errs = (qp_peers._rel(z[:4].detach(), zr),
+                            errs = (qp_peers._rel(z[:4], zr),
                                     max(qp_peers._rel(qq.grad[:4], gqr), qp_peers._rel(hh.grad[:4], ghr)))
             _, info = solve_qp(H, q, G, h, return_info=True, options=SolverOptions(threads=args.threads))
             fb = 0 if info.fallback is None else int(info.fallback.sum())

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -83,18 +82,13 @@ def main():
             errs = (float("nan"), float("nan"))
             for rep in range(args.reps + 1):
                 for lbl, f in peers.items():
-                    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
-                    bb = None if b is None else b.clone().requires_grad_()
-                    t = time.perf_counter()
-                    z = f(qq, hh, bb)
-                    (z * w).sum().backward()
-                    el = time.perf_counter() - t
+                    el, _, z, (qq, hh, bb) = qp_peers._call(f, q, h, b, w, backward=True)
                     if rep:
                         times[lbl].append(el)
                     elif lbl == "e2eqp" and zr is not None:
                         g = [qq.grad[:4], hh.grad[:4]] + ([bb.grad[:4]] if bb is not None else [])
                         gr = [gqr, ghr] + ([gbr] if bb is not None else [])
-                        errs = (qp_peers._rel(z[:4].detach(), zr), max(qp_peers._rel(a, c) for a, c in zip(g, gr)))
+                        errs = (qp_peers._rel(z[:4], zr), max(qp_peers._rel(a, c) for a, c in zip(g, gr)))
             _, info = solve_qp(H, q, G, h, E, b, return_info=True)
             fb = 0 if info.fallback is None else int(info.fallback.sum())
             te = statistics.median(times["e2eqp"])

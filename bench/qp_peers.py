@@ -46,6 +46,7 @@ PROBE_PEERS = SLOW_PEERS + ("qpax", "qpax-f32")
 
 
 def set_threads(n: int):
+    RUN["threads"] = n  # `_call` restores torch's count to it after each call
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(n)
     os.environ["RAYON_NUM_THREADS"] = str(n)
     # idle OpenMP workers sleep instead of spinning: with spinning workers, qpax's XLA program
@@ -62,7 +63,10 @@ def _rel(a, b):
 
 
 def _call(f, q, h, b, w, backward):
-    """One timed call: (wall s, cpu s, z, leaves)."""
+    """One timed call: (wall s, cpu s, z, leaves). The time includes freeing the call's graph
+    (a peer's saved state: proxsuite keeps one QP object per member), as a training loop pays it. The
+    size sweeps used to free it when the next solver's answer was assigned, inside that solver's timer:
+    proxsuite's teardown, 6–10 ms at B = 1024, was e2eqp's in `dual_sizes` (round 8)."""
     import torch
 
     if backward:
@@ -79,13 +83,15 @@ def _call(f, q, h, b, w, backward):
     else:
         with torch.no_grad():
             z = f(q, h, b)
+    zd = z.detach()
+    del z  # frees the graph here, in this call's time
     el, cpu = time.perf_counter() - t, time.process_time() - c
     if dog is not None:
         dog.cancel()
     torch.set_num_threads(RUN["threads"])  # a peer may leave the process's thread count changed
     if RUN["verbose"]:
         print(f"    {RUN['label']}: {'fwd+bwd' if backward else 'fwd'} {el:.3f} s", file=sys.stderr, flush=True)
-    return el, cpu, z.detach(), (q, h, b)
+    return el, cpu, zd, (q, h, b)
 
 
 def _probe(ctor, data, dtype, w, guard_s):
