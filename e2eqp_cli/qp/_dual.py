@@ -15,6 +15,10 @@ answer is rounded to float32, so its accuracy is the float32 rounding of a float
 gradients to a few float32 ulps); a float32 kernel lost too many members to verification.
 
 The backward pass reuses each member's final QR factors: no refactorization.
+
+With at most r = n − p inequality rows of full rank and no kept equality rows, the dual is a
+bound QP in λ ≥ 0 with the shared Hessian C Cᵀ: `_dual_bound` solves it with the bound kernel
+first, and its batch takes the Goldfarb–Idnani kernel only when a member is not verified.
 """
 
 from __future__ import annotations
@@ -26,8 +30,8 @@ import torch
 
 from e2eqp_cli.qp import _dual_adjoint as KA
 from e2eqp_cli.qp import _dual_batch as KB
+from e2eqp_cli.qp import _dual_bound, _kernel
 from e2eqp_cli.qp import _dual_kernel as K
-from e2eqp_cli.qp import _kernel
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint, PathResult
 from e2eqp_cli.qp._threads import run
@@ -97,6 +101,7 @@ class _Factor:
         self.n, self.r, self.m, self.p = n, T.shape[1], m, p
         self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T), c(Ct @ Ct[:m].T))
         self.cn = np.maximum(np.linalg.norm(self.tuple[7], axis=1), 1e-300) if Ct.shape[0] else np.ones(0)
+        self.db = _dual_bound.Dual(self.tuple, m, self.r, self.pk)  # m ≤ r: the dual is a bound QP
 
 
 class _Cache:
@@ -141,10 +146,11 @@ def _np64(x, M, k):
 
 
 class DualFactor:
-    """Per-member QR factors of the final active sets (from the kernel), for the backward pass."""
+    """Per-member factors of the final active sets (from the kernel), for the backward pass: the QR
+    factors (Qs, Rs, acts, kk) of the Goldfarb–Idnani kernel, or the dual's (`_dual_bound.Factors`)."""
 
-    def __init__(self, f: _Factor, Qs, Rs, acts, kk, dtype):
-        self.f, self.Qs, self.Rs, self.acts, self.kk, self.dtype = f, Qs, Rs, acts, kk, dtype
+    def __init__(self, f: _Factor, factors, dtype):
+        self.f, self.factors, self.dtype = f, factors, dtype
 
     def adjoint(self, gz, active, threads=1):
         """[u; v] = K_A⁻¹[gz; 0] with A the final set plus the rows of `active` (M, m) not in it
@@ -152,11 +158,15 @@ class DualFactor:
         M, n = gz.shape
         f = self.f
         g = _np64(gz, M, n)
-        u = np.empty((M, n))
-        v = np.empty((M, f.m + f.p))
         extra = np.ascontiguousarray(active.numpy()) if f.m else np.zeros((M, 0), dtype=np.bool_)
-        args = (f.tuple, f.cn, f.m, f.pe, self.Qs, self.Rs, self.acts, self.kk, extra, g, u, v, _EPS)
-        run(KA.adjoint, KA.adjoint_parallel, args, threads, M)
+        if isinstance(self.factors, _dual_bound.Factors):
+            u, v = _dual_bound.adjoint(self.factors, f.tuple, f.m, f.pe, g, extra, threads)
+        else:
+            u = np.empty((M, n))
+            v = np.empty((M, f.m + f.p))
+            Qs, Rs, acts, kk = self.factors
+            run(KA.adjoint, KA.adjoint_parallel, (f.tuple, f.cn, f.m, f.pe, Qs, Rs, acts, kk, extra, g, u, v, _EPS),
+                threads, M)
         return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
 
 
@@ -183,17 +193,27 @@ def factor_for(d: QPData):
     return f if f.ok else None
 
 
-def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
+def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
+                 pdas_iter: int = 10) -> DualResult:
     """Every member through the compiled dual method from the factor `f` (see `factor_for`)."""
-    return _run(d, f, warm, tol, max_steps, threads)
+    return _run(d, f, warm, tol, max_steps, threads, pdas_iter)
 
 
-def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32: bool, threads: int = 1):
+def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32: bool, threads: int = 1,
+                 pdas_iter: int = 10):
     """The compiled dual method over a batch of float64 (M, ·) numpy arrays q, h, b (warm: an (M, m)
     bool numpy array or None), in place into fresh buffers: (z, λν, active, status, steps, pres,
-    dres, Qs, Rs, acts, kk), all numpy. The one kernel call of both `_run` and the fused entry."""
+    dres, factors), all numpy (factors: what `DualFactor` takes). The one kernel call of both `_run`
+    and the fused entry. A factor whose dual is a bound QP (`_dual_bound`) solves that first, with
+    the bound kernel (pdas_iter PDAS iterations, then at most max_steps set solves); a batch it
+    does not verify whole takes the Goldfarb–Idnani kernel."""
     M, n = q.shape
     m, r = f.m, f.r
+    if f.db.ok and _dual_bound.ENABLED:
+        outs = _dual_bound.solve(f.db, f.tuple, m, f.pe, q, h, b, warm, tol, max_steps, pdas_iter, round32,
+                                 threads)
+        if outs is not None:
+            return outs
     use_warm = warm is not None and m > 0
     wn = warm if use_warm else np.zeros((1, 1), dtype=np.bool_)
     Qs, Rs = np.empty((M, r, r)), np.empty((M, r, r))
@@ -205,26 +225,27 @@ def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32:
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
     run(KB.solve, KB.solve_parallel, args, threads, M)
-    return z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk
+    return z, lam, active, status, steps, pres, dres, (Qs, Rs, acts, kk)
 
 
-def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1) -> DualResult:
+def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
+         pdas_iter: int = 10) -> DualResult:
     M, n, m, p = d.M, d.n, d.m, d.p
     q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m > 0 else None
-    outs = kernel_solve(f, q, h, b, wn, tol, max_steps, d.q.dtype == torch.float32, threads)
+    outs = kernel_solve(f, q, h, b, wn, tol, max_steps, d.q.dtype == torch.float32, threads, pdas_iter)
     return kernel_result(f, outs, d.q.dtype, tol)
 
 
 def kernel_result(f: _Factor, outs, dt, tol: float) -> DualResult:
     """The DualResult of `kernel_solve`'s arrays (answers in the batch's dtype)."""
-    z, lam, active, status, steps, pres, dres, Qs, Rs, acts, kk = outs
+    z, lam, active, status, steps, pres, dres, factors = outs
     m = f.m
     zt, lt = torch.from_numpy(z).to(dt), torch.from_numpy(lam).to(dt)
     st = torch.from_numpy(status)
     pr, dr = torch.from_numpy(pres).to(dt), torch.from_numpy(dres).to(dt)
     ok = (st == K.OK) & (pr <= tol) & (dr <= tol) & torch.isfinite(zt).all(-1)
-    fac = DualFactor(f, Qs, Rs, acts, kk, dt)
+    fac = DualFactor(f, factors, dt)
     # iterations as the other paths count them: the solve on the first set, then one per step
     return DualResult(zt, lt[:, :m], lt[:, m:], torch.from_numpy(active), torch.from_numpy(steps) + 1,
                       ok, st, fac, (pr, dr))
@@ -250,8 +271,8 @@ class DualKernelPath:
 
     @staticmethod
     def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
-        return path_result(dual_forward(d, f, warm, opts.tol, step_limit(d.m, d.p, opts), opts.thread_count()),
-                           opts.thread_count())
+        return path_result(dual_forward(d, f, warm, opts.tol, step_limit(d.m, d.p, opts), opts.thread_count(),
+                                        opts.kernel_pdas_iter), opts.thread_count())
 
     @staticmethod
     def adjoint(st: DualState, gz, active, lam) -> Adjoint:

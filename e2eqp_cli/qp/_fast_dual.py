@@ -138,13 +138,13 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     qn, hn, bn = _dual._np64(q, M, n), _dual._np64(h, M, m), _dual._np64(b, M, p)
     if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
         return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
-    outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads)
-    z, lam, active, status, its, pres, dres, Qs, Rs, acts, kk = outs
+    outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads, opts.kernel_pdas_iter)
+    z, lam, active, status, its, pres, dres, factors = outs
     if status.any() or not (pres.max() <= tol and dres.max() <= tol and math.isfinite(z.sum())):
         # a member not verified: the general route takes the call with this kernel pass
         return Handover((_dual.Solved, _dual.path_result(_dual.kernel_result(f, outs, dt, tol), threads)))
     st = _DualState()
-    st.fac, st.threads = _dual.DualFactor(f, Qs, Rs, acts, kk, dt), threads
+    st.fac, st.threads = _dual.DualFactor(f, factors, dt), threads
     t = torch.from_numpy
     st.z, st.lam = t(z), t(lam)
     if dt != torch.float64:
