@@ -101,7 +101,7 @@ class _Factor:
         self.n, self.r, self.m, self.p = n, T.shape[1], m, p
         self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T), c(Ct @ Ct[:m].T))
         self.cn = np.maximum(np.linalg.norm(self.tuple[7], axis=1), 1e-300) if Ct.shape[0] else np.ones(0)
-        self.db = _dual_bound.Dual(self.tuple, m, self.r, self.pk)  # m ≤ r: the dual is a bound QP
+        self.db = _dual_bound.Dual(self.tuple, self.cn, m, self.r, self.pk)  # m ≤ r: the dual is a bound QP
 
 
 class _Cache:

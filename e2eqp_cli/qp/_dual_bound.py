@@ -9,8 +9,10 @@ With at most r = n − p rows of full rank, D is positive definite, and the dual
 QP with a batch-shared Hessian: the compiled bound kernel (`_fast_batch`: PDAS, then its monotone
 primal active-set method) solves it per member with factors of size ≤ m/2 instead of the
 Goldfarb–Idnani QR updates of size r (`_dual_kernel`). Measured at (n, m) = (100, 60), M = 1024:
-forward 31 ms against 163 ms. D is used when cond(D) ≤ `COND` (its rounding, cond(D)·eps, stays
-below the verification tolerance).
+forward 31 ms against 163 ms. The rows are scaled to unit norm first (λ = S λ̃, S = diag(1/‖c_a‖):
+the bound QP in λ̃ has the Hessian S D S, whose condition depends on the angles between rows, not
+their scales), and it is used when cond(S D S) ≤ `COND` (its rounding, cond·eps, stays below the
+verification tolerance).
 
 Every member is then verified as the Goldfarb–Idnani members are (`_dual_batch._residuals`, the
 relative KKT residuals of (z, λ, ν) in the original coordinates; weakly active rows from the
@@ -19,7 +21,8 @@ whole (`_dual.kernel_solve`), which decides its statuses as before.
 
 Backward: the bound adjoint of the dual (`_bound_batch.adjoint`) with the dual's held set the rows
 outside the primal set A (A: the dual's free rows and the weakly active rows, the layer's
-convention of holding those at equality): u_λ = 0 off A, D_AA u_λ,A = −C_A Tᵀg; then
+convention of holding those at equality): u_λ = 0 off A, D_AA u_λ,A = −C_A Tᵀg (through the scaled
+dual: u_λ = S ũ_λ); then
 v_A = −u_λ,A, u = T(Tᵀg + Cᵀu_λ) and, for eliminated equalities, v_E = Pᵀ(g − G_Aᵀ v_A): the
 solution of the KKT system on A that `_dual_adjoint` solves with the QR factors.
 """
@@ -40,13 +43,15 @@ _NOISE = 100 * float(np.finfo(np.float64).eps)  # the bound kernel's margins, as
 
 
 class Dual:
-    """D = C Cᵀ and D⁻¹ of a `_dual._Factor` whose dual is a bound QP (`ok`), for every call."""
+    """S D S = S C Cᵀ S and its inverse of a `_dual._Factor` whose dual is a bound QP (`ok`), for
+    every call; s = diag(S), the inverse row norms of C."""
 
-    def __init__(self, tup, m: int, r: int, pk: int):
+    def __init__(self, tup, cn, m: int, r: int, pk: int):
         self.ok = False
         if pk or m == 0 or m > r or not (_kernel.HAVE_NUMBA and _bounds_kernel.ready(np.float64)):
             return
-        Mc = tup[9]  # Ct Ct[:m]ᵀ: with no kept equality rows, D itself
+        self.s = np.ascontiguousarray(1.0 / cn[:m])
+        Mc = tup[9] * self.s[:, None] * self.s[None, :]  # Ct Ct[:m]ᵀ: with no kept equality rows, D
         D = np.ascontiguousarray(0.5 * (Mc + Mc.T))
         ev = np.linalg.eigvalsh(D)
         if not (ev[0] > 0 and ev[-1] <= COND * ev[0]):
@@ -70,7 +75,7 @@ def solve(db: Dual, tup, m, pe, q, h, b, warm, tol, max_steps, pdas_iter, round3
     M, n = q.shape
     r = tup[3].shape[1]
     c, w0 = np.empty((M, m)), np.empty((M, r))
-    run(_pre, _pre_parallel, (tup, m, pe, q, h, b, c, w0), threads, M)
+    run(_pre, _pre_parallel, (tup, m, pe, q, h, b, db.s, c, w0), threads, M)
     k = max(m // 2, 1)  # the bound kernel's factors are at most ⌊m/2⌋ square
     lam, mu, act_d = np.empty((M, m)), np.empty((M, m)), np.empty((M, m), np.bool_)
     held, useA, kk = np.empty((M, m), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64)
@@ -86,7 +91,7 @@ def solve(db: Dual, tup, m, pe, q, h, b, warm, tol, max_steps, pdas_iter, round3
     p = b.shape[1]
     z, lo, active = np.empty((M, n)), np.empty((M, m + p)), np.empty((M, m), np.bool_)
     pres, dres = np.empty(M), np.empty(M)
-    run(_post, _post_parallel, (tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo, active, pres, dres),
+    run(_post, _post_parallel, (tup, m, pe, q, h, b, db.s, w0, lam, held, tol, round32, z, lo, active, pres, dres),
         threads, M)
     if not (pres.max() <= tol and dres.max() <= tol and np.isfinite(z).all()):
         return None
@@ -100,14 +105,14 @@ def adjoint(fs: Factors, tup, m, pe, g, active, threads):
     r = tup[3].shape[1]
     db = fs.db
     gw, gl = np.empty((M, r)), np.empty((M, m))
-    run(_adj_pre, _adj_pre_parallel, (tup, m, g, gw, gl), threads, M)
+    run(_adj_pre, _adj_pre_parallel, (tup, m, g, db.s, gw, gl), threads, M)
     ul, vl, ok = np.empty((M, m)), np.empty((M, m)), np.empty(M, np.bool_)
     held_d = np.ascontiguousarray(~active)  # the dual's held rows: those outside the primal set
     run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
         (db.D, db.Dinv, fs.held, fs.useA, fs.kk, fs.idx, fs.L, held_d, fs.mu, db.col, db.coef, gl, ul, vl, ok),
         threads, M)
     u, v = np.empty((M, n)), np.empty((M, m + pe))
-    run(_adj_post, _adj_post_parallel, (tup, m, pe, g, gw, ul, u, v), threads, M)
+    run(_adj_post, _adj_post_parallel, (tup, m, pe, g, gw, db.s, ul, u, v), threads, M)
     u[~ok], v[~ok] = np.nan, np.nan  # a failed factor: the member contributes zero (the caller's rule)
     return u, v
 
@@ -115,8 +120,8 @@ def adjoint(fs: Factors, tup, m, pe, g, active, threads):
 # ----------------------------------------------------------------------------- per member (numba)
 
 @_kernel._njit
-def _pre_members(tup, m, pe, q, h, b, c, w0, lo, hi):
-    """w₀ = −Tᵀq and c = h − (GP)b − C w₀ of members lo..hi."""
+def _pre_members(tup, m, pe, q, h, b, s, c, w0, lo, hi):
+    """w₀ = −Tᵀq and the scaled c = S(h − (GP)b − C w₀) of members lo..hi."""
     T, GP, Ct = tup[3], tup[5], tup[7]
     n, r = T.shape
     for mi in range(lo, hi):
@@ -133,27 +138,27 @@ def _pre_members(tup, m, pe, q, h, b, c, w0, lo, hi):
                 v -= GP[a, j] * b[mi, j]
             for j in range(r):
                 v -= Ct[a, j] * wm[j]
-            c[mi, a] = v
+            c[mi, a] = v * s[a]
 
 
 @_njit
-def _pre(tup, m, pe, q, h, b, c, w0):
-    _pre_members(tup, m, pe, q, h, b, c, w0, 0, q.shape[0])
+def _pre(tup, m, pe, q, h, b, s, c, w0):
+    _pre_members(tup, m, pe, q, h, b, s, c, w0, 0, q.shape[0])
 
 
 @_pjit
-def _pre_parallel(tup, m, pe, q, h, b, c, w0, threads, k):
+def _pre_parallel(tup, m, pe, q, h, b, s, c, w0, threads, k):
     counter = np.zeros(1, np.int64)
     for _ in prange(threads):
         i = claim(counter)
         while i < k:
             lo, hi = piece(i, q.shape[0], k)
-            _pre_members(tup, m, pe, q, h, b, c, w0, lo, hi)
+            _pre_members(tup, m, pe, q, h, b, s, c, w0, lo, hi)
             i = claim(counter)
 
 
 @_kernel._njit  # the member loop without reference counting: the scratch comes from `_post_range`
-def _post_members(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres,
+def _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres,
                   lo, hi, y, lk, act, nu, Hz, rd, sg):
     Cc = tup[8]
     r = Cc.shape[0]
@@ -162,7 +167,7 @@ def _post_members(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, acti
         k = 0
         for a in range(m):  # the set: the dual's free rows
             if not held[mi, a]:
-                act[k], lk[k] = a, lm[a]
+                act[k], lk[k] = a, lm[a] * s[a]  # λ = S λ̃
                 k += 1
         for j in range(r):  # w = w₀ − Cᵀλ
             v = w0[mi, j]
@@ -178,33 +183,33 @@ def _post_members(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, acti
 
 
 @_njit
-def _post_range(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi):
+def _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi):
     n, r = tup[3].shape
     big = max(m, 1)
-    _post_members(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi,
+    _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi,
                   np.empty(max(r, 1)), np.empty(big), np.empty(big, np.int64), np.empty(b.shape[1]),
                   np.empty(n), np.empty(n), np.empty(big))
 
 
 @_njit
-def _post(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres):
-    _post_range(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres, 0, q.shape[0])
+def _post(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres):
+    _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, 0, q.shape[0])
 
 
 @_pjit
-def _post_parallel(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres, threads, k):
+def _post_parallel(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, threads, k):
     counter = np.zeros(1, np.int64)
     for _ in prange(threads):
         i = claim(counter)
         while i < k:
             lo, hi = piece(i, q.shape[0], k)
-            _post_range(tup, m, pe, q, h, b, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi)
+            _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi)
             i = claim(counter)
 
 
 @_kernel._njit
-def _adj_pre_members(tup, m, g, gw, gl, lo, hi):
-    """g_w = Tᵀg and the dual's gradient −C g_w of members lo..hi."""
+def _adj_pre_members(tup, m, g, s, gw, gl, lo, hi):
+    """g_w = Tᵀg and the scaled dual's gradient −S C g_w of members lo..hi."""
     T, Ct = tup[3], tup[7]
     n, r = T.shape
     for mi in range(lo, hi):
@@ -219,66 +224,67 @@ def _adj_pre_members(tup, m, g, gw, gl, lo, hi):
             v = 0.0
             for j in range(r):
                 v -= Ct[a, j] * wm[j]
-            gl[mi, a] = v
+            gl[mi, a] = v * s[a]
 
 
 @_njit
-def _adj_pre(tup, m, g, gw, gl):
-    _adj_pre_members(tup, m, g, gw, gl, 0, g.shape[0])
+def _adj_pre(tup, m, g, s, gw, gl):
+    _adj_pre_members(tup, m, g, s, gw, gl, 0, g.shape[0])
 
 
 @_pjit
-def _adj_pre_parallel(tup, m, g, gw, gl, threads, k):
+def _adj_pre_parallel(tup, m, g, s, gw, gl, threads, k):
     counter = np.zeros(1, np.int64)
     for _ in prange(threads):
         i = claim(counter)
         while i < k:
             lo, hi = piece(i, g.shape[0], k)
-            _adj_pre_members(tup, m, g, gw, gl, lo, hi)
+            _adj_pre_members(tup, m, g, s, gw, gl, lo, hi)
             i = claim(counter)
 
 
 @_kernel._njit
-def _adj_post_members(tup, m, pe, g, gw, ul, u, v, lo, hi, t):
-    """u = T(g_w + Cᵀu_λ), v_G = −u_λ, v_E = Pᵀ(g − Gᵀv_G) of members lo..hi (t: (n,) scratch)."""
+def _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, lo, hi, t):
+    """u_λ = S ũ_λ (ul holds ũ_λ, the scaled dual's), then u = T(g_w + Cᵀu_λ), v_G = −u_λ and
+    v_E = Pᵀ(g − Gᵀv_G) of members lo..hi (t: (n,) scratch)."""
     G, T, P, Cc = tup[1], tup[3], tup[4], tup[8]
     n, r = T.shape
     for mi in range(lo, hi):
         um, vm, wm, lm = u[mi], v[mi], gw[mi], ul[mi]
+        for a in range(m):
+            vm[a] = -lm[a] * s[a]
         for i in range(n):
             um[i] = 0.0
         for j in range(r):
-            s = wm[j]
+            x = wm[j]
             for a in range(m):
-                s += Cc[j, a] * lm[a]
+                x -= Cc[j, a] * vm[a]
             for i in range(n):
-                um[i] += T[i, j] * s
-        for a in range(m):
-            vm[a] = -lm[a]
+                um[i] += T[i, j] * x
         if pe:
             for i in range(n):
-                s = g[mi, i]
+                x = g[mi, i]
                 for a in range(m):
-                    s -= G[a, i] * vm[a]
-                t[i] = s
+                    x -= G[a, i] * vm[a]
+                t[i] = x
             for j in range(pe):
-                s = 0.0
+                x = 0.0
                 for i in range(n):
-                    s += P[i, j] * t[i]
-                vm[m + j] = s
+                    x += P[i, j] * t[i]
+                vm[m + j] = x
 
 
 @_njit
-def _adj_post(tup, m, pe, g, gw, ul, u, v):
-    _adj_post_members(tup, m, pe, g, gw, ul, u, v, 0, g.shape[0], np.empty(g.shape[1]))
+def _adj_post(tup, m, pe, g, gw, s, ul, u, v):
+    _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, 0, g.shape[0], np.empty(g.shape[1]))
 
 
 @_pjit
-def _adj_post_parallel(tup, m, pe, g, gw, ul, u, v, threads, k):
+def _adj_post_parallel(tup, m, pe, g, gw, s, ul, u, v, threads, k):
     counter = np.zeros(1, np.int64)
     for _ in prange(threads):
         i = claim(counter)
         while i < k:
             lo, hi = piece(i, g.shape[0], k)
-            _adj_post_members(tup, m, pe, g, gw, ul, u, v, lo, hi, np.empty(g.shape[1]))
+            _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, lo, hi, np.empty(g.shape[1]))
             i = claim(counter)

@@ -89,6 +89,21 @@ def test_same_answer_and_gradients_as_goldfarb_idnani_also_with_a_weakly_active_
         assert float((a - c).abs().max()) <= 1e-10 * (1 + float(c.abs().max()))
 
 
+def test_rows_of_very_different_scales(monkeypatch):
+    """Rows scaled by 1e-3 … 1e3 (cond(C Cᵀ) ~ 1e12): the rows are normalized first, so the dual is
+    still taken, and it agrees with Goldfarb–Idnani."""
+    H, q, G, h, E, b = _qp(12, n=12, m=6, p=3, seed=14)
+    sc = torch.logspace(-3, 3, 6, dtype=f64)
+    G, h = G * sc[:, None], h * sc
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(15), dtype=f64)
+    calls = _spy(monkeypatch)
+    zd, infd, gd = _run((H, q, G, h, E, b), w=w, enabled=True, monkeypatch=monkeypatch)
+    zg, infg, gg = _run((H, q, G, h, E, b), w=w, enabled=False, monkeypatch=monkeypatch)
+    assert calls == [12] and torch.equal(infd.active, infg.active) and infd.active.any()
+    for a, c in [(zd, zg), (infd.lam, infg.lam), (infd.nu, infg.nu)] + list(zip(gd, gg)):
+        assert float((a - c).abs().max()) <= 1e-9 * (1 + float(c.abs().max()))
+
+
 def test_threads_and_float32(monkeypatch):
     calls = _spy(monkeypatch)
     H, q, G, h, E, b = _qp(64, n=12, m=6, p=3, seed=10)
