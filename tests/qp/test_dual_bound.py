@@ -148,3 +148,40 @@ def test_where_it_does_not_apply_the_goldfarb_idnani_kernel_answers(monkeypatch)
     assert calls == [-1] and (info.status == SOLVED).all()
     zr, _ = batch_reference(H, q, G, h, E, b)
     assert float((z - zr).abs().max()) <= 1e-9
+
+
+def test_random_problems_agree_with_goldfarb_idnani(monkeypatch):
+    """Random sizes, sparsity, row scales, curvature, warm starts and thread counts: the bound-QP
+    dual and Goldfarb–Idnani give the same z, statuses and gradients in every input."""
+    taken = 0
+    for seed in range(12):
+        g, rng = torch.Generator().manual_seed(seed), np.random.default_rng(seed)
+        n = int(rng.integers(3, 16))
+        p = int(rng.integers(0, max(1, n // 3)))
+        m, M = int(rng.integers(1, n - p + 1)), int(rng.integers(1, 24))
+        X = torch.randn(n, n, generator=g, dtype=f64)
+        H = X @ X.T / n + float(rng.choice([1e-3, 0.1, 1.0])) * torch.eye(n, dtype=f64)
+        G = torch.randn(m, n, generator=g, dtype=f64)
+        if seed % 3 == 0:
+            G = G * (torch.rand(m, n, generator=g) < 0.4)
+            G[G.abs().sum(1) == 0, 0] = 1.0
+        if seed % 4 == 1:
+            G = G * torch.logspace(-2, 2, m, dtype=f64)[:, None]
+        E = torch.randn(p, n, generator=g, dtype=f64) if p else None
+        z0 = torch.randn(M, n, generator=g, dtype=f64)
+        h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g) > 0.4)
+        q = float(rng.choice([0.1, 3.0, 30.0])) * torch.randn(M, n, generator=g, dtype=f64)
+        b = z0 @ E.T if p else None
+        w = torch.randn(M, n, generator=g, dtype=f64)
+        warm = torch.rand(M, m, generator=g) < 0.3 if seed % 2 else None
+        opts = SolverOptions(kernel=True, threads=1 + seed % 2)
+        args = (H, q, G, h, E, b) if p else (H, q, G, h)
+        calls = _spy(monkeypatch)
+        zd, infd, gd = _run(args, opts, w, True, monkeypatch, warm=warm)
+        zg, infg, gg = _run(args, opts, w, False, monkeypatch, warm=warm)
+        monkeypatch.undo()
+        taken += calls == [M]
+        assert torch.equal(infd.status, infg.status), seed
+        for a, c in [(zd, zg)] + list(zip(gd, gg)):
+            assert float((a - c).abs().max()) <= 1e-8 * (1 + float(c.abs().max())), seed
+    assert taken >= 10
