@@ -194,22 +194,23 @@ def factor_for(d: QPData):
 
 
 def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
-                 pdas_iter: int = 10) -> DualResult:
+                 pdas_iter: int | None = 10) -> DualResult:
     """Every member through the compiled dual method from the factor `f` (see `factor_for`)."""
     return _run(d, f, warm, tol, max_steps, threads, pdas_iter)
 
 
 def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32: bool, threads: int = 1,
-                 pdas_iter: int = 10):
+                 pdas_iter: int | None = 10):
     """The compiled dual method over a batch of float64 (M, ·) numpy arrays q, h, b (warm: an (M, m)
     bool numpy array or None), in place into fresh buffers: (z, λν, active, status, steps, pres,
     dres, factors), all numpy (factors: what `DualFactor` takes). The one kernel call of both `_run`
     and the fused entry. A factor whose dual is a bound QP (`_dual_bound`) solves that first, with
-    the bound kernel (pdas_iter PDAS iterations, then at most max_steps set solves); a batch it
-    does not verify whole takes the Goldfarb–Idnani kernel."""
+    the bound kernel (pdas_iter PDAS iterations, then at most max_steps set solves; pdas_iter None:
+    `SolverOptions(dual_bound=False)`, never); a batch it does not verify whole takes the
+    Goldfarb–Idnani kernel."""
     M, n = q.shape
     m, r = f.m, f.r
-    if f.db.ok and _dual_bound.ENABLED:
+    if f.db.ok and pdas_iter is not None:
         outs = _dual_bound.solve(f.db, f.tuple, m, f.pe, q, h, b, warm, tol, max_steps, pdas_iter, round32,
                                  threads)
         if outs is not None:
@@ -229,7 +230,7 @@ def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32:
 
 
 def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
-         pdas_iter: int = 10) -> DualResult:
+         pdas_iter: int | None = 10) -> DualResult:
     M, n, m, p = d.M, d.n, d.m, d.p
     q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m > 0 else None
@@ -272,7 +273,7 @@ class DualKernelPath:
     @staticmethod
     def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
         return path_result(dual_forward(d, f, warm, opts.tol, step_limit(d.m, d.p, opts), opts.thread_count(),
-                                        opts.kernel_pdas_iter), opts.thread_count())
+                                        dual_pdas(opts)), opts.thread_count())
 
     @staticmethod
     def adjoint(st: DualState, gz, active, lam) -> Adjoint:
@@ -296,6 +297,11 @@ class Solved:
     @staticmethod
     def forward(d: QPData, res: PathResult, opts, warm) -> PathResult:
         return res
+
+
+def dual_pdas(opts):
+    """The bound-QP dual's PDAS iterations (`kernel_solve`'s pdas_iter), None when it is off."""
+    return opts.kernel_pdas_iter if opts.dual_bound else None
 
 
 def step_limit(m: int, p: int, opts) -> int:

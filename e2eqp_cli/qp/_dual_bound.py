@@ -38,7 +38,6 @@ from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 COND = 1e6  # cond(D) up to which the dual's bound QP is solved
-ENABLED = True  # False: every batch takes the Goldfarb–Idnani kernel (the tests compare the two)
 _NOISE = 100 * float(np.finfo(np.float64).eps)  # the bound kernel's margins, as `_fast` in float64
 
 

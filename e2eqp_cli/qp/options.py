@@ -32,6 +32,9 @@ class SolverOptions:
         kernel_pdas_iter: PDAS iterations of the bound kernel before its monotone primal
             active-set method.
         bounds_fast_path: take the bound-only fast path where G holds only variable bounds.
+        dual_bound: on the compiled dual path, solve the dual as a bound QP in λ ≥ 0 with the
+            bound kernel where it is one (at most n − p rows of full rank, `_dual_bound`); off:
+            the Goldfarb–Idnani kernel for every batch.
         eliminate: eliminate a shared, full-rank E through untouched variables (`_eliminate`).
         fista_steps: accelerated projected-gradient steps of the torch bound path's cold start.
         warm_fista: on the torch bound path, a warm start seeds those steps (else it is tried
@@ -52,6 +55,7 @@ class SolverOptions:
     kernel_steps: int | None = None
     kernel_pdas_iter: int = 10
     bounds_fast_path: bool = True
+    dual_bound: bool = True
     eliminate: bool = True
     fista_steps: int = 20
     warm_fista: bool = True
@@ -75,7 +79,7 @@ class SolverOptions:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name}: expected a positive int or None, got {v!r}")
-        for name in ("kernel", "bounds_fast_path", "eliminate", "warm_fista"):
+        for name in ("kernel", "bounds_fast_path", "dual_bound", "eliminate", "warm_fista"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 

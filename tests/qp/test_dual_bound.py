@@ -26,10 +26,10 @@ def _spy(monkeypatch):
     return calls
 
 
-def _run(args, opts=OPTS, w=None, enabled=True, monkeypatch=None, warm=None):
-    """z, info and the gradients of wᵀz in every tensor of args (all leaves)."""
-    if monkeypatch is not None:
-        monkeypatch.setattr(_dual_bound, "ENABLED", enabled)
+def _run(args, opts=OPTS, w=None, enabled=True, warm=None):
+    """z, info and the gradients of wᵀz in every tensor of args (all leaves), with the bound-QP
+    dual on (`enabled`) or off."""
+    opts = opts.replace(dual_bound=enabled)
     xs = [x.clone().requires_grad_() for x in args]
     z, info = solve_qp(*xs, return_info=True, options=opts, warm_start=warm)
     w = torch.ones_like(z) if w is None else w
@@ -81,8 +81,8 @@ def test_same_answer_and_gradients_as_goldfarb_idnani_also_with_a_weakly_active_
     # warm-started from the set without row j, the dual holds λ_j = 0 (its slack, the dual's
     # multiplier, is 0 ≥ 0): the adjoint must still hold the row at equality, as the layer does
     opts = SolverOptions(kernel=True, threads=1)
-    zd, infd, gd = _run((H, q, G, h, E, b), opts, w, True, monkeypatch, warm=info.active)
-    zg, infg, gg = _run((H, q, G, h, E, b), opts, w, False, monkeypatch, warm=info.active)
+    zd, infd, gd = _run((H, q, G, h, E, b), opts, w, True, warm=info.active)
+    zg, infg, gg = _run((H, q, G, h, E, b), opts, w, False, warm=info.active)
     assert calls == [8]  # the second call took the Goldfarb–Idnani kernel
     assert bool(infd.active[i, j]) and torch.equal(infd.active, infg.active)
     for a, c in [(zd, zg), (infd.lam, infg.lam), (infd.nu, infg.nu)] + list(zip(gd, gg)):
@@ -97,8 +97,8 @@ def test_rows_of_very_different_scales(monkeypatch):
     G, h = G * sc[:, None], h * sc
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(15), dtype=f64)
     calls = _spy(monkeypatch)
-    zd, infd, gd = _run((H, q, G, h, E, b), w=w, enabled=True, monkeypatch=monkeypatch)
-    zg, infg, gg = _run((H, q, G, h, E, b), w=w, enabled=False, monkeypatch=monkeypatch)
+    zd, infd, gd = _run((H, q, G, h, E, b), w=w, enabled=True)
+    zg, infg, gg = _run((H, q, G, h, E, b), w=w, enabled=False)
     assert calls == [12] and torch.equal(infd.active, infg.active) and infd.active.any()
     for a, c in [(zd, zg), (infd.lam, infg.lam), (infd.nu, infg.nu)] + list(zip(gd, gg)):
         assert float((a - c).abs().max()) <= 1e-9 * (1 + float(c.abs().max()))
@@ -177,8 +177,8 @@ def test_random_problems_agree_with_goldfarb_idnani(monkeypatch):
         opts = SolverOptions(kernel=True, threads=1 + seed % 2)
         args = (H, q, G, h, E, b) if p else (H, q, G, h)
         calls = _spy(monkeypatch)
-        zd, infd, gd = _run(args, opts, w, True, monkeypatch, warm=warm)
-        zg, infg, gg = _run(args, opts, w, False, monkeypatch, warm=warm)
+        zd, infd, gd = _run(args, opts, w, True, warm=warm)
+        zg, infg, gg = _run(args, opts, w, False, warm=warm)
         monkeypatch.undo()
         taken += calls == [M]
         assert torch.equal(infd.status, infg.status), seed

@@ -70,6 +70,8 @@ def test_solver_options_are_validated():
 
     with pytest.raises(ValueError, match=r"max_iter: expected a positive int, got 0"):
         SolverOptions(max_iter=0)
+    with pytest.raises(ValueError, match=r"dual_bound: expected true or false, got 1"):
+        SolverOptions(dual_bound=1)
     with pytest.raises(TypeError, match=r"unknown option\(s\) fast; known: .*kernel"):
         SolverOptions().replace(fast=True)
     with pytest.raises(TypeError, match=r"options: expected a SolverOptions, got dict"):
