@@ -79,6 +79,18 @@ def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
 
 
 @_kernel._njit
+def tmul(T, x, out, sign):
+    """out = sign · Tᵀx (sign ±1: the same bits as accumulating ±T[i, j]·x[i] from zero)."""
+    n, r = T.shape
+    for j in range(r):
+        out[j] = 0.0
+    for i in range(n):
+        xi = sign * x[i]
+        for j in range(r):
+            out[j] += T[i, j] * xi
+
+
+@_kernel._njit
 def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
     """z = P b + T y, λ and ν of one member (rounded to float32 with `round32`)."""
     G, T, P, S = fac[1], fac[3], fac[4], fac[6]
@@ -167,12 +179,7 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
             hh[i], thr[i] = v, 100.0 * eps * (1.0 + va)
         for i in range(pk):
             hh[m + i] = bm[i]
-        for j in range(r):
-            w0[j] = 0.0
-        for i in range(n):
-            qi = qm[i]
-            for j in range(r):
-                w0[j] -= T[i, j] * qi
+        tmul(T, qm, w0, -1.0)  # w₀ = −Tᵀq
         st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
                             use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc, s0)
         status[mi], kk[mi], steps[mi] = st, k, it

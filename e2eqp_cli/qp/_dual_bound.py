@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp import _bound_batch, _bounds_kernel, _fast_batch, _kernel
-from e2eqp_cli.qp._dual_batch import _outputs, _residuals
+from e2eqp_cli.qp._dual_batch import _outputs, _residuals, tmul
 from e2eqp_cli.qp._threads import claim, piece, prange, run
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
@@ -124,13 +124,8 @@ def _pre_members(tup, m, pe, q, h, b, s, c, w0, lo, hi):
     T, GP, Ct = tup[3], tup[5], tup[7]
     n, r = T.shape
     for mi in range(lo, hi):
-        qm, wm = q[mi], w0[mi]
-        for j in range(r):
-            wm[j] = 0.0
-        for i in range(n):
-            qi = qm[i]
-            for j in range(r):
-                wm[j] -= T[i, j] * qi
+        wm = w0[mi]
+        tmul(T, q[mi], wm, -1.0)
         for a in range(m):
             v = h[mi, a]
             for j in range(pe):
@@ -212,13 +207,8 @@ def _adj_pre_members(tup, m, g, s, gw, gl, lo, hi):
     T, Ct = tup[3], tup[7]
     n, r = T.shape
     for mi in range(lo, hi):
-        gm, wm = g[mi], gw[mi]
-        for j in range(r):
-            wm[j] = 0.0
-        for i in range(n):
-            gi = gm[i]
-            for j in range(r):
-                wm[j] += T[i, j] * gi
+        wm = gw[mi]
+        tmul(T, g[mi], wm, 1.0)
         for a in range(m):
             v = 0.0
             for j in range(r):
