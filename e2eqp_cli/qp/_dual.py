@@ -312,15 +312,20 @@ def step_limit(m: int, p: int, opts) -> int:
 
 
 def _smoke() -> bool:
-    """A two-variable QP with one active inequality and one equality, through both kernels."""
+    """A two-variable QP with one active inequality and one equality, forward and adjoint, through
+    the Goldfarb–Idnani kernel and through the bound-QP dual (`_dual_bound`)."""
     H = torch.tensor([[2.0, 0.0], [0.0, 2.0]], dtype=torch.float64)
     G = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
     E = torch.tensor([[0.0, 1.0]], dtype=torch.float64)
     d = QPData(H, torch.tensor([[-4.0, 0.0]], dtype=torch.float64), G,
                torch.tensor([[1.0]], dtype=torch.float64), E, torch.tensor([[0.5]], dtype=torch.float64))
-    r = _run(d, _Factor(H, G, E), None, 1e-9, 50)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
-    u, _ = r.fac.adjoint(torch.ones(1, 2, dtype=torch.float64), r.active)
-    good = (bool(r.ok[0]) and abs(float(r.z[0, 0]) - 1) < 1e-9 and abs(float(r.z[0, 1]) - 0.5) < 1e-9
-            and abs(float(r.lam[0, 0]) - 2) < 1e-8 and abs(float(r.nu[0, 0]) + 1) < 1e-8
-            and float(u.abs().max()) < 1e-9)
+    f = _Factor(H, G, E)
+    good = f.db.ok
+    for pdas in (None, 10):
+        r = _run(d, f, None, 1e-9, 50, 1, pdas)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
+        u, _ = r.fac.adjoint(torch.ones(1, 2, dtype=torch.float64), r.active)
+        good = good and (isinstance(r.fac.factors, _dual_bound.Factors) == (pdas is not None)
+                         and bool(r.ok[0]) and abs(float(r.z[0, 0]) - 1) < 1e-9
+                         and abs(float(r.z[0, 1]) - 0.5) < 1e-9 and abs(float(r.lam[0, 0]) - 2) < 1e-8
+                         and abs(float(r.nu[0, 0]) + 1) < 1e-8 and float(u.abs().max()) < 1e-9)
     return bool(good)
