@@ -16,8 +16,13 @@ verification tolerance).
 
 Every member is then verified as the Goldfarb–Idnani members are (`_dual_batch._residuals`, the
 relative KKT residuals of (z, λ, ν) in the original coordinates; weakly active rows from the
-slack of G z ≤ h). A batch with a member not verified here goes to the Goldfarb–Idnani kernel,
-whole (`_dual.kernel_solve`), which decides its statuses as before.
+slack of G z ≤ h), and row by row: each row feasible, and each row of the set held at equality,
+to tol relative to that row's own scale (1 + max(|g_aᵀz|, |h_a|)). The bound kernel's margins are
+relative to the largest |c̃| of the member, so one loose row with a huge h (a big-M bound) would let
+the other rows' slacks err by ~1e-16·h_big, which the batch-wide relative residual (divided by that
+same h) does not see; Goldfarb–Idnani keeps per-row margins. A batch with a member not verified
+here goes to the Goldfarb–Idnani kernel, whole (`_dual.kernel_solve`), which decides its statuses
+as before.
 
 Backward: the bound adjoint of the dual (`_bound_batch.adjoint`) with the dual's held set the rows
 outside the primal set A (A: the dual's free rows and the weakly active rows, the layer's
@@ -89,10 +94,10 @@ def solve(db: Dual, tup, m, pe, q, h, b, warm, tol, max_steps, pdas_iter, round3
         return None
     p = b.shape[1]
     z, lo, active = np.empty((M, n)), np.empty((M, m + p)), np.empty((M, m), np.bool_)
-    pres, dres = np.empty(M), np.empty(M)
-    run(_post, _post_parallel, (tup, m, pe, q, h, b, db.s, w0, lam, held, tol, round32, z, lo, active, pres, dres),
-        threads, M)
-    if not (pres.max() <= tol and dres.max() <= tol and np.isfinite(z).all()):
+    pres, dres, rows = np.empty(M), np.empty(M), np.empty(M)
+    run(_post, _post_parallel, (tup, m, pe, q, h, b, db.s, w0, lam, held, tol, round32, z, lo, active, pres, dres,
+                                rows), threads, M)
+    if not (pres.max() <= tol and dres.max() <= tol and rows.max() <= tol and np.isfinite(z).all()):
         return None
     steps = np.maximum(iters - 1, 0)  # `kernel_result` counts the first set's solve
     return (z, lo, active, np.zeros(M, np.int64), steps, pres, dres, Factors(db, held, useA, kk, idx, L, mu))
@@ -153,7 +158,7 @@ def _pre_parallel(tup, m, pe, q, h, b, s, c, w0, threads, k):
 
 @_kernel._njit  # the member loop without reference counting: the scratch comes from `_post_range`
 def _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres,
-                  lo, hi, y, lk, act, nu, Hz, rd, sg):
+                  rows, lo, hi, y, lk, act, nu, Hz, rd, sg):
     Cc = tup[8]
     r = Cc.shape[0]
     for mi in range(lo, hi):
@@ -172,32 +177,38 @@ def _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, a
         _outputs(tup, m, pe, qm, hm, bm, y, lk, k, act, round32, zm, om, nu, rd)
         pr, dr = _residuals(tup[0], tup[1], tup[2], qm, hm, bm, zm, om[:m], nu, Hz, rd, sg)
         pres[mi], dres[mi] = pr, dr
+        worst = 0.0  # per row: violation, and |slack| of a row in the set, relative to the row's scale
         for a in range(m):
-            active[mi, a] = (not held[mi, a]) or sg[a] - hm[a] >= -10.0 * tol * (1.0 + abs(hm[a]))
+            sl = sg[a] - hm[a]
+            e = abs(sl) if not held[mi, a] else sl
+            worst = max(worst, e / (1.0 + max(abs(sg[a]), abs(hm[a]))))
+            active[mi, a] = (not held[mi, a]) or sl >= -10.0 * tol * (1.0 + abs(hm[a]))
+        rows[mi] = worst
 
 
 @_njit
-def _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi):
+def _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, lo, hi):
     n, r = tup[3].shape
     big = max(m, 1)
-    _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi,
+    _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, lo, hi,
                   np.empty(max(r, 1)), np.empty(big), np.empty(big, np.int64), np.empty(b.shape[1]),
                   np.empty(n), np.empty(n), np.empty(big))
 
 
 @_njit
-def _post(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres):
-    _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, 0, q.shape[0])
+def _post(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows):
+    _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, 0, q.shape[0])
 
 
 @_pjit
-def _post_parallel(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, threads, k):
+def _post_parallel(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, threads,
+                   k):
     counter = np.zeros(1, np.int64)
     for _ in prange(threads):
         i = claim(counter)
         while i < k:
             lo, hi = piece(i, q.shape[0], k)
-            _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, lo, hi)
+            _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, lo, hi)
             i = claim(counter)
 
 

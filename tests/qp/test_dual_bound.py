@@ -104,6 +104,21 @@ def test_rows_of_very_different_scales(monkeypatch):
         assert float((a - c).abs().max()) <= 1e-9 * (1 + float(c.abs().max()))
 
 
+@pytest.mark.parametrize("warm", [True, False])
+def test_a_loose_big_m_row_does_not_loosen_the_other_rows(warm):
+    """One inactive row with h = 1e13 (a big-M bound) scales the dual's linear term, and the bound
+    kernel's margins with it; the per-row check sends such a member to Goldfarb–Idnani instead of
+    accepting a row violated by 0.05 (found in review; the batch-wide relative residual is 5e-15)."""
+    H = torch.eye(4, dtype=f64)
+    G = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 1.0, 1.0]], dtype=f64)
+    q = -torch.ones(1, 4, dtype=f64)  # the unconstrained minimizer (1, 1, 1, 1)
+    h = torch.tensor([[0.0, 5.0, 0.95, 1e13]], dtype=f64)  # rows 0 and 2 bind, row 3 is loose
+    ws = torch.tensor([[True, False, False, False]]) if warm else None
+    z, info = solve_qp(H, q, G, h, return_info=True, warm_start=ws, options=OPTS)
+    assert (info.status == SOLVED).all() and float((z @ G.T - h).max()) <= 1e-12
+    assert float((z - torch.tensor([[0.0, 1.0, 0.95, 1.0]], dtype=f64)).abs().max()) <= 1e-12
+
+
 def test_threads_and_float32(monkeypatch):
     calls = _spy(monkeypatch)
     H, q, G, h, E, b = _qp(64, n=12, m=6, p=3, seed=10)
