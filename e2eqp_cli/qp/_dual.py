@@ -194,23 +194,23 @@ def factor_for(d: QPData):
 
 
 def dual_forward(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
-                 pdas_iter: int | None = 10) -> DualResult:
+                 pdas_iter: int = 10, dual_bound: bool = True) -> DualResult:
     """Every member through the compiled dual method from the factor `f` (see `factor_for`)."""
-    return _run(d, f, warm, tol, max_steps, threads, pdas_iter)
+    return _run(d, f, warm, tol, max_steps, threads, pdas_iter, dual_bound)
 
 
 def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32: bool, threads: int = 1,
-                 pdas_iter: int | None = 10):
+                 pdas_iter: int = 10, dual_bound: bool = True):
     """The compiled dual method over a batch of float64 (M, ·) numpy arrays q, h, b (warm: an (M, m)
     bool numpy array or None), in place into fresh buffers: (z, λν, active, status, steps, pres,
     dres, factors), all numpy (factors: what `DualFactor` takes). The one kernel call of both `_run`
-    and the fused entry. A factor whose dual is a bound QP (`_dual_bound`) solves that first, with
-    the bound kernel (pdas_iter PDAS iterations, then at most max_steps set solves; pdas_iter None:
-    `SolverOptions(dual_bound=False)`, never); a batch it does not verify whole takes the
-    Goldfarb–Idnani kernel."""
+    and the fused entry. With `dual_bound` (`SolverOptions.dual_bound`), a factor whose dual is a
+    bound QP (`_dual_bound`) solves that first, with the bound kernel (pdas_iter PDAS iterations,
+    then at most max_steps set solves); a batch it does not verify whole takes the Goldfarb–Idnani
+    kernel."""
     M, n = q.shape
     m, r = f.m, f.r
-    if f.db.ok and pdas_iter is not None:
+    if dual_bound and f.db.ok:
         outs = _dual_bound.solve(f.db, f.tuple, m, f.pe, q, h, b, warm, tol, max_steps, pdas_iter, round32,
                                  threads)
         if outs is not None:
@@ -230,11 +230,11 @@ def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32:
 
 
 def _run(d: QPData, f: _Factor, warm, tol: float, max_steps: int, threads: int = 1,
-         pdas_iter: int | None = 10) -> DualResult:
+         pdas_iter: int = 10, dual_bound: bool = True) -> DualResult:
     M, n, m, p = d.M, d.n, d.m, d.p
     q, h, b = _np64(d.q, M, n), _np64(d.h, M, m), _np64(d.b, M, p)
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m > 0 else None
-    outs = kernel_solve(f, q, h, b, wn, tol, max_steps, d.q.dtype == torch.float32, threads, pdas_iter)
+    outs = kernel_solve(f, q, h, b, wn, tol, max_steps, d.q.dtype == torch.float32, threads, pdas_iter, dual_bound)
     return kernel_result(f, outs, d.q.dtype, tol)
 
 
@@ -273,7 +273,7 @@ class DualKernelPath:
     @staticmethod
     def forward(d: QPData, f: _Factor, opts, warm) -> PathResult:
         return path_result(dual_forward(d, f, warm, opts.tol, step_limit(d.m, d.p, opts), opts.thread_count(),
-                                        dual_pdas(opts)), opts.thread_count())
+                                        opts.kernel_pdas_iter, opts.dual_bound), opts.thread_count())
 
     @staticmethod
     def adjoint(st: DualState, gz, active, lam) -> Adjoint:
@@ -299,11 +299,6 @@ class Solved:
         return res
 
 
-def dual_pdas(opts):
-    """The bound-QP dual's PDAS iterations (`kernel_solve`'s pdas_iter), None when it is off."""
-    return opts.kernel_pdas_iter if opts.dual_bound else None
-
-
 def step_limit(m: int, p: int, opts) -> int:
     """Add and drop steps of the compiled dual active-set method before a member is handed to
     the torch path, for m inequality and p equality rows (default: each row may enter about
@@ -321,10 +316,10 @@ def _smoke() -> bool:
                torch.tensor([[1.0]], dtype=torch.float64), E, torch.tensor([[0.5]], dtype=torch.float64))
     f = _Factor(H, G, E)
     good = True
-    for pdas in (None, 10) if f.db.ok else (None,):  # the dual only where the bound kernel is ready
-        r = _run(d, f, None, 1e-9, 50, 1, pdas)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
+    for db in (False, True) if f.db.ok else (False,):  # the dual only where the bound kernel is ready
+        r = _run(d, f, None, 1e-9, 50, 1, 10, db)  # x ≤ 1, y = 0.5: z = (1, 0.5), λ = 2, ν = −1
         u, _ = r.fac.adjoint(torch.ones(1, 2, dtype=torch.float64), r.active)
-        good = good and (isinstance(r.fac.factors, _dual_bound.Factors) == (pdas is not None)
+        good = good and (isinstance(r.fac.factors, _dual_bound.Factors) == db
                          and bool(r.ok[0]) and abs(float(r.z[0, 0]) - 1) < 1e-9
                          and abs(float(r.z[0, 1]) - 0.5) < 1e-9 and abs(float(r.lam[0, 0]) - 2) < 1e-8
                          and abs(float(r.nu[0, 0]) + 1) < 1e-8 and float(u.abs().max()) < 1e-9)

@@ -138,7 +138,8 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     qn, hn, bn = _dual._np64(q, M, n), _dual._np64(h, M, m), _dual._np64(b, M, p)
     if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
         return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
-    outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads, _dual.dual_pdas(opts))
+    outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads, opts.kernel_pdas_iter,
+                              opts.dual_bound)
     z, lam, active, status, its, pres, dres, factors = outs
     if status.any() or not (pres.max() <= tol and dres.max() <= tol and math.isfinite(z.sum())):
         # a member not verified: the general route takes the call with this kernel pass
