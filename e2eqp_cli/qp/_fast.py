@@ -37,12 +37,33 @@ from torch.autograd.function import once_differentiable
 from e2eqp_cli.qp import _bound_batch, _fast_batch, _kernel
 from e2eqp_cli.qp._bounds import _g_structure, _h_factor
 from e2eqp_cli.qp._bounds_kernel import _MARGIN, _NP_DTYPE, ready
-from e2eqp_cli.qp._checks import _check_finite, _check_h, _Memo
+from e2eqp_cli.qp._checks import _check_finite, _check_h
 from e2eqp_cli.qp._separable import _positive_diagonal
 from e2eqp_cli.qp._threads import run
 from e2eqp_cli.qp.solver import QPInfo
 
-_H_MEMO, _G_MEMO = _Memo(values_only=True), _Memo(values_only=True)
+
+class _ValueMemo:
+    """make(x) of the last tensor seen here, hit by value: x's bytes, shape and dtype against
+    those of the last miss (one numpy view and one bytes comparison per call). Like
+    `_checks._Memo(values_only=True)`, an in-place change, also through .data, is seen; unlike it,
+    no torch op is called on a hit (a torch op costs 20–50 µs when this box's caches are cold,
+    a numpy method a few: measured in round 9, bench/RESULTS.md)."""
+
+    __slots__ = ("key", "value")
+
+    def __init__(self):
+        self.key, self.value = None, None
+
+    def get(self, x, make):
+        xn = x.numpy(force=True)
+        key = (xn.shape, xn.dtype.char, xn.tobytes())
+        if key != self.key:
+            self.value, self.key = make(x.detach()), key
+        return self.value
+
+
+_H_MEMO, _G_MEMO = _ValueMemo(), _ValueMemo()
 _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
 
 
@@ -71,7 +92,8 @@ def _g_entry(G):
 
 
 def _arr(x):
-    return x.detach().contiguous().numpy()
+    a = x.numpy(force=True)  # one call for detach + numpy: a view, no copy
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 def solve(H, q, G, h, E, b, warm, opts, return_info):
@@ -108,7 +130,7 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     noise, cut = 100 * float(np.finfo(npd).eps), 1.0
     if noise > _MARGIN * tol:  # float32: the margins cut to a tenth of tol (`_bounds_kernel`)
         cut = _MARGIN * tol / noise
-    hn = _arr(h) if h.dim() == 2 else h.detach().expand(M, m).contiguous().numpy()
+    hn = _arr(h) if h.dim() == 2 else np.ascontiguousarray(np.broadcast_to(_arr(h), (M, m)))
     st = _FastState()
     st.z, st.lam, st.active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
     st.H, st.Hinv, st.col, st.coef, st.h1 = Hn, Hinvn, col, coef, h.dim() == 1
@@ -149,7 +171,10 @@ class _FastState:
 def _finish(st, H, q, G, h, iters, pres, dres, return_info):
     """z on the autograd graph (one `_FastBound` node) when a gradient is wanted, and the info."""
     if torch.is_grad_enabled() and (q.requires_grad or h.requires_grad or H.requires_grad or G.requires_grad):
-        zt = _FastBound.apply(st, H, q, G, h)
+        if torch._C._are_functorch_transforms_active():
+            zt = _FastBound.apply(st, H, q, G, h)
+        else:  # what Function.apply does then, without its Python wrapper (half its cost, cold)
+            zt = _APPLY(st, *_unwrap_dead((H, q, G, h)))
     else:
         zt = torch.from_numpy(st.z)
     if not return_info:
@@ -175,37 +200,49 @@ class _FastBound(torch.autograd.Function):
         return torch.from_numpy(st.z)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, gz):
-        st = ctx.st
-        g = gz.detach().contiguous().numpy()
-        M, n = g.shape
-        z, lam = st.z, st.lam
-        u, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
-        if st.Hinv is None:
-            run(_fast_batch.separable_adjoint, _fast_batch.separable_adjoint_parallel,
-                (st.H, st.active, lam, st.col, st.coef, g, u, v), st.threads, M)
-            ok = np.ones(M, np.bool_)
-        else:
-            ok = np.empty(M, np.bool_)
-            run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
-                (st.H, st.Hinv, st.held, st.useA, st.kk, st.idx, st.L, st.active, lam, st.col, st.coef,
-                 g, u, v, ok), st.threads, M)
-        if not (ok.all() and math.isfinite(u.sum()) and math.isfinite(v.sum())):
-            # a member whose set's factor failed (or overflowed) contributes exactly zero
-            keep = (ok & np.isfinite(u).all(1) & np.isfinite(v).all(1))[:, None]
-            u, v = np.where(keep, u, 0.0), np.where(keep, v, 0.0)
-            z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
-        ut, vt = torch.from_numpy(u), torch.from_numpy(v)
-        need = ctx.needs_input_grad
-        gH = gq = gG = gh = None
-        if need[1]:
-            uz = ut.T @ torch.from_numpy(z)
-            gH = -0.5 * (uz + uz.T)
-        if need[2]:
-            gq = -ut
-        if need[3]:
-            gG = -(torch.from_numpy(lam).T @ ut + vt.T @ torch.from_numpy(z))
-        if need[4]:
-            gh = vt.sum(0) if st.h1 else vt
-        return None, gH, gq, gG, gh
+        if torch.is_grad_enabled():  # create_graph=True: a second derivative is refused (below)
+            return _backward_once(ctx, gz)
+        return _backward(ctx, gz)
+
+
+def _backward(ctx, gz):
+    """`_FastBound.backward` with grad mode off (the engine's default, without create_graph)."""
+    st = ctx.st
+    g = _arr(gz)
+    M, n = g.shape
+    z, lam = st.z, st.lam
+    u, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
+    if st.Hinv is None:
+        run(_fast_batch.separable_adjoint, _fast_batch.separable_adjoint_parallel,
+            (st.H, st.active, lam, st.col, st.coef, g, u, v), st.threads, M)
+        ok = None
+    else:
+        ok = np.empty(M, np.bool_)
+        run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
+            (st.H, st.Hinv, st.held, st.useA, st.kk, st.idx, st.L, st.active, lam, st.col, st.coef,
+             g, u, v, ok), st.threads, M)
+    if not ((ok is None or ok.all()) and math.isfinite(u.sum()) and math.isfinite(v.sum())):
+        # a member whose set's factor failed (or overflowed) contributes exactly zero
+        keep = np.isfinite(u).all(1) & np.isfinite(v).all(1)
+        keep = (keep if ok is None else ok & keep)[:, None]
+        u, v = np.where(keep, u, 0.0), np.where(keep, v, 0.0)
+        z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
+    t = torch.from_numpy
+    need = ctx.needs_input_grad
+    gH = gq = gG = gh = None
+    if need[1]:
+        uz = t(u).T @ t(z)
+        gH = -0.5 * (uz + uz.T)
+    if need[2]:
+        gq = t(np.negative(u))  # numpy, not a torch op: the common case is this one tensor
+    if need[3]:
+        gG = -(t(lam).T @ t(u) + t(v).T @ t(z))
+    if need[4]:
+        gh = t(v.sum(0)) if st.h1 else t(v)
+    return None, gH, gq, gG, gh
+
+
+_backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
+_APPLY = super(torch.autograd.Function, _FastBound).apply
+_unwrap_dead = torch._functorch.utils.unwrap_dead_wrappers

@@ -170,6 +170,33 @@ def test_in_place_changes_reach_the_fast_entry():
     assert float((z - batch_reference(H, q, G, h)[0]).abs().max()) <= 1e-10
 
 
+@pytest.mark.parametrize("diagonal", [False, True])
+def test_fast_entry_takes_strided_inputs_and_refuses_a_second_derivative(diagonal):
+    H, q, G, h = _box_qp(7, 6, 11)
+    if diagonal:
+        H = torch.diag(torch.diagonal(H))
+    w = torch.randn(7, 6, generator=torch.Generator().manual_seed(2), dtype=f64)
+    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
+    z, info = solve_qp(H, qq, G, hh, return_info=True)
+    assert info.path == ("separable" if diagonal else "bounds-kernel")
+    gq, gh = torch.autograd.grad((z * w).sum(), (qq, hh))
+    # strided views (transposes of contiguous tensors): the same bits through the same entry
+    qs, hs = q.T.contiguous().T.requires_grad_(), h.T.contiguous().T.requires_grad_()
+    assert not qs.is_contiguous() and not hs.is_contiguous()
+    zs, info_s = solve_qp(H, qs, G, hs, return_info=True)
+    assert info_s.path == info.path and torch.equal(zs.detach(), z.detach())
+    gqs, ghs = torch.autograd.grad((zs * w).sum(), (qs, hs))
+    assert torch.equal(gqs, gq) and torch.equal(ghs, gh)
+    # create_graph=True: the first derivative is the same; differentiating it again (through a
+    # loss whose gradient in z depends on z, so that the backward's input requires grad) raises
+    ref = torch.autograd.grad((solve_qp(H, qq, G, hh) ** 2 * w).sum(), qq)[0]
+    z2 = solve_qp(H, qq, G, hh)
+    g1 = torch.autograd.grad((z2 ** 2 * w).sum(), qq, create_graph=True)[0]
+    assert torch.equal(g1.detach(), ref) and g1.requires_grad
+    with pytest.raises(RuntimeError, match="differentiate twice"):
+        g1.sum().backward()
+
+
 def _diag_qp(M, n, seed):
     """A positive diagonal H (the clamp), rows 2·e_i ≤ 2 and −e_i ≤ 0.5 (scaled, both sides)."""
     g = torch.Generator().manual_seed(seed)
