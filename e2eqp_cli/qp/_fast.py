@@ -12,12 +12,21 @@ is cut:
 - validation: the shape, dtype and device checks are a few attribute reads; what depends on the
   values of H or G alone (the symmetry and finiteness checks, the diagonal test that sends a
   separable H to the clamp, H's Cholesky factor and inverse, G's bound structure) is one memo
-  each, hit by one torch.equal against a private copy (values only: an in-place change, also
-  through .data, is seen); the finiteness of q and h is checked inside the kernel;
+  each, hit by comparing the bytes of a numpy view with those of the last miss (values only: an
+  in-place change, also through .data, is seen); the finiteness of q and h is checked inside the
+  kernel;
 - the boxes, their noise margins and the warm start's variable sets are built per member inside
   the compiled driver (`_fast_batch`) from the raw h, instead of ~20 torch ops;
-- one compiled call forward, one backward, on fresh numpy buffers; no QPData, path choice,
-  PathResult or general-path state; the backward is the layer's formulas on the adjoint.
+- one compiled call forward, one backward, each allocating its outputs and counting the members
+  that need a look (`_fast_batch.bound_batch`, `adjoint_batch`); no QPData, path choice, PathResult
+  or general-path state; the backward is the layer's formulas on the adjoint (−u as it comes).
+
+Few Python, numpy and torch calls matter here more than their warm cost says: when this box's
+caches are cold (after another solver's call of a few ms, as in bench/qp.py's interleaved
+timing) each torch op costs 20–50 µs and each numpy or numba call a few, against ~1 µs warm
+(bench/RESULTS.md, Round 14). Hence no torch op on a memo hit, one numpy(force=True) per input,
+Function's C apply without its Python wrapper, and once_differentiable's wrapper only where a
+graph of the backward is asked for (create_graph, which it refuses).
 
 Anything else declines (returns None) before any work, and the general route takes the call,
 with its full validation and error messages. A call whose batch has a member that is not
@@ -28,8 +37,6 @@ is exactly its own (at the price of one wasted kernel pass on such a call).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
@@ -39,7 +46,7 @@ from e2eqp_cli.qp._bounds import _g_structure, _h_factor
 from e2eqp_cli.qp._bounds_kernel import _MARGIN, _NP_DTYPE, ready
 from e2eqp_cli.qp._checks import _check_finite, _check_h
 from e2eqp_cli.qp._separable import _positive_diagonal
-from e2eqp_cli.qp._threads import run
+from e2eqp_cli.qp._threads import launch, serial
 from e2eqp_cli.qp.solver import QPInfo
 
 
@@ -48,7 +55,7 @@ class _ValueMemo:
     those of the last miss (one numpy view and one bytes comparison per call). Like
     `_checks._Memo(values_only=True)`, an in-place change, also through .data, is seen; unlike it,
     no torch op is called on a hit (a torch op costs 20–50 µs when this box's caches are cold,
-    a numpy method a few: measured in round 9, bench/RESULTS.md)."""
+    a numpy method a few: bench/RESULTS.md, Round 14)."""
 
     __slots__ = ("key", "value")
 
@@ -131,30 +138,33 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     if noise > _MARGIN * tol:  # float32: the margins cut to a tenth of tol (`_bounds_kernel`)
         cut = _MARGIN * tol / noise
     hn = _arr(h) if h.dim() == 2 else np.ascontiguousarray(np.broadcast_to(_arr(h), (M, m)))
+    qn = _arr(q)
     st = _FastState()
-    st.z, st.lam, st.active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
     st.H, st.Hinv, st.col, st.coef, st.h1 = Hn, Hinvn, col, coef, h.dim() == 1
-    pres, dres = np.empty(M, npd), np.empty(M, npd)
-    st.threads = opts.thread_count()
+    st.threads = k = opts.thread_count()
+    one = serial(k, M)
     if Hinvn is None:  # diagonal H: the clamp (which ignores a warm start, as `_separable`)
-        out = []
-        run(lambda *a: out.append(_fast_batch.separable(*a)),
-            lambda *a: out.append(_fast_batch.separable_parallel(*a)),
-            (Hn, _arr(q), hn, col, coef, tol, st.z, st.lam, st.active, pres, dres), st.threads, M)
-        if out[0]:
+        if one:
+            st.z, st.lam, st.active, pres, dres, bad = _fast_batch.separable_batch(Hn, qn, hn, col, coef, tol)
+        else:
+            st.z, st.lam, st.active = np.empty((M, n), npd), np.empty((M, m), npd), np.empty((M, m), np.bool_)
+            pres, dres = np.empty(M, npd), np.empty(M, npd)
+            bad = launch(_fast_batch.separable_parallel, (Hn, qn, hn, col, coef, tol, st.z, st.lam,
+                                                          st.active, pres, dres), k, M)
+        if bad:
             return None  # an empty box or an overflow: the general route flags it
         return _finish(st, H, q, G, h, np.ones(M, np.int64), pres, dres, return_info)
-    k = max(n // 2, 1)
-    st.held, st.useA, st.kk = np.empty((M, n), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64)
-    st.idx, st.L, iters = np.empty((M, k), np.int64), np.empty((M, k, k), npd), np.empty(M, np.int64)
-    ok = np.empty(M, np.bool_)
     wn = _NO_WARM if warm is None else warm.contiguous().numpy()
     steps = opts.kernel_steps if opts.kernel_steps is not None else 3 * n + 20
-    run(_fast_batch.solve, _fast_batch.solve_parallel,
-        (Hn, Hinvn, _arr(q), hn, wn, warm is not None, col, coef, noise, cut, opts.kernel_pdas_iter,
-         steps, tol, st.z, st.lam, st.active, st.held, st.useA, st.kk, st.idx, st.L, iters, pres, dres,
-         ok), st.threads, M)
-    if not ok.all():
+    args = (Hn, Hinvn, qn, hn, wn, warm is not None, col, coef, noise, cut, opts.kernel_pdas_iter, steps, tol)
+    if one:
+        out = _fast_batch.bound_batch(*args)
+    else:
+        out = _fast_batch.outputs(qn, m)
+        launch(_fast_batch.solve_parallel, args + out, k, M)
+        out = out + (_fast_batch.count_false(out[-1]),)
+    st.z, st.lam, st.active, st.held, st.useA, st.kk, st.idx, st.L, iters, pres, dres, _, bad = out
+    if bad:
         return None  # a member not verified: the general route decides the whole call
     return _finish(st, H, q, G, h, iters, pres, dres, return_info)
 
@@ -212,32 +222,39 @@ def _backward(ctx, gz):
     g = _arr(gz)
     M, n = g.shape
     z, lam = st.z, st.lam
-    u, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
-    if st.Hinv is None:
-        run(_fast_batch.separable_adjoint, _fast_batch.separable_adjoint_parallel,
-            (st.H, st.active, lam, st.col, st.coef, g, u, v), st.threads, M)
-        ok = None
+    ok = None
+    if serial(st.threads, M):
+        if st.Hinv is None:
+            nu, v, bad = _fast_batch.separable_adjoint_batch(st.H, st.active, lam, st.col, st.coef, g)
+        else:
+            nu, v, ok, bad = _fast_batch.adjoint_batch(st.H, st.Hinv, st.held, st.useA, st.kk, st.idx,
+                                                       st.L, st.active, lam, st.col, st.coef, g)
     else:
-        ok = np.empty(M, np.bool_)
-        run(_bound_batch.adjoint, _bound_batch.adjoint_parallel,
-            (st.H, st.Hinv, st.held, st.useA, st.kk, st.idx, st.L, st.active, lam, st.col, st.coef,
-             g, u, v, ok), st.threads, M)
-    if not ((ok is None or ok.all()) and math.isfinite(u.sum()) and math.isfinite(v.sum())):
-        # a member whose set's factor failed (or overflowed) contributes exactly zero
-        keep = np.isfinite(u).all(1) & np.isfinite(v).all(1)
+        nu, v = np.empty((M, n), g.dtype), np.empty((M, st.col.shape[0]), g.dtype)
+        if st.Hinv is None:
+            launch(_fast_batch.separable_adjoint_parallel, (st.H, st.active, lam, st.col, st.coef, g, nu, v),
+                   st.threads, M)
+        else:
+            ok = np.empty(M, np.bool_)
+            launch(_bound_batch.adjoint_parallel, (st.H, st.Hinv, st.held, st.useA, st.kk, st.idx, st.L,
+                                                   st.active, lam, st.col, st.coef, g, nu, v, ok), st.threads, M)
+        bad = _fast_batch.negate(nu, v) + (0 if ok is None else _fast_batch.count_false(ok))
+    # nu = −u: the gradient in q as it is
+    if bad:  # a member whose set's factor failed (or overflowed) contributes exactly zero
+        keep = np.isfinite(nu).all(1) & np.isfinite(v).all(1)
         keep = (keep if ok is None else ok & keep)[:, None]
-        u, v = np.where(keep, u, 0.0), np.where(keep, v, 0.0)
+        nu, v = np.where(keep, nu, 0.0), np.where(keep, v, 0.0)
         z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
     t = torch.from_numpy
     need = ctx.needs_input_grad
     gH = gq = gG = gh = None
     if need[1]:
-        uz = t(u).T @ t(z)
-        gH = -0.5 * (uz + uz.T)
+        uz = t(nu).T @ t(z)
+        gH = 0.5 * (uz + uz.T)
     if need[2]:
-        gq = t(np.negative(u))  # numpy, not a torch op: the common case is this one tensor
+        gq = t(nu)
     if need[3]:
-        gG = -(t(lam).T @ t(u) + t(v).T @ t(z))
+        gG = t(lam).T @ t(nu) - t(v).T @ t(z)
     if need[4]:
         gh = t(v.sum(0)) if st.h1 else t(v)
     return None, gH, gq, gG, gh

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp import _kernel
-from e2eqp_cli.qp._bound_batch import owned_rows
+from e2eqp_cli.qp._bound_batch import adjoint, owned_rows
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
@@ -243,3 +243,89 @@ def separable_adjoint_parallel(d, active, lam, col, coef, g, u, v, threads, k):
             m0, m1 = piece(c, M, k)
             _separable_adjoint_range(d, active, lam, col, coef, g, u, v, m0, m1)
             c = claim(counter)
+
+
+# The fast entry's own calls (`_fast`): each allocates its outputs here and returns them, with a
+# count of the members that need a look, so that a call makes one compiled call forward and one
+# backward and no numpy call around them (each costs a few µs when the box's caches are cold,
+# bench/RESULTS.md, Round 14).
+
+@_njit
+def outputs(q, m):
+    """The bound kernel's outputs for q's batch and m rows (written before read): z, λ, active,
+    held, useA, kk, idx, L, iters, pres, dres, ok (the arguments 14 … 25 of `solve`)."""
+    M, n = q.shape
+    k = max(n // 2, 1)
+    dt = q.dtype
+    return (np.empty((M, n), dt), np.empty((M, m), dt), np.empty((M, m), np.bool_),
+            np.empty((M, n), np.bool_), np.empty(M, np.bool_), np.empty(M, np.int64),
+            np.empty((M, k), np.int64), np.empty((M, k, k), dt), np.empty(M, np.int64),
+            np.empty(M, dt), np.empty(M, dt), np.empty(M, np.bool_))
+
+
+@_njit
+def count_false(ok):
+    """How many entries of the bool vector ok are False."""
+    c = 0
+    for i in range(ok.shape[0]):
+        if not ok[i]:
+            c += 1
+    return c
+
+
+@_njit
+def bound_batch(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol):
+    """`solve` on its own outputs (`outputs`): those, and how many members are not verified."""
+    o = outputs(q, col.shape[0])
+    z, lam, active, held, useA, kk, idx, L, iters, pres, dres, ok = o
+    solve(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
+          active, held, useA, kk, idx, L, iters, pres, dres, ok)
+    return o + (count_false(ok),)
+
+
+@_njit
+def separable_batch(d, q, h, col, coef, tol):
+    """`separable` on its own outputs: z, λ, active, pres, dres and the count of bad members."""
+    M, n = q.shape
+    m = col.shape[0]
+    z, lam, active = np.empty((M, n), q.dtype), np.empty((M, m), q.dtype), np.empty((M, m), np.bool_)
+    pres, dres = np.empty(M, q.dtype), np.empty(M, q.dtype)
+    bad = separable(d, q, h, col, coef, tol, z, lam, active, pres, dres)
+    return z, lam, active, pres, dres, bad
+
+
+@_njit
+def negate(u, v):
+    """u ← −u in place; how many members (rows) of u or v hold a value that is not finite."""
+    bad = 0
+    for i in range(u.shape[0]):
+        fin = True
+        for j in range(u.shape[1]):
+            u[i, j] = -u[i, j]
+            if not np.isfinite(u[i, j]):
+                fin = False
+        for j in range(v.shape[1]):
+            if not np.isfinite(v[i, j]):
+                fin = False
+        if not fin:
+            bad += 1
+    return bad
+
+
+@_njit
+def adjoint_batch(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g):
+    """The bound adjoint (`_bound_batch.adjoint`) on its own outputs: −u, v, ok and how many
+    members are not ok or not finite."""
+    M, n = g.shape
+    u, v, ok = np.empty((M, n), g.dtype), np.empty((M, col.shape[0]), g.dtype), np.empty(M, np.bool_)
+    adjoint(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok)
+    return u, v, ok, negate(u, v) + count_false(ok)
+
+
+@_njit
+def separable_adjoint_batch(d, active, lam, col, coef, g):
+    """`separable_adjoint` on its own outputs: −u, v and how many members are not finite."""
+    M, n = g.shape
+    u, v = np.empty((M, n), g.dtype), np.empty((M, col.shape[0]), g.dtype)
+    separable_adjoint(d, active, lam, col, coef, g, u, v)
+    return u, v, negate(u, v)

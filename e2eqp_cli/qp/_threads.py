@@ -61,25 +61,31 @@ def pieces(M: int, threads: int) -> int:
     return max(1, min(M, PIECES_PER_THREAD * threads))
 
 
-def launch(parallel, args, threads: int, M: int) -> None:
-    """parallel(*args, threads, pieces(M, threads)), leaving torch.get_num_threads() as it was."""
+def launch(parallel, args, threads: int, M: int):
+    """parallel(*args, threads, pieces(M, threads)) (its result), leaving torch.get_num_threads()
+    as it was."""
     k = pieces(M, threads)
     if _STARTED[0]:
-        parallel(*args, threads, k)
-        return
+        return parallel(*args, threads, k)
     nt = torch.get_num_threads()
     try:
-        parallel(*args, threads, k)
+        out = parallel(*args, threads, k)
         _STARTED[0] = True
     finally:
         torch.set_num_threads(nt)
+    return out
 
 
-def run(serial, parallel, args, threads: int, M: int) -> None:
-    """serial(*args), or parallel(*args, threads, k) when there are `threads` > 1 threads and at
-    least 2 members per thread in the batch of `M`."""
-    if threads <= 1 or M < 2 * threads:
-        serial(*args)
+def serial(threads: int, M: int) -> bool:
+    """Whether a batch of M members on `threads` threads runs the serial kernel (`run`)."""
+    return threads <= 1 or M < 2 * threads
+
+
+def run(one, parallel, args, threads: int, M: int) -> None:
+    """one(*args), the serial kernel, or parallel(*args, threads, k) when there are `threads` > 1
+    threads and at least 2 members per thread in the batch of `M`."""
+    if serial(threads, M):
+        one(*args)
     else:
         launch(parallel, args, threads, M)
 
