@@ -141,8 +141,8 @@ def _np64(x, M, k):
     """(M, k) float64 contiguous numpy of a per-member (M, k) or shared (k,) tensor (or zeros)."""
     if x is None:
         return np.zeros((M, 0))
-    x = x.detach().to(torch.float64)
-    return np.ascontiguousarray((x.expand(M, k) if x.dim() == 1 else x).numpy())
+    a = x.numpy(force=True)  # one call, no torch op (`_fast`: torch ops are dear when caches are cold)
+    return np.ascontiguousarray(np.broadcast_to(a, (M, k)) if a.ndim == 1 else a, dtype=np.float64)
 
 
 class DualFactor:

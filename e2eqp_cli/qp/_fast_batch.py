@@ -329,3 +329,32 @@ def separable_adjoint_batch(d, active, lam, col, coef, g):
     u, v = np.empty((M, n), g.dtype), np.empty((M, col.shape[0]), g.dtype)
     separable_adjoint(d, active, lam, col, coef, g, u, v)
     return u, v, negate(u, v)
+
+
+@_njit
+def sums_finite(q, h, b):
+    """Whether q.sum() + h.sum() + b.sum() is finite (no NaN or inf, and no overflow of the sum):
+    the fused dual entry's input check (`_fast_dual`) in one compiled call."""
+    return np.isfinite(_sum2(q) + _sum2(h) + _sum2(b))
+
+
+@_njit
+def _sum2(x):
+    s = 0.0
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            s += x[i, j]
+    return s
+
+
+@_njit
+def unverified(status, pres, dres, z, tol):
+    """Whether a dual kernel pass has a member that is not verified: a status, a residual above
+    tol (or NaN), or a z whose sum is not finite (`_fast_dual`)."""
+    s = 0.0
+    for i in range(status.shape[0]):
+        if status[i] != 0 or not (pres[i] <= tol and dres[i] <= tol):
+            return True
+        for j in range(z.shape[1]):
+            s += z[i, j]
+    return not np.isfinite(s)

@@ -6,13 +6,15 @@ same kernel on the same inputs (`_dual.kernel_solve`), so the answer, the info a
 are those of the general route; what that route spends around the kernel is cut (measured at
 the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
 
-- validation and the path choice are decided once per value of (H, G, E) (`_Decision`: three
-  torch.equal against private copies): H symmetric and finite, G and E finite, not a bound-only
+- validation and the path choice are decided once per value of (H, G, E) (`_Decision`: the
+  bytes of a numpy view of each against those of the entries kept, no torch op on a hit, as
+  `_fast._ValueMemo`): H symmetric and finite, G and E finite, not a bound-only
   G without E (a bound path's), not an E the layer eliminates through untouched variables
   (`_eliminate.plan_for`), not a float64 E-problem whose H is ill-conditioned enough for
   `_refine`, and H positive definite (the factor `_dual._Factor`, kept with the decision);
 - no QPData, PathResult, QPInfo unless asked for, or general-path state; one kernel call
-  forward, one backward (`_dual.DualFactor.adjoint`), then the layer's formulas.
+  forward, one backward (`_dual.DualFactor.adjoint`), then the layer's formulas; Function's C
+  apply without its Python wrapper, once_differentiable's only under create_graph (`_fast`).
 
 Anything else declines (returns None) before any work, and the general route takes the call
 with its full validation and error messages: also NaN or inf in q, h or b (checked before the
@@ -31,7 +33,7 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
-from e2eqp_cli.qp import _dual, _eliminate, _kernel, _refine
+from e2eqp_cli.qp import _dual, _eliminate, _fast_batch, _kernel, _refine
 from e2eqp_cli.qp._bounds import _g_structure
 from e2eqp_cli.qp._checks import _check_finite, _check_h
 from e2eqp_cli.qp.solver import QPInfo
@@ -61,34 +63,36 @@ def _decide(H, G, E, eliminate: bool):
     return f if f.ok else None
 
 
-def _same(copy, x) -> bool:
-    if copy is None or x is None:
-        return copy is None and x is None
-    return copy.shape == x.shape and copy.dtype == x.dtype and torch.equal(copy, x)
+def _value_key(x):
+    """(shape, dtype, bytes) of x's values, or None: compared on every call, so an in-place change
+    (also through .data) is always seen, with no torch op on a hit (`_fast._ValueMemo`)."""
+    if x is None:
+        return None
+    xn = x.numpy(force=True)
+    return xn.shape, xn.dtype.char, xn.tobytes()
 
 
 class _Decision:
     """`_decide` for the last few values of (H, G, E) seen (most recent first), reused while calls
     pass the same values (a rollout). More than one: a call the layer eliminates (declined here)
     solves its reduced problem through `solve_qp` again, so a rollout alternates two (H, G, E);
-    one entry rebuilt the reduced problem's factor on every call. The copies are private, so an
-    in-place change is always seen; the list is replaced whole, never edited in place."""
+    one entry rebuilt the reduced problem's factor on every call. The keys are the values' bytes,
+    so an in-place change is always seen; the list is replaced whole, never edited in place."""
 
     SIZE = 4
 
     def __init__(self):
-        self.entries = ()  # ((H, G, E copies, eliminate), decision), most recent first
+        self.entries = ()  # ((H, G, E value keys, eliminate), decision), most recent first
 
     def get(self, H, G, E, eliminate: bool):
-        xs = tuple(None if x is None else x.detach() for x in (H, G, E))
+        key = (_value_key(H), _value_key(G), _value_key(E), eliminate)
         entries = self.entries
         for i, (k, value) in enumerate(entries):
-            if k[3] == eliminate and all(_same(a, b) for a, b in zip(k[:3], xs)):
+            if k == key:
                 if i:
                     self.entries = (entries[i],) + entries[:i] + entries[i + 1:]
                 return value
-        value = _decide(*xs, eliminate)
-        key = tuple(None if x is None else x.clone() for x in xs) + (eliminate,)
+        value = _decide(*(None if x is None else x.detach() for x in (H, G, E)), eliminate)
         self.entries = ((key, value),) + entries[:self.SIZE - 1]
         return value
 
@@ -136,12 +140,12 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     wn = np.ascontiguousarray(warm.numpy()) if warm is not None and m else None
     threads = opts.thread_count()
     qn, hn, bn = _dual._np64(q, M, n), _dual._np64(h, M, m), _dual._np64(b, M, p)
-    if not math.isfinite(qn.sum() + hn.sum() + bn.sum()):
+    if not _fast_batch.sums_finite(qn, hn, bn):
         return None  # NaN or inf (or an overflow of the sum): the general route checks and raises
     outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads, opts.kernel_pdas_iter,
                               opts.dual_bound)
     z, lam, active, status, its, pres, dres, factors = outs
-    if status.any() or not (pres.max() <= tol and dres.max() <= tol and math.isfinite(z.sum())):
+    if _fast_batch.unverified(status, pres, dres, z, tol):
         # a member not verified: the general route takes the call with this kernel pass
         return Handover((_dual.Solved, _dual.path_result(_dual.kernel_result(f, outs, dt, tol), threads)))
     st = _DualState()
@@ -153,7 +157,10 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     st.active, st.m, st.h1, st.b1 = t(active), m, h is not None and h.dim() == 1, b is not None and b.dim() == 1
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
-        zt = _FastDual.apply(st, *tensors)
+        if torch._C._are_functorch_transforms_active():
+            zt = _FastDual.apply(st, *tensors)
+        else:  # Function.apply without its Python wrapper, as `_fast`
+            zt = _APPLY(st, *_unwrap_dead(tensors))
     else:
         zt = st.z.view_as(st.z)
     if not return_info:
@@ -189,30 +196,41 @@ class _FastDual(torch.autograd.Function):
         return st.z.view_as(st.z)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, gz):
-        st = ctx.st
-        u, v = st.fac.adjoint(gz.contiguous(), st.active, st.threads)
-        z, lam, m = st.z, st.lam, st.m
-        if not (math.isfinite(float(u.sum())) and math.isfinite(float(v.sum()))):
-            # a member whose adjoint overflowed contributes exactly zero (as the layer)
-            keep = (torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
-            u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
-            z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
-        need = ctx.needs_input_grad
-        gH = gq = gG = gh = gE = gb = None
-        if need[1]:
-            uz = u.T @ z
-            gH = -0.5 * (uz + uz.T)
-        if need[2]:
-            gq = -u
-        vG, vE = v[:, :m], v[:, m:]
-        if need[3]:
-            gG = -(lam[:, :m].T @ u + vG.T @ z)
-        if need[4]:
-            gh = vG.sum(0) if st.h1 else vG
-        if need[5]:
-            gE = -(lam[:, m:].T @ u + vE.T @ z)
-        if need[6]:
-            gb = vE.sum(0) if st.b1 else vE
-        return None, gH, gq, gG, gh, gE, gb
+        if torch.is_grad_enabled():  # create_graph=True: a second derivative is refused
+            return _backward_once(ctx, gz)
+        return _backward(ctx, gz)
+
+
+def _backward(ctx, gz):
+    """`_FastDual.backward` with grad mode off (the engine's default, without create_graph)."""
+    st = ctx.st
+    u, v = st.fac.adjoint(gz.contiguous(), st.active, st.threads)
+    z, lam, m = st.z, st.lam, st.m
+    if not (math.isfinite(float(u.sum())) and math.isfinite(float(v.sum()))):
+        # a member whose adjoint overflowed contributes exactly zero (as the layer)
+        keep = (torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
+        u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
+        z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
+    need = ctx.needs_input_grad
+    gH = gq = gG = gh = gE = gb = None
+    if need[1]:
+        uz = u.T @ z
+        gH = -0.5 * (uz + uz.T)
+    if need[2]:
+        gq = -u
+    vG, vE = v[:, :m], v[:, m:]
+    if need[3]:
+        gG = -(lam[:, :m].T @ u + vG.T @ z)
+    if need[4]:
+        gh = vG.sum(0) if st.h1 else vG
+    if need[5]:
+        gE = -(lam[:, m:].T @ u + vE.T @ z)
+    if need[6]:
+        gb = vE.sum(0) if st.b1 else vE
+    return None, gH, gq, gG, gh, gE, gb
+
+
+_backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
+_APPLY = super(torch.autograd.Function, _FastDual).apply
+_unwrap_dead = torch._functorch.utils.unwrap_dead_wrappers

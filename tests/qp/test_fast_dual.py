@@ -79,6 +79,18 @@ def test_in_place_changes_of_shared_matrices_are_seen(general_route_off):
         assert float((z - zr).abs().max()) <= 1e-9
 
 
+def test_a_second_derivative_is_refused_and_the_first_is_the_same(general_route_off):
+    H, q, G, h, E, b = _qp(5, seed=27)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(3), dtype=f64)
+    qq = q.clone().requires_grad_()
+    ref = torch.autograd.grad((solve_qp(H, qq, G, h, E, b, options=KERNEL) ** 2 * w).sum(), qq)[0]
+    z = solve_qp(H, qq, G, h, E, b, options=KERNEL)
+    g1 = torch.autograd.grad((z ** 2 * w).sum(), qq, create_graph=True)[0]
+    assert torch.equal(g1.detach(), ref) and g1.requires_grad
+    with pytest.raises(RuntimeError, match="differentiate twice"):
+        g1.sum().backward()
+
+
 def test_warm_start_and_two_threads_through_the_fused_entry(general_route_off):
     H, q, G, h, E, b = _qp(40, seed=27)
     z0, i0 = solve_qp(H, q, G, h, E, b, return_info=True, options=KERNEL)
