@@ -155,6 +155,11 @@ class DualFactor:
     def adjoint(self, gz, active, threads=1):
         """[u; v] = K_A⁻¹[gz; 0] with A the final set plus the rows of `active` (M, m) not in it
         (weakly active rows; added to the factors when independent of it)."""
+        u, v = self.adjoint_np(gz, active, threads)
+        return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
+
+    def adjoint_np(self, gz, active, threads=1):
+        """`adjoint` as float64 numpy arrays (fresh: the caller may write them)."""
         M, n = gz.shape
         f = self.f
         g = _np64(gz, M, n)
@@ -167,7 +172,7 @@ class DualFactor:
             Qs, Rs, acts, kk = self.factors
             run(KA.adjoint, KA.adjoint_parallel, (f.tuple, f.cn, f.m, f.pe, Qs, Rs, acts, kk, extra, g, u, v, _EPS),
                 threads, M)
-        return torch.from_numpy(u).to(self.dtype), torch.from_numpy(v).to(self.dtype)
+        return u, v
 
 
 _EPS = float(np.finfo(np.float64).eps)

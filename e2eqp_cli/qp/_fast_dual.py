@@ -26,7 +26,6 @@ does its own, so every status flag, fallback and error is its own, without a sec
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -205,27 +204,31 @@ class _FastDual(torch.autograd.Function):
 def _backward(ctx, gz):
     """`_FastDual.backward` with grad mode off (the engine's default, without create_graph)."""
     st = ctx.st
-    u, v = st.fac.adjoint(gz.contiguous(), st.active, st.threads)
+    nu, v = st.fac.adjoint_np(gz, st.active, st.threads)
+    bad = _fast_batch.negate(nu, v)  # nu = −u, the gradient in q as it is; members not finite
+    t = torch.from_numpy
+    nu, v = t(nu), t(v)
+    if st.fac.dtype != torch.float64:
+        nu, v = nu.to(st.fac.dtype), v.to(st.fac.dtype)
     z, lam, m = st.z, st.lam, st.m
-    if not (math.isfinite(float(u.sum())) and math.isfinite(float(v.sum()))):
-        # a member whose adjoint overflowed contributes exactly zero (as the layer)
-        keep = (torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1))[:, None]
-        u, v = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0)
+    if bad:  # a member whose adjoint overflowed contributes exactly zero (as the layer)
+        keep = (torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1))[:, None]
+        nu, v = torch.where(keep, nu, 0.0), torch.where(keep, v, 0.0)
         z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
     need = ctx.needs_input_grad
     gH = gq = gG = gh = gE = gb = None
     if need[1]:
-        uz = u.T @ z
-        gH = -0.5 * (uz + uz.T)
+        uz = nu.T @ z
+        gH = 0.5 * (uz + uz.T)
     if need[2]:
-        gq = -u
+        gq = nu
     vG, vE = v[:, :m], v[:, m:]
     if need[3]:
-        gG = -(lam[:, :m].T @ u + vG.T @ z)
+        gG = lam[:, :m].T @ nu - vG.T @ z
     if need[4]:
         gh = vG.sum(0) if st.h1 else vG
     if need[5]:
-        gE = -(lam[:, m:].T @ u + vE.T @ z)
+        gE = lam[:, m:].T @ nu - vE.T @ z
     if need[6]:
         gb = vE.sum(0) if st.b1 else vE
     return None, gH, gq, gG, gh, gE, gb
