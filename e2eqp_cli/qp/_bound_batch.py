@@ -30,24 +30,23 @@ def _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, 
                  pres, dres, ok, m0, m1):
     n = q.shape[1]
     dt = q.dtype
-    zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
-    held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
-    z0, hz = np.empty(n, dt), np.empty(n, dt)
+    ws, wb = np.empty((6, n), dt), np.empty((3, n), np.bool_)  # `_kernel.forward_member`'s scratch
     _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
                    col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
-                   pres, dres, ok, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz)
+                   pres, dres, ok, m0, m1, ws, wb)
 
 
 @_kernel._njit  # the member loop without reference counting: the scratch comes from `_solve_range`
 def _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
                    col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
-                   pres, dres, ok, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz):
+                   pres, dres, ok, m0, m1, ws, wb):
+    r, hz, held = ws[1], ws[5], wb[0]  # read after `_kernel.forward_member`
     n = q.shape[1]
     floor = 0.1 * noise  # the rounding floor of a residual (10 eps in float64), see `_kernel._refine`
     for m in range(m0, m1):
         have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
                                          noise, max_iter, pas_iter, z, alo, ahi, iters, conv, useA,
-                                         kk, idx, L, m, zb, r, mu, tmp, held, nlo, nhi, z0, hz, floor)
+                                         kk, idx, L, m, ws, wb, floor)
         for j in range(n):  # the set of the kept factor (all held, kk = 0: none needed)
             fheld[m, j] = held[j] if elig[m] else True
         _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,

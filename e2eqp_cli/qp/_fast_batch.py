@@ -77,18 +77,17 @@ def _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_i
            ahi, elig, conv, m0, m1):
     n = q.shape[1]
     dt = q.dtype
-    zb, r, mu, tmp = np.empty(n, dt), np.empty(n, dt), np.empty(n, dt), np.empty(n, dt)
-    held, nlo, nhi = np.empty(n, np.bool_), np.empty(n, np.bool_), np.empty(n, np.bool_)
-    z0, hz = np.empty(n, dt), np.empty(n, dt)
+    ws, wb = np.empty((6, n), dt), np.empty((3, n), np.bool_)  # `_kernel.forward_member`'s scratch
     _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
              active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
-             ahi, elig, conv, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz)
+             ahi, elig, conv, m0, m1, ws, wb)
 
 
 @_kernel._njit  # no reference counting in the per-member loop (see `_kernel._njit`)
 def _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
              active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
-             ahi, elig, conv, m0, m1, zb, r, mu, tmp, held, nlo, nhi, z0, hz):
+             ahi, elig, conv, m0, m1, ws, wb):
+    r, hz, held = ws[1], ws[5], wb[0]  # read after `_kernel.forward_member`
     n = q.shape[1]
     ncut = noise * cut  # the margin the iteration compares multipliers with
     floor = 0.1 * ncut  # the rounding floor of a residual, see `_kernel._refine`
@@ -98,7 +97,7 @@ def _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas
                               whi, m)
         have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
                                          ncut, max_iter, pas_iter, z, alo, ahi, iters, conv, useA,
-                                         kk, idx, L, m, zb, r, mu, tmp, held, nlo, nhi, z0, hz, floor)
+                                         kk, idx, L, m, ws, wb, floor)
         for j in range(n):
             fheld[m, j] = held[j] if elig[m] else True
         _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,

@@ -161,11 +161,19 @@ def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
 
 @_njit
 def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
-                   pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m, zb, r, mu, tmp, held,
-                   nlo, nhi, z0, hz, floor):
-    """The active-set iteration of member m if eligible (outputs written in place; zb … hz:
-    (n,) scratch; returns whether hz holds Hz of the final z, see `_refine`): the primal–dual active-set iteration (fast, not monotone: it can cycle on an
-    ill-conditioned H), then, if it did not settle, the monotone primal active-set method."""
+                   pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m, ws, wb, floor):
+    """The active-set iteration of member m if eligible (outputs written in place; returns whether
+    hz holds Hz of the final z, see `_refine`): the primal–dual active-set iteration (fast, not
+    monotone: it can cycle on an ill-conditioned H), then, if it did not settle, the monotone
+    primal active-set method. Scratch: ws (6, n) float rows zb, r, mu, tmp, z0, hz and wb (3, n)
+    bool rows held, nlo, nhi; the caller reads r = ws[1], hz = ws[5] and held = wb[0] after it.
+
+    At most 30 parameters: past 30 positional arguments Python compiles a call as f(*args)
+    (CALL_FUNCTION_EX), which numba lowers by packing every argument into a tuple and out again;
+    with the 34 this function had, that packing was a quarter of a member's time at n = 5 (perf,
+    bench/RESULTS.md Round 14)."""
+    zb, r, mu, tmp, z0, hz = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5]
+    held, nlo, nhi = wb[0], wb[1], wb[2]
     n = q.shape[1]
     conv[m] = False
     iters[m] = 0

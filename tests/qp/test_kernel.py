@@ -237,3 +237,44 @@ def test_float32_members_settle_in_the_kernel_with_float32_accuracy(monkeypatch)
     z, info = solve_qp(H.float(), q.float(), G.float(), h.float(), return_info=True)
     assert info.path == "bounds-kernel" and not info.fallback.any() and (info.status == SOLVED).all()
     assert float(((z.double() - z64).abs().amax(-1) / (1 + z64.abs().amax(-1))).max()) <= 1e-4
+
+
+def _star_calls(dispatcher):
+    """The names of the functions `dispatcher`'s Python source calls as f(*args) (bytecode
+    CALL_FUNCTION_EX: CPython compiles a call of more than 30 positional arguments so)."""
+    import dis
+
+    ins = list(dis.get_instructions(dispatcher.py_func))
+    out = []
+    for k, i in enumerate(ins):
+        if i.opname == "CALL_FUNCTION_EX":
+            j = k
+            while j > 0 and ins[j].opname != "BUILD_LIST":
+                j -= 1
+            names = [x.argval for x in ins[max(0, j - 3):j] if x.opname in ("LOAD_GLOBAL", "LOAD_ATTR", "LOAD_METHOD")]
+            out.append(names[-1] if names else "?")
+    return out
+
+
+def test_no_member_loop_calls_a_compiled_function_with_star_args():
+    # numba lowers f(*args) by packing every argument into a tuple and out again: inside a
+    # member loop (the functions compiled without reference counting, `_kernel._njit`) that was
+    # a quarter of a member's time at n = 5 (forward_member, 34 arguments; bench/RESULTS.md
+    # Round 14). A per-range driver (reference counted) may still call so, once per piece.
+    import importlib
+    import pkgutil
+
+    import numba
+
+    import e2eqp_cli.qp as qp
+
+    seen, bad = 0, []
+    for mi in pkgutil.iter_modules(qp.__path__):
+        mod = importlib.import_module(f"e2eqp_cli.qp.{mi.name}")
+        for name, d in vars(mod).items():
+            if not (isinstance(d, numba.core.registry.CPUDispatcher) and d.py_func.__module__ == mod.__name__):
+                continue
+            seen += 1
+            if d.targetoptions.get("_nrt", True) is False:
+                bad += [f"{mi.name}.{name} -> {c}" for c in _star_calls(d)]
+    assert seen > 20 and not bad, bad
