@@ -79,7 +79,7 @@ def solve_parallel(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
             c = claim(counter)
 
 
-@_kernel._njit  # allocates nothing: no reference counting (`_kernel._njit`)
+@_kernel.member  # allocates nothing, inlined into the member loop (`_kernel.member`)
 def adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m, hn,
                    r, zb, tmp):
     """u, v of member m (module docstring); ok[m]: its set's factor exists (H_FF or the Schur

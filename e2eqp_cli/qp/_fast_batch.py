@@ -34,7 +34,7 @@ def _scratch(M, n, dt):
     return np.empty((M, n), dt), np.empty((M, n), dt), np.empty((M, n), dt), np.empty((M, n), dt)
 
 
-@_kernel._njit  # allocates nothing: no reference counting (`_kernel._njit`)
+@_kernel.member  # allocates nothing, inlined into the member loop (`_kernel.member`)
 def _box_member(q, h, warm, use_warm, col, coef, noise, cut, lo, hi, los, his, wlo, whi, m):
     """Member m's box, margins and warm sets (rows m of lo … whi); whether it is eligible."""
     n = q.shape[1]

@@ -49,6 +49,17 @@ def _njit(f):
             if HAVE_NUMBA else f)
 
 
+def member(f):
+    """`_njit` with inline="always": a member's whole step (its box, `forward_member`,
+    `verify_member`), compiled into the member loop that calls it (numba inlines its IR there)
+    instead of being called with its 15–27 array arguments, each passed as a 7–11 word struct:
+    those calls were a third of a member's time at n = 5 (perf; 494 → 297 ns per member at the
+    double-integrator MPC N = 5, 7 % at N = 20, the same bits; bench/RESULTS.md Round 14). Numba
+    cannot inline a call written f(*args) (more than 30 arguments), so these keep to 30."""
+    return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", _nrt=False,
+                       inline="always")(f) if HAVE_NUMBA else f)
+
+
 @_njit
 def _chol(P, k):
     """In-place lower Cholesky of P[:k, :k] (reads and writes the lower triangle only); False
@@ -159,7 +170,7 @@ def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
             out[idx[a]] = tmp[a]
 
 
-@_njit
+@member
 def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter,
                    pas_iter, z, alo, ahi, iters, conv, useA, kk, idx, L, m, ws, wb, floor):
     """The active-set iteration of member m if eligible (outputs written in place; returns whether
@@ -353,7 +364,7 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
         z[i] = x[i]
 
 
-@_njit
+@member
 def verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
                   lam, active, pres, dres, ok, m, hz, gl, have_hz):
     """The torch path's verification (`_bounds._verify` + `solver.residuals`) of member m (hz,
