@@ -73,29 +73,36 @@ def main():
             data = problem(M, n, m, p, args.density, args.seed)
             H, q, G, h, E, b = data
             w = torch.randn(M, n, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+            sm = []  # per checked member: whether its gradient exists (no degenerate or weakly active row)
             try:
-                zr, gqr, ghr, gbr, _ = fam.reference(data, 4, w)
+                zr, gqr, ghr, gbr, _ = fam.reference(data, 4, w, smooth_out=sm)
             except np.linalg.LinAlgError:  # a degenerate member (more active rows than n − p)
                 zr = None
             peers = {lbl: PEERS[lbl](data, M, torch.float64)[0] for lbl in ["e2eqp"] + args.peers}
             times = {k: [] for k in peers}
-            errs = (float("nan"), float("nan"))
+            errs = (float("nan"), float("nan"), 0)
             for rep in range(args.reps + 1):
                 for lbl, f in peers.items():
                     el, _, z, (qq, hh, bb) = qp_peers._call(f, q, h, b, w, backward=True)
                     if rep:
                         times[lbl].append(el)
                     elif lbl == "e2eqp" and zr is not None:
+                        # gradients compared where they exist (as bench/qp.py): a degenerate member's
+                        # gradient in h is not unique (e.g. (8, 16, 0), B = 1024: 11 active rows of 8
+                        # variables, 3 of them at λ = 0, 0.8 apart from the reference's choice)
+                        keep = torch.tensor(sm, dtype=torch.bool)
                         g = [qq.grad[:4], hh.grad[:4]] + ([bb.grad[:4]] if bb is not None else [])
                         gr = [gqr, ghr] + ([gbr] if bb is not None else [])
-                        errs = (qp_peers._rel(z[:4], zr), max(qp_peers._rel(a, c) for a, c in zip(g, gr)))
+                        ge = max(qp_peers._rel(a[keep], c[keep]) for a, c in zip(g, gr)) if keep.any() else float("nan")
+                        errs = (qp_peers._rel(z[:4], zr), ge, int((~keep).sum()))
             _, info = solve_qp(H, q, G, h, E, b, return_info=True)
             fb = 0 if info.fallback is None else int(info.fallback.sum())
             te = statistics.median(times["e2eqp"])
             cells = "".join(f" {statistics.median(times[x]) * 1e3:.2f} | {statistics.median(times[x]) / te:.2f} |"
                             for x in args.peers)
             print(f"| {n}, {m}, {p} | {args.density} | {M} | {te * 1e3:.2f} |{cells} "
-                  f"{errs[0]:.1e} | {errs[1]:.1e} | {info.path} ({fb} to fallback) |", flush=True)
+                  f"{errs[0]:.1e} | {errs[1]:.1e}{f' ({errs[2]} of 4 without one)' if errs[2] else ''} | "
+                  f"{info.path} ({fb} to fallback) |", flush=True)
 
 
 if __name__ == "__main__":

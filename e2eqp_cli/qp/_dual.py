@@ -142,7 +142,9 @@ def _np64(x, M, k):
     if x is None:
         return np.zeros((M, 0))
     a = x.numpy(force=True)  # one call, no torch op (`_fast`: torch ops are dear when caches are cold)
-    return np.ascontiguousarray(np.broadcast_to(a, (M, k)) if a.ndim == 1 else a, dtype=np.float64)
+    if a.ndim == 1:  # a copy: a broadcast view is read-only (and a view of the caller's tensor at M = 1)
+        return np.array(np.broadcast_to(a, (M, k)), dtype=np.float64)
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 class DualFactor:

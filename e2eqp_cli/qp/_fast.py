@@ -17,8 +17,9 @@ is cut:
   kernel;
 - the boxes, their noise margins and the warm start's variable sets are built per member inside
   the compiled driver (`_fast_batch`) from the raw h, instead of ~20 torch ops;
-- one compiled call forward, one backward, each allocating its outputs and counting the members
-  that need a look (`_fast_batch.bound_batch`, `adjoint_batch`); no QPData, path choice, PathResult
+- one compiled call forward, one backward, each (on one thread) allocating its outputs and counting
+  the members that need a look (`_fast_batch.bound_batch`, `adjoint_batch`; the parallel kernels
+  write into buffers allocated here); no QPData, path choice, PathResult
   or general-path state; the backward is the layer's formulas on the adjoint (−u as it comes).
 
 Few Python, numpy and torch calls matter here more than their warm cost says: when this box's
@@ -137,7 +138,7 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     noise, cut = 100 * float(np.finfo(npd).eps), 1.0
     if noise > _MARGIN * tol:  # float32: the margins cut to a tenth of tol (`_bounds_kernel`)
         cut = _MARGIN * tol / noise
-    hn = _arr(h) if h.dim() == 2 else np.ascontiguousarray(np.broadcast_to(_arr(h), (M, m)))
+    hn = _arr(h) if h.dim() == 2 else np.broadcast_to(_arr(h), (M, m)).copy()  # writable, never a view
     qn = _arr(q)
     st = _FastState()
     st.H, st.Hinv, st.col, st.coef, st.h1 = Hn, Hinvn, col, coef, h.dim() == 1
@@ -181,10 +182,10 @@ class _FastState:
 def _finish(st, H, q, G, h, iters, pres, dres, return_info):
     """z on the autograd graph (one `_FastBound` node) when a gradient is wanted, and the info."""
     if torch.is_grad_enabled() and (q.requires_grad or h.requires_grad or H.requires_grad or G.requires_grad):
-        if torch._C._are_functorch_transforms_active():
+        if _C_APPLY is None or torch._C._are_functorch_transforms_active():
             zt = _FastBound.apply(st, H, q, G, h)
         else:  # what Function.apply does then, without its Python wrapper (half its cost, cold)
-            zt = _APPLY(st, *_unwrap_dead((H, q, G, h)))
+            zt = _C_APPLY[0](st, *_C_APPLY[1]((H, q, G, h)))
     else:
         zt = torch.from_numpy(st.z)
     if not return_info:
@@ -261,5 +262,17 @@ def _backward(ctx, gz):
 
 
 _backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
-_APPLY = super(torch.autograd.Function, _FastBound).apply
-_unwrap_dead = torch._functorch.utils.unwrap_dead_wrappers
+
+
+def c_apply(cls):
+    """(apply, unwrap) for `Function.apply` without its Python wrapper, for cls: what that wrapper
+    does when no functorch transform is active and cls defines no setup_context (torch 2.x), or
+    None where this torch lacks the pieces (then callers use cls.apply)."""
+    unwrap = getattr(getattr(torch, "_functorch", None) and torch._functorch.utils, "unwrap_dead_wrappers", None)
+    active = getattr(torch._C, "_are_functorch_transforms_active", None)
+    if unwrap is None or active is None:
+        return None
+    return super(torch.autograd.Function, cls).apply, unwrap
+
+
+_C_APPLY = c_apply(_FastBound)

@@ -13,7 +13,7 @@ the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
   (`_eliminate.plan_for`), not a float64 E-problem whose H is ill-conditioned enough for
   `_refine`, and H positive definite (the factor `_dual._Factor`, kept with the decision);
 - no QPData, PathResult, QPInfo unless asked for, or general-path state; one kernel call
-  forward, one backward (`_dual.DualFactor.adjoint`), then the layer's formulas; Function's C
+  forward, one backward (`_dual.DualFactor.adjoint_np`), then the layer's formulas; Function's C
   apply without its Python wrapper, once_differentiable's only under create_graph (`_fast`).
 
 Anything else declines (returns None) before any work, and the general route takes the call
@@ -35,6 +35,7 @@ from torch.autograd.function import once_differentiable
 from e2eqp_cli.qp import _dual, _eliminate, _fast_batch, _kernel, _refine
 from e2eqp_cli.qp._bounds import _g_structure
 from e2eqp_cli.qp._checks import _check_finite, _check_h
+from e2eqp_cli.qp._fast import c_apply
 from e2eqp_cli.qp.solver import QPInfo
 
 _FLOATS = (torch.float64, torch.float32)
@@ -156,10 +157,10 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     st.active, st.m, st.h1, st.b1 = t(active), m, h is not None and h.dim() == 1, b is not None and b.dim() == 1
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
-        if torch._C._are_functorch_transforms_active():
+        if _C_APPLY is None or torch._C._are_functorch_transforms_active():
             zt = _FastDual.apply(st, *tensors)
         else:  # Function.apply without its Python wrapper, as `_fast`
-            zt = _APPLY(st, *_unwrap_dead(tensors))
+            zt = _C_APPLY[0](st, *_C_APPLY[1](tensors))
     else:
         zt = st.z.view_as(st.z)
     if not return_info:
@@ -186,7 +187,7 @@ class _DualState:
 
 class _FastDual(torch.autograd.Function):
     """One node: forward returns the kernel's z, backward the layer's gradients (`layer.solve_qp`)
-    on the compiled adjoint (`_dual.DualFactor.adjoint`)."""
+    on the compiled adjoint (`_dual.DualFactor.adjoint_np`)."""
 
     @staticmethod
     def forward(ctx, st, H, q, G, h, E, b):
@@ -208,8 +209,9 @@ def _backward(ctx, gz):
     bad = _fast_batch.negate(nu, v)  # nu = −u, the gradient in q as it is; members not finite
     t = torch.from_numpy
     nu, v = t(nu), t(v)
-    if st.fac.dtype != torch.float64:
+    if st.fac.dtype != torch.float64:  # a finite float64 value can overflow float32: check after
         nu, v = nu.to(st.fac.dtype), v.to(st.fac.dtype)
+        bad = bad or not bool(torch.isfinite(nu).all() and torch.isfinite(v).all())
     z, lam, m = st.z, st.lam, st.m
     if bad:  # a member whose adjoint overflowed contributes exactly zero (as the layer)
         keep = (torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1))[:, None]
@@ -235,5 +237,4 @@ def _backward(ctx, gz):
 
 
 _backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
-_APPLY = super(torch.autograd.Function, _FastDual).apply
-_unwrap_dead = torch._functorch.utils.unwrap_dead_wrappers
+_C_APPLY = c_apply(_FastDual)

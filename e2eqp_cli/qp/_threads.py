@@ -1,7 +1,7 @@
 """Splitting a compiled batch over numba threads: contiguous pieces, claimed one at a time.
 
 Every compiled batch of the qp package (`_bounds_kernel`, `_dual`: forward and adjoint) goes
-through `run`, which calls the serial kernel or the parallel one (numba `parallel=True`, one
+through `run` (or, where the serial kernel returns its own outputs, `serial` and `launch`: `_fast`), which calls the serial kernel or the parallel one (numba `parallel=True`, one
 prange iteration per thread). The parallel kernels cut the batch into `pieces(M, threads)`
 contiguous pieces (`piece` gives their bounds) and every thread takes the next unclaimed piece
 (`claim`, an atomic counter) until none is left, instead of one fixed half per thread: a thread
