@@ -3,7 +3,7 @@ of members, serial or over numba threads that claim contiguous pieces of the bat
 
 Members are independent and each runs the same code whatever the split, so the results are the
 same bits for every thread count. The per-member work is `_kernel.forward_member` (the
-active-set iteration), `_kernel.verify_member` (residuals, multipliers, weakly active rows) and
+active-set iteration), `verify_member` below (residuals, multipliers, weakly active rows) and
 `adjoint_member` below.
 
 Adjoint of member m on its active rows A (weakly active included): a variable is held when a row
@@ -49,7 +49,7 @@ def _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
                                          kk, idx, L, m, ws, wb, floor)
         for j in range(n):  # the set of the kept factor (all held, kk = 0: none needed)
             fheld[m, j] = held[j] if elig[m] else True
-        _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
+        verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
                               dres, ok, m, hz, r, have_hz)
 
 
@@ -77,6 +77,60 @@ def solve_parallel(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
                          pas_iter, col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L,
                          fheld, lam, active, pres, dres, ok, m0, m1)
             c = claim(counter)
+
+
+@_kernel.member
+def verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
+                  lam, active, pres, dres, ok, m, hz, gl, have_hz):
+    """The torch path's verification (`_bounds._verify` + `solver.residuals`) of member m (hz,
+    gl: (n,) scratch; hz already holds Hz when have_hz): row multipliers from stationarity and their signs, relative primal and
+    dual residuals; then the weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active
+    set, as in `layer`."""
+    n = q.shape[1]
+    mr = col.shape[0]
+    fin = True
+    for i in range(n):
+        if not have_hz:
+            s = 0.0
+            for j in range(n):
+                s += H[i, j] * z[m, j]
+            hz[i] = s
+        gl[i] = 0.0
+        if not np.isfinite(z[m, i]):
+            fin = False
+    lmax = 0.0
+    for j in range(mr):
+        c = col[j]
+        a = ahi[m, c] if coef[j] > 0 else alo[m, c]
+        active[m, j] = a
+        v = -(hz[c] + q[m, c]) / coef[j] if a else 0.0
+        lam[m, j] = v
+        lmax = max(lmax, abs(v))
+    sign_ok = True
+    gzmax = 0.0
+    hmax = 0.0
+    viol = 0.0
+    for j in range(mr):
+        if lam[m, j] < -tol * (1.0 + lmax):
+            sign_ok = False
+        if lam[m, j] < 0.0:
+            lam[m, j] = 0.0
+        c = col[j]
+        gz = coef[j] * z[m, c]
+        gzmax = max(gzmax, abs(gz))
+        hmax = max(hmax, abs(h[m, j]))
+        viol = max(viol, gz - h[m, j])
+        gl[c] += coef[j] * lam[m, j]
+        if gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j])):
+            active[m, j] = True
+    pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
+    den = 0.0
+    rmax = 0.0
+    for i in range(n):
+        den = max(den, abs(hz[i]), abs(q[m, i]), abs(gl[i]))
+        rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
+    dres[m] = rmax / (1.0 + den)
+    ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)
 
 
 @_kernel.member  # allocates nothing, inlined into the member loop (`_kernel.member`)

@@ -4,7 +4,7 @@
 warm start as variable-level sets, all built beforehand by torch ops (`_bounds._boxes`,
 `BoundStructure.vars_from_rows`); here each member builds its own from its row of h (and of the
 warm start's rows) in compiled code, then runs the same `_kernel.forward_member` and
-`_kernel.verify_member`. The boxes are the same numbers as `_bounds._boxes` gives (lo = h/c on a
+`_bound_batch.verify_member`. The boxes are the same numbers as `_bounds._boxes` gives (lo = h/c on a
 lower row, hi = h/c on an upper row, ±inf elsewhere; margins noise·(1 + |bound|), scaled by
 `cut` where float32's margins would exceed the tolerance, `_bounds_kernel`). The answers agree
 with `_bound_batch.solve`'s to rounding (the same active sets and iterations; z within 1e-14 at
@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from e2eqp_cli.qp import _kernel
-from e2eqp_cli.qp._bound_batch import adjoint, owned_rows
+from e2eqp_cli.qp._bound_batch import adjoint, owned_rows, verify_member
 from e2eqp_cli.qp._threads import claim, piece, prange
 from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
@@ -100,7 +100,7 @@ def _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas
                                          kk, idx, L, m, ws, wb, floor)
         for j in range(n):
             fheld[m, j] = held[j] if elig[m] else True
-        _kernel.verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
+        verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol, lam, active, pres,
                               dres, ok, m, hz, r, have_hz)
 
 

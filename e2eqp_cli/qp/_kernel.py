@@ -54,8 +54,10 @@ def member(f):
     `verify_member`), compiled into the member loop that calls it (numba inlines its IR there)
     instead of being called with its 15–27 array arguments, each passed as a 7–11 word struct:
     those calls were a third of a member's time at n = 5 (perf; 494 → 297 ns per member at the
-    double-integrator MPC N = 5, 7 % at N = 20, the same bits; bench/RESULTS.md Round 14). Numba
-    cannot inline a call written f(*args) (more than 30 arguments), so these keep to 30."""
+    double-integrator MPC N = 5, 7 % at N = 20, the same bits; bench/RESULTS.md Round 14). They keep
+    to 30 parameters: past 30 positional arguments CPython compiles a call as f(*args), which numba
+    cannot inline and otherwise lowers by packing every argument into a tuple and out again (a
+    quarter of a member's time at n = 5 when forward_member had 34)."""
     return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", _nrt=False,
                        inline="always")(f) if HAVE_NUMBA else f)
 
@@ -178,11 +180,7 @@ def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
     monotone: it can cycle on an ill-conditioned H), then, if it did not settle, the monotone
     primal active-set method. Scratch: ws (6, n) float rows zb, r, mu, tmp, z0, hz and wb (3, n)
     bool rows held, nlo, nhi; the caller reads r = ws[1], hz = ws[5] and held = wb[0] after it.
-
-    At most 30 parameters: past 30 positional arguments Python compiles a call as f(*args)
-    (CALL_FUNCTION_EX), which numba lowers by packing every argument into a tuple and out again;
-    with the 34 this function had, that packing was a quarter of a member's time at n = 5 (perf,
-    bench/RESULTS.md Round 14)."""
+    At most 30 parameters (`member`)."""
     zb, r, mu, tmp, z0, hz = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5]
     held, nlo, nhi = wb[0], wb[1], wb[2]
     n = q.shape[1]
@@ -362,57 +360,3 @@ def _primal_active_set(H, Hinv, q, lo, hi, noise, qmax, pas_iter, z, alo, ahi, h
         ahi[jw] = False
     for i in range(n):  # not settled: the last feasible iterate (the member is not verified)
         z[i] = x[i]
-
-
-@member
-def verify_member(H, q, z, alo, ahi, col, coef, h, elig, conv, tol,
-                  lam, active, pres, dres, ok, m, hz, gl, have_hz):
-    """The torch path's verification (`_bounds._verify` + `solver.residuals`) of member m (hz,
-    gl: (n,) scratch; hz already holds Hz when have_hz): row multipliers from stationarity and their signs, relative primal and
-    dual residuals; then the weakly active rows (Gz − h ≥ −10·tol·(1 + |h|)) join the active
-    set, as in `layer`."""
-    n = q.shape[1]
-    mr = col.shape[0]
-    fin = True
-    for i in range(n):
-        if not have_hz:
-            s = 0.0
-            for j in range(n):
-                s += H[i, j] * z[m, j]
-            hz[i] = s
-        gl[i] = 0.0
-        if not np.isfinite(z[m, i]):
-            fin = False
-    lmax = 0.0
-    for j in range(mr):
-        c = col[j]
-        a = ahi[m, c] if coef[j] > 0 else alo[m, c]
-        active[m, j] = a
-        v = -(hz[c] + q[m, c]) / coef[j] if a else 0.0
-        lam[m, j] = v
-        lmax = max(lmax, abs(v))
-    sign_ok = True
-    gzmax = 0.0
-    hmax = 0.0
-    viol = 0.0
-    for j in range(mr):
-        if lam[m, j] < -tol * (1.0 + lmax):
-            sign_ok = False
-        if lam[m, j] < 0.0:
-            lam[m, j] = 0.0
-        c = col[j]
-        gz = coef[j] * z[m, c]
-        gzmax = max(gzmax, abs(gz))
-        hmax = max(hmax, abs(h[m, j]))
-        viol = max(viol, gz - h[m, j])
-        gl[c] += coef[j] * lam[m, j]
-        if gz - h[m, j] >= -10.0 * tol * (1.0 + abs(h[m, j])):
-            active[m, j] = True
-    pres[m] = max(viol, 0.0) / (1.0 + max(gzmax, hmax))
-    den = 0.0
-    rmax = 0.0
-    for i in range(n):
-        den = max(den, abs(hz[i]), abs(q[m, i]), abs(gl[i]))
-        rmax = max(rmax, abs(hz[i] + q[m, i] + gl[i]))
-    dres[m] = rmax / (1.0 + den)
-    ok[m] = (conv[m] and elig[m] and sign_ok and pres[m] <= tol and dres[m] <= tol and fin)
