@@ -107,9 +107,15 @@ def _shape(x: torch.Tensor) -> str:
     return str(tuple(x.shape))
 
 
+def _check_dense(name: str, x: torch.Tensor) -> None:
+    if x.layout != torch.strided:
+        raise ShapeError(f"{name}: expected a dense tensor, got layout {x.layout} (convert it with .to_dense())")
+
+
 def _check_tensor(name: str, x, ref: torch.Tensor) -> None:
     if not isinstance(x, torch.Tensor):
         raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    _check_dense(name, x)
     if x.dtype != ref.dtype:
         raise ShapeError(f"{name}: dtype {x.dtype} does not match q's dtype {ref.dtype}")
     if x.device != ref.device:
@@ -164,6 +170,7 @@ def validate(H, q, G, h, E, b, warm_start) -> QPData:
     if q.dtype not in (torch.float32, torch.float64):
         raise ShapeError(f"q: expected a float32 or float64 tensor, got {q.dtype} "
                          "(float16 and bfloat16 are not supported: cast to float32)")
+    _check_dense("q", q)
     M, n = q.shape
     if n == 0:
         raise ShapeError(f"q: expected (M, n) with n >= 1, got {_shape(q)}")

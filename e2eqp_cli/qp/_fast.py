@@ -72,6 +72,7 @@ class _ValueMemo:
 
 
 _H_MEMO, _G_MEMO = _ValueMemo(), _ValueMemo()
+_DENSE = torch.strided
 _NO_WARM = np.zeros((1, 1), dtype=np.bool_)
 
 
@@ -114,8 +115,9 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     npd = _NP_DTYPE.get(dt)
     if (npd is None or q.dim() != 2 or H.dim() != 2 or G.dim() != 2 or not 1 <= h.dim() <= 2
             or H.dtype != dt or G.dtype != dt or h.dtype != dt
-            or not (q.is_cpu and H.is_cpu and G.is_cpu and h.is_cpu)):
-        return None
+            or not (q.is_cpu and H.is_cpu and G.is_cpu and h.is_cpu)
+            or not (q.layout is _DENSE and H.layout is _DENSE and G.layout is _DENSE and h.layout is _DENSE)):
+        return None  # (a sparse tensor: the general route's validation names it)
     M, n = q.shape
     m = G.shape[0]
     if (M == 0 or n == 0 or m == 0 or H.shape != (n, n) or G.shape[1] != n

@@ -108,7 +108,8 @@ def _rows(A, rhs, M, n, dt):
     if not (isinstance(A, T) and isinstance(rhs, T)) or A.dim() != 2 or A.dtype != dt or rhs.dtype != dt:
         return None
     r = A.shape[0]
-    if r == 0 or A.shape[1] != n or not (A.is_cpu and rhs.is_cpu):
+    if r == 0 or A.shape[1] != n or not (A.is_cpu and rhs.is_cpu) or A.layout is not torch.strided \
+            or rhs.layout is not torch.strided:
         return None
     return r if rhs.shape == (M, r) or rhs.shape == (r,) else None
 
@@ -119,7 +120,8 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     if not (isinstance(q, T) and isinstance(H, T)) or (G is None and E is None):
         return None
     dt = q.dtype
-    if dt not in _FLOATS or q.dim() != 2 or H.dim() != 2 or H.dtype != dt or not (q.is_cpu and H.is_cpu):
+    if (dt not in _FLOATS or q.dim() != 2 or H.dim() != 2 or H.dtype != dt or not (q.is_cpu and H.is_cpu)
+            or q.layout is not torch.strided or H.layout is not torch.strided):
         return None
     M, n = q.shape
     if M == 0 or n == 0 or H.shape != (n, n):

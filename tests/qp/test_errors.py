@@ -44,6 +44,22 @@ def test_malformed_call_raises(kwargs, exc, match):
         solve_qp(args.pop("H"), args.pop("q"), **args)
 
 
+@pytest.mark.parametrize("name", ["H", "q", "G", "h", "E", "b"])
+@pytest.mark.parametrize("bound_rows", [True, False])
+def test_a_sparse_input_raises_a_shape_error_naming_it(name, bound_rows):
+    # bound rows take the fast bound entry first, general rows the fused dual entry: both decline
+    # and the general route's validation names the argument (was: a torch or numpy traceback)
+    Gx = torch.cat([torch.eye(5, dtype=f64), -torch.eye(5, dtype=f64)]) if bound_rows else torch.randn(
+        4, 5, generator=torch.Generator().manual_seed(0), dtype=f64)
+    args = dict(H=2 * H, q=torch.randn(3, 5, generator=torch.Generator().manual_seed(1), dtype=f64), G=Gx,
+                h=torch.ones(Gx.shape[0], dtype=f64))
+    if name in ("E", "b"):
+        args.update(E=torch.ones(1, 5, dtype=f64), b=torch.zeros(1, dtype=f64))
+    args[name] = args[name].to_sparse()
+    with pytest.raises(ShapeError, match=rf"^{name}: expected a dense tensor, got layout torch.sparse_coo"):
+        solve_qp(args.pop("H"), args.pop("q"), **args)
+
+
 def test_shape_error_is_a_value_error():
     assert issubclass(ShapeError, ValueError)
 
