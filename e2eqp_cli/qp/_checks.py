@@ -103,6 +103,17 @@ class _Memo:
 _H_CHECKED, _G_CHECKED = _Memo(values_only=True), _Memo(values_only=True)
 
 
+def value_key(x):
+    """(shape, dtype, bytes) of x's values, or None for None: a memo key compared on every call, so
+    an in-place change (also through .data) is always seen, with no torch op on a hit (a torch op
+    costs 20–50 µs when this box's caches are cold, a numpy method a few: bench/RESULTS.md, Round
+    14). The fast entries' memos (`_fast`, `_fast_dual`) use it."""
+    if x is None:
+        return None
+    xn = x.numpy(force=True)
+    return xn.shape, xn.dtype.char, xn.tobytes()
+
+
 def _shape(x: torch.Tensor) -> str:
     return str(tuple(x.shape))
 

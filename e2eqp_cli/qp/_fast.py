@@ -45,18 +45,16 @@ from torch.autograd.function import once_differentiable
 from e2eqp_cli.qp import _bound_batch, _fast_batch, _kernel
 from e2eqp_cli.qp._bounds import _g_structure, _h_factor
 from e2eqp_cli.qp._bounds_kernel import _MARGIN, _NP_DTYPE, ready
-from e2eqp_cli.qp._checks import _check_finite, _check_h
+from e2eqp_cli.qp._checks import _check_finite, _check_h, value_key
 from e2eqp_cli.qp._separable import _positive_diagonal
 from e2eqp_cli.qp._threads import launch, serial
 from e2eqp_cli.qp.solver import QPInfo
 
 
 class _ValueMemo:
-    """make(x) of the last tensor seen here, hit by value: x's bytes, shape and dtype against
-    those of the last miss (one numpy view and one bytes comparison per call). Like
-    `_checks._Memo(values_only=True)`, an in-place change, also through .data, is seen; unlike it,
-    no torch op is called on a hit (a torch op costs 20–50 µs when this box's caches are cold,
-    a numpy method a few: bench/RESULTS.md, Round 14)."""
+    """make(x) of the last tensor seen here, hit by value (`_checks.value_key`): like
+    `_checks._Memo(values_only=True)` an in-place change, also through .data, is seen; unlike it,
+    no torch op is called on a hit."""
 
     __slots__ = ("key", "value")
 
@@ -64,8 +62,7 @@ class _ValueMemo:
         self.key, self.value = None, None
 
     def get(self, x, make):
-        xn = x.numpy(force=True)
-        key = (xn.shape, xn.dtype.char, xn.tobytes())
+        key = value_key(x)
         if key != self.key:
             self.value, self.key = make(x.detach()), key
         return self.value
@@ -184,10 +181,7 @@ class _FastState:
 def _finish(st, H, q, G, h, iters, pres, dres, return_info):
     """z on the autograd graph (one `_FastBound` node) when a gradient is wanted, and the info."""
     if torch.is_grad_enabled() and (q.requires_grad or h.requires_grad or H.requires_grad or G.requires_grad):
-        if _C_APPLY is None or torch._C._are_functorch_transforms_active():
-            zt = _FastBound.apply(st, H, q, G, h)
-        else:  # what Function.apply does then, without its Python wrapper (half its cost, cold)
-            zt = _C_APPLY[0](st, *_C_APPLY[1]((H, q, G, h)))
+        zt = _APPLY(st, H, q, G, h)
     else:
         zt = torch.from_numpy(st.z)
     if not return_info:
@@ -266,15 +260,21 @@ def _backward(ctx, gz):
 _backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
 
 
-def c_apply(cls):
-    """(apply, unwrap) for `Function.apply` without its Python wrapper, for cls: what that wrapper
-    does when no functorch transform is active and cls defines no setup_context (torch 2.x), or
-    None where this torch lacks the pieces (then callers use cls.apply)."""
+def node_apply(cls):
+    """cls.apply (an autograd Function without setup_context) without its Python wrapper, which is
+    half its cost when caches are cold: the C apply on the unwrapped tensors, as that wrapper does
+    when no functorch transform is active; cls.apply itself under a transform, or always where
+    this torch lacks the pieces."""
     unwrap = getattr(getattr(torch, "_functorch", None) and torch._functorch.utils, "unwrap_dead_wrappers", None)
     active = getattr(torch._C, "_are_functorch_transforms_active", None)
     if unwrap is None or active is None:
-        return None
-    return super(torch.autograd.Function, cls).apply, unwrap
+        return cls.apply
+    c_apply = super(torch.autograd.Function, cls).apply
+
+    def apply(st, *tensors):
+        return cls.apply(st, *tensors) if active() else c_apply(st, *unwrap(tensors))
+
+    return apply
 
 
-_C_APPLY = c_apply(_FastBound)
+_APPLY = node_apply(_FastBound)

@@ -7,8 +7,8 @@ are those of the general route; what that route spends around the kernel is cut 
 the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
 
 - validation and the path choice are decided once per value of (H, G, E) (`_Decision`: the
-  bytes of a numpy view of each against those of the entries kept, no torch op on a hit, as
-  `_fast._ValueMemo`): H symmetric and finite, G and E finite, not a bound-only
+  bytes of a numpy view of each against those of the entries kept, `_checks.value_key`: no
+  torch op on a hit): H symmetric and finite, G and E finite, not a bound-only
   G without E (a bound path's), not an E the layer eliminates through untouched variables
   (`_eliminate.plan_for`), not a float64 E-problem whose H is ill-conditioned enough for
   `_refine`, and H positive definite (the factor `_dual._Factor`, kept with the decision);
@@ -34,8 +34,8 @@ from torch.autograd.function import once_differentiable
 
 from e2eqp_cli.qp import _dual, _eliminate, _fast_batch, _kernel, _refine
 from e2eqp_cli.qp._bounds import _g_structure
-from e2eqp_cli.qp._checks import _check_finite, _check_h
-from e2eqp_cli.qp._fast import c_apply
+from e2eqp_cli.qp._checks import _check_finite, _check_h, value_key
+from e2eqp_cli.qp._fast import node_apply
 from e2eqp_cli.qp.solver import QPInfo
 
 _FLOATS = (torch.float64, torch.float32)
@@ -63,15 +63,6 @@ def _decide(H, G, E, eliminate: bool):
     return f if f.ok else None
 
 
-def _value_key(x):
-    """(shape, dtype, bytes) of x's values, or None: compared on every call, so an in-place change
-    (also through .data) is always seen, with no torch op on a hit (`_fast._ValueMemo`)."""
-    if x is None:
-        return None
-    xn = x.numpy(force=True)
-    return xn.shape, xn.dtype.char, xn.tobytes()
-
-
 class _Decision:
     """`_decide` for the last few values of (H, G, E) seen (most recent first), reused while calls
     pass the same values (a rollout). More than one: a call the layer eliminates (declined here)
@@ -85,7 +76,7 @@ class _Decision:
         self.entries = ()  # ((H, G, E value keys, eliminate), decision), most recent first
 
     def get(self, H, G, E, eliminate: bool):
-        key = (_value_key(H), _value_key(G), _value_key(E), eliminate)
+        key = (value_key(H), value_key(G), value_key(E), eliminate)
         entries = self.entries
         for i, (k, value) in enumerate(entries):
             if k == key:
@@ -159,10 +150,7 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     st.active, st.m, st.h1, st.b1 = t(active), m, h is not None and h.dim() == 1, b is not None and b.dim() == 1
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
-        if _C_APPLY is None or torch._C._are_functorch_transforms_active():
-            zt = _FastDual.apply(st, *tensors)
-        else:  # Function.apply without its Python wrapper, as `_fast`
-            zt = _C_APPLY[0](st, *_C_APPLY[1](tensors))
+        zt = _APPLY(st, *tensors)
     else:
         zt = st.z.view_as(st.z)
     if not return_info:
@@ -239,4 +227,4 @@ def _backward(ctx, gz):
 
 
 _backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
-_C_APPLY = c_apply(_FastDual)
+_APPLY = node_apply(_FastDual)
