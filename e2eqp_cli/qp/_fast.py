@@ -189,8 +189,9 @@ def _finish(st, H, q, G, h, iters, pres, dres, return_info):
     M = st.z.shape[0]
     t = torch.from_numpy
     sep = st.Hinv is None  # every member SOLVED; the clamp has no fallback (None), the kernel path does
-    info = QPInfo(torch.zeros(M, dtype=torch.long), t(iters), t(pres), t(dres), t(st.lam),
-                  torch.zeros(M, 0, dtype=q.dtype), t(st.active), "separable" if sep else "bounds-kernel",
+    # λ and the active set are copies: the backward reads st's, which the caller cannot reach
+    info = QPInfo(torch.zeros(M, dtype=torch.long), t(iters), t(pres), t(dres), t(st.lam.copy()),
+                  torch.zeros(M, 0, dtype=q.dtype), t(st.active.copy()), "separable" if sep else "bounds-kernel",
                   None if sep else torch.zeros(M, dtype=torch.bool))
     return zt, info
 
@@ -203,8 +204,11 @@ class _FastBound(torch.autograd.Function):
     @staticmethod
     def forward(ctx, st, H, q, G, h):
         ctx.st = st
-        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
-        return torch.from_numpy(st.z)
+        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`); saved
+        # as an output, so that an in-place change of it is caught where the backward reads z
+        out = torch.from_numpy(st.z)
+        ctx.save_for_backward(out)
+        return out
 
     @staticmethod
     def backward(ctx, gz):
@@ -244,6 +248,8 @@ def _backward(ctx, gz):
         z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
     t = torch.from_numpy
     need = ctx.needs_input_grad
+    if need[1] or need[3]:
+        ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
     gH = gq = gG = gh = None
     if need[1]:
         uz = t(nu).T @ t(z)

@@ -156,8 +156,9 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     if not return_info:
         return zt
     c = (lambda x: t(x)) if dt == torch.float64 else (lambda x: t(x).to(dt))
-    info = QPInfo(torch.zeros(M, dtype=torch.long), t(its) + 1, c(pres), c(dres), st.lam[:, :m],
-                  st.lam[:, m:], st.active, "dual-kernel", torch.zeros(M, dtype=torch.bool))
+    # λ, ν and the active set are copies: the backward reads st's, which the caller cannot reach
+    info = QPInfo(torch.zeros(M, dtype=torch.long), t(its) + 1, c(pres), c(dres), st.lam[:, :m].clone(),
+                  st.lam[:, m:].clone(), st.active.clone(), "dual-kernel", torch.zeros(M, dtype=torch.bool))
     return zt, info
 
 
@@ -182,8 +183,11 @@ class _FastDual(torch.autograd.Function):
     @staticmethod
     def forward(ctx, st, H, q, G, h, E, b):
         ctx.st = st
-        # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
-        return st.z.view_as(st.z)
+        # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`); saved
+        # as an output, so that an in-place change of it is caught where the backward reads z
+        out = st.z.detach()  # not a view: an in-place change is torch's to track, not forbidden
+        ctx.save_for_backward(out)
+        return out
 
     @staticmethod
     def backward(ctx, gz):
@@ -208,6 +212,8 @@ def _backward(ctx, gz):
         nu, v = torch.where(keep, nu, 0.0), torch.where(keep, v, 0.0)
         z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
     need = ctx.needs_input_grad
+    if need[1] or need[3] or need[5]:
+        ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
     gH = gq = gG = gh = gE = gb = None
     if need[1]:
         uz = nu.T @ z

@@ -53,7 +53,8 @@ def _forward(d: QPData, opts: SolverOptions, warm, chosen=None):
         z, lam, nu = _refine.refine(d, z, lam, nu, active, status == SOLVED, opts.tol)
         res = None
     pres, dres = residuals(d, z, lam, nu) if res is None else res
-    info = QPInfo(status, iters, pres, dres, lam, nu, active, path.name, fallback)
+    # λ, ν and the active set are copies: the backward reads st's, which the caller cannot reach
+    info = QPInfo(status, iters, pres, dres, lam.clone(), nu.clone(), active.clone(), path.name, fallback)
     st = _State()
     st.d, st.path, st.state, st.rest = d, path, r.state, rest
     st.z, st.lam, st.nu, st.active, st.solved = z, lam, nu, active, status == SOLVED
@@ -89,8 +90,11 @@ class _QPFunction(torch.autograd.Function):
         ctx.mark_non_differentiable()
         # a fresh alias: autograd gives the *returned* object our grad_fn; if ctx.st held that same
         # object, node → ctx → st → z → node would be a cycle through C++ that Python's gc
-        # cannot break (measured: ~300 MB leaked per DeePC training run in one process)
-        return z.view_as(z)
+        # cannot break (measured: ~300 MB leaked per DeePC training run in one process). Saved as
+        # an output, so that an in-place change of it (or of a view) is caught where the backward reads z
+        out = z.detach()  # not a view: an in-place change is torch's to track, not forbidden
+        ctx.save_for_backward(out)
+        return out
 
     @staticmethod
     @once_differentiable
@@ -113,6 +117,8 @@ class _QPFunction(torch.autograd.Function):
             u, v, z = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0), torch.where(keep, z, 0.0)
             lam, nu = torch.where(keep, lam, 0.0), torch.where(keep, nu, 0.0)
         need = ctx.needs_input_grad
+        if need[1] or need[3] or need[5]:
+            ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
         sH, sq, sG, sh, sE, sb = ctx.shapes
         if need[1]:
             if len(sH) == 2:

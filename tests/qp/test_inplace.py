@@ -1,0 +1,109 @@
+"""The answer `solve_qp` returns and the forward state its backward reads: a z changed in place
+after the call raises torch's in-place error where the backward needs z (the gradients in H, G
+and E), and leaves the gradients in q and h exact where it does not; the info's λ, ν and active
+set are the caller's own copies, so changing them changes no gradient. On every route: the bound
+fast entry (kernel and clamp), the fused dual entry, and the general route's torch paths
+(a batched H: bounds and general rows)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_dual import _qp
+
+from e2eqp_cli.qp import SolverOptions, solve_qp
+
+f64 = torch.float64
+KERNEL = SolverOptions(kernel=True)
+
+
+def _bounds(M=10, n=6, seed=0, diagonal=False, batched=False):
+    """A shared PD H (diagonal: the clamp) with |z| ≤ 0.4 and q large enough that many bounds hold."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, n, generator=g, dtype=f64)
+    H = torch.diag(1 + torch.rand(n, generator=g, dtype=f64)) if diagonal else X @ X.T / n + torch.eye(n, dtype=f64)
+    if batched:
+        H = H.expand(M, n, n).clone()
+    G = torch.cat([torch.eye(n, dtype=f64), -torch.eye(n, dtype=f64)])
+    h = 0.4 * torch.ones(M, 2 * n, dtype=f64)
+    q = 2 * torch.randn(M, n, generator=g, dtype=f64)
+    return H, q, G, h, None, None
+
+
+CASES = {
+    "bounds-kernel": lambda: _bounds(),
+    "separable": lambda: _bounds(diagonal=True),
+    "dual-kernel": lambda: _qp(8, seed=31),
+    "bounds-torch": lambda: _bounds(batched=True),
+    "general-torch": lambda: _batched_h(_qp(8, seed=32)),
+}
+
+
+def _batched_h(data):
+    """The same QPs with H given per member: the torch path of the general route."""
+    H, *rest = data
+    return (H.expand(rest[0].shape[0], *H.shape).clone(), *rest)
+
+
+def _run(data, want, change_z=None, change_info=None):
+    """solve_qp on `data` with the arguments named in `want` needing a gradient; z and info
+    changed in place before the backward of L = Σ wᵀz; (path, the gradients by name)."""
+    names = ("H", "q", "G", "h", "E", "b")
+    args = [x.clone().requires_grad_(k in want) if x is not None else None for k, x in zip(names, data)]
+    z, info = solve_qp(*args, return_info=True, options=KERNEL)
+    w = torch.linspace(-1, 1, z.numel(), dtype=f64).reshape(z.shape)
+    loss = (z * w).sum()
+    if change_z is not None:
+        change_z(z)
+    if change_info is not None:
+        change_info(info)
+    loss.backward()
+    return info.path, {k: a.grad for k, a in zip(names, args) if a is not None and k in want}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_z_changed_in_place_raises_where_the_backward_reads_it(case):
+    data = CASES[case]()
+    path, _ = _run(data, {"q"})
+    assert path == case
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        _run(data, {"H", "q", "G"}, change_z=lambda z: z.mul_(2.0))
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):  # through a view
+        _run(data, {"G", "h"}, change_z=lambda z: z[:, :2].clamp_(-0.1, 0.1))
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_gradients_in_q_and_h_do_not_read_z(case):
+    """q's and h's gradients are the adjoint's alone: a z changed in place leaves them exact.
+    Checked against central differences of L through fresh solves."""
+    data = CASES[case]()
+    _, grads = _run(data, {"q", "h"}, change_z=lambda z: z.zero_())
+    H, q, G, h, E, b = data
+    eps = 1e-6
+    for name, x, i, j in (("q", q, 1, 2), ("q", q, 3, 0), ("h", h, 0, 1), ("h", h, 2, 3)):
+        def L(dx, x=x, i=i, j=j, name=name):
+            y = x.clone()
+            y[i, j] += dx
+            a = {"q": q, "h": h, name: y}
+            z = solve_qp(H, a["q"], G, a["h"], E, b, options=KERNEL)
+            w = torch.linspace(-1, 1, z.numel(), dtype=f64).reshape(z.shape)
+            return float((z * w).sum())
+        fd = (L(eps) - L(-eps)) / (2 * eps)
+        assert abs(float(grads[name][i, j]) - fd) <= 1e-6 * (1 + abs(fd)), (name, i, j)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_changing_the_info_changes_no_gradient(case):
+    data = CASES[case]()
+    want = {"H", "q", "G", "h"} | ({"E", "b"} if data[4] is not None else set())
+    _, clean = _run(data, want)
+
+    def scramble(info):
+        info.lam.fill_(7.0)
+        info.nu.fill_(-3.0)
+        info.active.logical_not_()
+
+    _, changed = _run(data, want, change_info=scramble)
+    for k in want:
+        assert torch.equal(clean[k], changed[k]), k
+    assert any(float(clean[k].abs().max()) > 0 for k in ("G", "H"))  # the checks above compare numbers
