@@ -1,21 +1,31 @@
-"""1 vs 2 threads on the compiled paths, timed in blocks (run by hand, under a quiet machine).
+"""1 vs 2 threads on the compiled paths (run by hand, under a quiet machine).
 
-    PYTHONPATH=. python bench/qp_thread_scaling.py [--batch 1024] [--reps 9] [--rounds 2]
+    PYTHONPATH=. python bench/qp_thread_scaling.py [--batch 1024] [--mode paired|blocked]
+        [--seconds 4] [--reps 9] [--rounds 3]
         [--families random chain_hard chain_soft di_mpc sparse_mpc projection] [--dtype float64]
 
-For every family of bench/qp_families.py: the median wall time of solve_qp forward+backward
+For every family of bench/qp_families.py: the wall time of solve_qp forward+backward
 (L = Σ wᵢᵀzᵢ, gradients with respect to q and h) with SolverOptions(threads=1) and threads=2,
-torch at 1 thread. Unlike `bench/qp.py --peers` (every row interleaved call by call) and
-`bench/qp_threads.py` (float32/float64 alternated call by call, which misses the solver's
-single-entry caches), each thread count runs `--reps` calls in a row (a block), and the blocks
-alternate `--rounds` times; the speed-up is 1-thread median / 2-thread median per round. A
-2-thread number is only meaningful with both cores free: bench-lock keeps the other benchmarks
-and heavy jobs off, not every short command, so each round also gives the CPU time the rest of
-the machine used meanwhile ("others", in cores, from /proc/stat less this process). A round where
-it exceeds `--quiet` (0.1 core) is marked "busy"; the summary gives the median over all rounds
-and over the quiet ones (bench/thread_profile.py splits the time further; bench/thread_noise.py
-compares 2 threads with two processes, to tell the solver's share of a slow round from the
-machine's).
+torch at 1 thread.
+
+--mode paired (the default): every round alternates a 1-thread call and a 2-thread call, call by
+call, for `--seconds`; a pair's speed-up is its 1-thread time over its 2-thread time, and a round
+gives the median over its pairs (with the quartiles). The two calls of a pair are a few ms
+apart, so that both see the machine in the same state: this 2-vCPU box runs the same call 1.5×
+slower or faster for seconds at a time (bench/RESULTS.md, Round 15), which a block of calls at
+one thread count and then a block at the other turned into 1.0–2.0× swings of the speed-up.
+
+--mode blocked: each thread count runs `--reps` calls in a row (a block, ≥ `--min-block` s),
+the blocks alternate `--rounds` times; the speed-up is 1-thread median / 2-thread median per
+round (the method of Rounds 8–14).
+
+A 2-thread number is only meaningful with both cores free: bench-lock keeps the other
+benchmarks and heavy jobs off, not every short command, so each round also gives the CPU time
+the rest of the machine used meanwhile ("others", in cores, from /proc/stat less this process).
+A round where it exceeds `--quiet` (0.1 core) is marked "busy"; the summary gives the median
+over all rounds and over the quiet ones (bench/thread_profile.py splits the time further;
+bench/thread_noise.py compares 2 threads with two processes, to tell the solver's share of a
+slow round from the machine's).
 """
 
 from __future__ import annotations
@@ -56,11 +66,42 @@ def _block(data, w, threads, reps):
     return statistics.median(ts[1:]) * 1e3, ((b1 - c0[0]) - (m1 - c0[1])) / 100 / wall
 
 
+def _call(data, w, opts):
+    """The wall time of one forward+backward."""
+    H, q, G, h, E, b = data
+    qq, hh = q.clone().requires_grad_(), h.clone().requires_grad_()
+    t = time.perf_counter()
+    z = solve_qp(H, qq, G, hh, E, b, options=opts)
+    (z * w).sum().backward()
+    return time.perf_counter() - t
+
+
+def _paired(data, w, seconds):
+    """(median 1-thread ms, median 2-thread ms, the pair speed-ups, others' cores) of a round
+    of 1-thread and 2-thread calls alternated for `seconds`."""
+    o1, o2 = SolverOptions(threads=1), SolverOptions(threads=2)
+    t1, t2, r = [], [], []
+    c0, t0 = _cpu(), time.perf_counter()
+    while time.perf_counter() - t0 < seconds or len(r) < 5:
+        a, b = _call(data, w, o1), _call(data, w, o2)
+        t1.append(a)
+        t2.append(b)
+        r.append(a / b)
+    (b1, m1), wall = _cpu(), time.perf_counter() - t0
+    return (statistics.median(t1) * 1e3, statistics.median(t2) * 1e3, r,
+            ((b1 - c0[0]) - (m1 - c0[1])) / 100 / wall)
+
+
+def _quartiles(x):
+    q = statistics.quantiles(x, n=4)
+    return q[0], q[2]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--reps", type=int, default=9)
-    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--min-block", type=float, default=0.5,
                     help="seconds a block lasts at least (more calls than --reps for a fast family), so"
                          " that /proc/stat's 10 ms ticks resolve the others' CPU time")
@@ -68,12 +109,16 @@ def main():
                     help="a round is busy when the rest of the machine used more cores than this")
     ap.add_argument("--families", nargs="+", default=list(fam.FAMILIES))
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--mode", default="paired", choices=["paired", "blocked"])
+    ap.add_argument("--seconds", type=float, default=4.0, help="the length of a paired round")
     args = ap.parse_args()
     torch.set_num_threads(1)
     dt = getattr(torch, args.dtype)
-    print(f"B = {args.batch}, {args.dtype}, torch 1 thread, medians of ≥ {args.reps} calls per block"
-          f" (≥ {args.min_block} s)")
-    print("| family | path | round | 1 thread ms | 2 threads ms | speed-up | others (cores) 1t / 2t |")
+    how = (f"pairs of a 1-thread and a 2-thread call alternated for {args.seconds} s a round, the"
+           " median pair speed-up [quartiles]" if args.mode == "paired" else
+           f"medians of ≥ {args.reps} calls per block (≥ {args.min_block} s)")
+    print(f"B = {args.batch}, {args.dtype}, torch 1 thread, {how}")
+    print("| family | path | round | 1 thread ms | 2 threads ms | speed-up | others (cores) |")
     print("|---|---|---|---|---|---|---|")
     summary = []
     for name in args.families:
@@ -85,21 +130,29 @@ def main():
         reps = max(args.reps, int(args.min_block / (time.perf_counter() - t) * 2))  # ≥ min_block s a block
         sp, quiet = [], []
         for r in range(args.rounds):
-            (t1, o1), (t2, o2) = _block(data, w, 1, reps), _block(data, w, 2, reps)
-            busy = max(o1, o2) > args.quiet
-            sp.append(t1 / t2)
+            if args.mode == "paired":
+                t1, t2, pairs, others = _paired(data, w, args.seconds)
+                x = statistics.median(pairs)
+                lo, hi = _quartiles(pairs)
+                cell = f"{x:.2f} [{lo:.2f}, {hi:.2f}], {len(pairs)} pairs"
+            else:
+                (t1, o1), (t2, o2) = _block(data, w, 1, reps), _block(data, w, 2, reps)
+                x, others = t1 / t2, max(o1, o2)
+                cell = f"{x:.2f}"
+            busy = others > args.quiet
+            sp.append(x)
             if not busy:
-                quiet.append(t1 / t2)
-            print(f"| {name} | {info.path} | {r + 1} | {t1:.2f} | {t2:.2f} | {t1 / t2:.2f} |"
-                  f" {o1:.2f} / {o2:.2f}{' busy' if busy else ''} |", flush=True)
+                quiet.append(x)
+            print(f"| {name} | {info.path} | {r + 1} | {t1:.2f} | {t2:.2f} | {cell} |"
+                  f" {others:.2f}{' busy' if busy else ''} |", flush=True)
         assert torch.get_num_threads() == 1
         med_q = f"{statistics.median(quiet):.2f} [{min(quiet):.2f}, {max(quiet):.2f}]" if quiet else "-"
         summary.append(f"| {name} | {statistics.median(sp):.2f} [{min(sp):.2f}, {max(sp):.2f}] |"
                        f" {len(quiet)} of {len(sp)} | {med_q} |")
-    print("\n| family | speed-up, median [min, max] over all rounds | quiet rounds | over the quiet rounds |")
+    print(f"\n| family | speed-up ({args.mode}), median [min, max] over the rounds | quiet rounds |"
+          " over the quiet rounds |")
     print("|---|---|---|---|")
     print("\n".join(summary))
-
 
 if __name__ == "__main__":
     main()

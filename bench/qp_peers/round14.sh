@@ -11,5 +11,5 @@ python bench/bound_sizes.py --cases di:5 di:10 di:20 proj:5 proj:10 --batches 12
 python bench/bound_sizes.py --cases di:3 di:8 six:5 p4:10 proj:3 proj:20 --batches 128 1024 --reps 15 > $O/bound_sizes_unseen.txt
 python bench/dual_sizes.py --sizes 10,20,2 20,40,4 40,80,0 60,150,10 40,100,0 100,60,0 --batches 128 1024 --reps 5 --peers moreau proxsuite --seed 3 > $O/dual_sizes.txt
 python bench/dual_sizes.py --sizes 10,20,2 12,30,3 8,16,0 --batches 128 1024 --reps 9 --peers moreau proxsuite --seed 0 > $O/dual_sizes_small.txt
-python bench/qp_thread_scaling.py --rounds 3 > $O/threads.txt
+python bench/qp_thread_scaling.py --mode blocked --rounds 3 > $O/threads.txt
 python bench/cold_calls.py --cases di:5 proj:5 dual:10,20,2 dual:20,40,4 > $O/cold_calls.txt
