@@ -34,7 +34,7 @@ from e2eqp_cli.qp import _dual_bound, _kernel
 from e2eqp_cli.qp import _dual_kernel as K
 from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._result import Adjoint, PathResult
-from e2eqp_cli.qp._threads import run
+from e2eqp_cli.qp._threads import DUAL_PIECES_PER_THREAD, run
 from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
 
 _DTYPES = (torch.float64, torch.float32)
@@ -173,7 +173,7 @@ class DualFactor:
             v = np.empty((M, f.m + f.p))
             Qs, Rs, acts, kk = self.factors
             run(KA.adjoint, KA.adjoint_parallel, (f.tuple, f.cn, f.m, f.pe, Qs, Rs, acts, kk, extra, g, u, v, _EPS),
-                threads, M)
+                threads, M, DUAL_PIECES_PER_THREAD)
         return u, v
 
 
@@ -232,7 +232,7 @@ def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32:
     active = np.empty((M, m), dtype=np.bool_)
     args = (f.tuple, f.cn, m, f.pe, f.pk, q, h, b, wn, use_warm, max_steps, _EPS, float(tol), round32,
             Qs, Rs, acts, kk, z, lam, status, steps, pres, dres, active)
-    run(KB.solve, KB.solve_parallel, args, threads, M)
+    run(KB.solve, KB.solve_parallel, args, threads, M, DUAL_PIECES_PER_THREAD)
     return z, lam, active, status, steps, pres, dres, (Qs, Rs, acts, kk)
 
 

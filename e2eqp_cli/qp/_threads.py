@@ -54,17 +54,22 @@ _STARTED = [False]  # whether a parallel kernel has run in this process
 # more pieces cost more (measured with the worker threads tried before, DI MPC, B = 1024, forward
 # kernel at 2 threads: 2.38 / 2.17 / 2.31 / 2.82 ms with 2 / 8 / 32 / 128 pieces)
 PIECES_PER_THREAD = 4
+# a dual kernel's member is 10–100× a bound member's, and its cost varies more from member to
+# member: more pieces leave less of a tail to one thread (random QP, B = 1024, solve at 2 threads:
+# 1.77x with 8 pieces, 1.80x with 32; its adjoint 1.72x, 1.90x; spring chain, soft: 1.91x, 2.10x
+# and 1.61x, 1.70x; bench/RESULTS.md, Round 15)
+DUAL_PIECES_PER_THREAD = 16
 
 
-def pieces(M: int, threads: int) -> int:
+def pieces(M: int, threads: int, per_thread: int = PIECES_PER_THREAD) -> int:
     """How many pieces a batch of M members is cut into for `threads` threads."""
-    return max(1, min(M, PIECES_PER_THREAD * threads))
+    return max(1, min(M, per_thread * threads))
 
 
-def launch(parallel, args, threads: int, M: int):
-    """parallel(*args, threads, pieces(M, threads)) (its result), leaving torch.get_num_threads()
-    as it was."""
-    k = pieces(M, threads)
+def launch(parallel, args, threads: int, M: int, per_thread: int = PIECES_PER_THREAD):
+    """parallel(*args, threads, pieces(M, threads, per_thread)) (its result), leaving
+    torch.get_num_threads() as it was."""
+    k = pieces(M, threads, per_thread)
     if _STARTED[0]:
         return parallel(*args, threads, k)
     nt = torch.get_num_threads()
@@ -81,13 +86,13 @@ def serial(threads: int, M: int) -> bool:
     return threads <= 1 or M < 2 * threads
 
 
-def run(one, parallel, args, threads: int, M: int) -> None:
+def run(one, parallel, args, threads: int, M: int, per_thread: int = PIECES_PER_THREAD) -> None:
     """one(*args), the serial kernel, or parallel(*args, threads, k) when there are `threads` > 1
     threads and at least 2 members per thread in the batch of `M`."""
     if serial(threads, M):
         one(*args)
     else:
-        launch(parallel, args, threads, M)
+        launch(parallel, args, threads, M, per_thread)
 
 
 def _fetch_add_py(a, v):
