@@ -3,7 +3,7 @@ after the call raises torch's in-place error where the backward needs z (the gra
 and E), and leaves the gradients in q and h exact where it does not; the info's λ, ν and active
 set are the caller's own copies, so changing them changes no gradient. On every route: the bound
 fast entry (kernel and clamp), the fused dual entry, and the general route's torch paths
-(a batched H: bounds and general rows)."""
+(a batched H: bounds and general rows; the latter also at 2 threads, through `_scope`'s node)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,10 @@ CASES = {
     "dual-kernel": lambda: _qp(8, seed=31),
     "bounds-torch": lambda: _bounds(batched=True),
     "general-torch": lambda: _batched_h(_qp(8, seed=32)),
+    "general-torch, 2 threads": lambda: _batched_h(_qp(8, seed=32)),  # through `_scope`'s node
 }
+OPTIONS = {"general-torch, 2 threads": SolverOptions(kernel=True, threads=2)}
+PATH = {"general-torch, 2 threads": "general-torch"}
 
 
 def _batched_h(data):
@@ -45,12 +48,12 @@ def _batched_h(data):
     return (H.expand(rest[0].shape[0], *H.shape).clone(), *rest)
 
 
-def _run(data, want, change_z=None, change_info=None):
+def _run(data, want, change_z=None, change_info=None, options=KERNEL):
     """solve_qp on `data` with the arguments named in `want` needing a gradient; z and info
     changed in place before the backward of L = Σ wᵀz; (path, the gradients by name)."""
     names = ("H", "q", "G", "h", "E", "b")
     args = [x.clone().requires_grad_(k in want) if x is not None else None for k, x in zip(names, data)]
-    z, info = solve_qp(*args, return_info=True, options=KERNEL)
+    z, info = solve_qp(*args, return_info=True, options=options)
     w = torch.linspace(-1, 1, z.numel(), dtype=f64).reshape(z.shape)
     loss = (z * w).sum()
     if change_z is not None:
@@ -63,21 +66,21 @@ def _run(data, want, change_z=None, change_info=None):
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_z_changed_in_place_raises_where_the_backward_reads_it(case):
-    data = CASES[case]()
-    path, _ = _run(data, {"q"})
-    assert path == case
+    data, opts = CASES[case](), OPTIONS.get(case, KERNEL)
+    path, _ = _run(data, {"q"}, options=opts)
+    assert path == PATH.get(case, case)
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):
-        _run(data, {"H", "q", "G"}, change_z=lambda z: z.mul_(2.0))
+        _run(data, {"H", "q", "G"}, change_z=lambda z: z.mul_(2.0), options=opts)
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):  # through a view
-        _run(data, {"G", "h"}, change_z=lambda z: z[:, :2].clamp_(-0.1, 0.1))
+        _run(data, {"G", "h"}, change_z=lambda z: z[:, :2].clamp_(-0.1, 0.1), options=opts)
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_the_gradients_in_q_and_h_do_not_read_z(case):
     """q's and h's gradients are the adjoint's alone: a z changed in place leaves them exact.
     Checked against central differences of L through fresh solves."""
-    data = CASES[case]()
-    _, grads = _run(data, {"q", "h"}, change_z=lambda z: z.zero_())
+    data, opts = CASES[case](), OPTIONS.get(case, KERNEL)
+    _, grads = _run(data, {"q", "h"}, change_z=lambda z: z.zero_(), options=opts)
     H, q, G, h, E, b = data
     eps = 1e-6
     for name, x, i, j in (("q", q, 1, 2), ("q", q, 3, 0), ("h", h, 0, 1), ("h", h, 2, 3)):
@@ -94,16 +97,16 @@ def test_the_gradients_in_q_and_h_do_not_read_z(case):
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_changing_the_info_changes_no_gradient(case):
-    data = CASES[case]()
+    data, opts = CASES[case](), OPTIONS.get(case, KERNEL)
     want = {"H", "q", "G", "h"} | ({"E", "b"} if data[4] is not None else set())
-    _, clean = _run(data, want)
+    _, clean = _run(data, want, options=opts)
 
     def scramble(info):
         info.lam.fill_(7.0)
         info.nu.fill_(-3.0)
         info.active.logical_not_()
 
-    _, changed = _run(data, want, change_info=scramble)
+    _, changed = _run(data, want, change_info=scramble, options=opts)
     for k in want:
         assert torch.equal(clean[k], changed[k]), k
     assert any(float(clean[k].abs().max()) > 0 for k in ("G", "H"))  # the checks above compare numbers
