@@ -204,10 +204,12 @@ class _FastBound(torch.autograd.Function):
     @staticmethod
     def forward(ctx, st, H, q, G, h):
         ctx.st = st
-        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`); saved
-        # as an output, so that an in-place change of it is caught where the backward reads z
+        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`). Its
+        # detached alias is saved (the same version counter: an in-place change of z is caught where
+        # the backward reads z; not the output itself, which a saved-tensor hook such as
+        # save_on_cpu() would hold with its grad_fn, a cycle gc cannot free)
         out = torch.from_numpy(st.z)
-        ctx.save_for_backward(out)
+        ctx.save_for_backward(out.detach())
         return out
 
     @staticmethod
@@ -222,7 +224,11 @@ def _backward(ctx, gz):
     st = ctx.st
     g = _arr(gz)
     M, n = g.shape
-    z, lam = st.z, st.lam
+    need = ctx.needs_input_grad
+    # z where the gradient reads it: the saved tensor (torch's error if z was changed in place; a
+    # saved-tensor hook's copy where one packs it)
+    z = _arr(ctx.saved_tensors[0]) if need[1] or need[3] else st.z
+    lam = st.lam
     ok = None
     if serial(st.threads, M):
         if st.Hinv is None:
@@ -247,9 +253,6 @@ def _backward(ctx, gz):
         nu, v = np.where(keep, nu, 0.0), np.where(keep, v, 0.0)
         z, lam = np.where(keep, z, 0.0), np.where(keep, lam, 0.0)
     t = torch.from_numpy
-    need = ctx.needs_input_grad
-    if need[1] or need[3]:
-        ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
     gH = gq = gG = gh = None
     if need[1]:
         uz = t(nu).T @ t(z)

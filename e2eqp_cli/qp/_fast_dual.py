@@ -152,7 +152,7 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
         zt = _APPLY(st, *tensors)
     else:
-        zt = st.z.view_as(st.z)
+        zt = st.z.detach()  # not a view (an in-place change of it is the caller's)
     if not return_info:
         return zt
     c = (lambda x: t(x)) if dt == torch.float64 else (lambda x: t(x).to(dt))
@@ -183,10 +183,11 @@ class _FastDual(torch.autograd.Function):
     @staticmethod
     def forward(ctx, st, H, q, G, h, E, b):
         ctx.st = st
-        # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`); saved
-        # as an output, so that an in-place change of it is caught where the backward reads z
-        out = st.z.detach()  # not a view: an in-place change is torch's to track, not forbidden
-        ctx.save_for_backward(out)
+        # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`), and not
+        # a view (an in-place change is torch's to track, not forbidden). Another alias is saved (see
+        # `_fast._FastBound.forward`: caught where the backward reads z, no cycle under a hook)
+        out = st.z.detach()
+        ctx.save_for_backward(st.z.detach())
         return out
 
     @staticmethod
@@ -206,14 +207,15 @@ def _backward(ctx, gz):
     if st.fac.dtype != torch.float64:  # a finite float64 value can overflow float32: check after
         nu, v = nu.to(st.fac.dtype), v.to(st.fac.dtype)
         bad = bad or not bool(torch.isfinite(nu).all() and torch.isfinite(v).all())
-    z, lam, m = st.z, st.lam, st.m
+    need = ctx.needs_input_grad
+    # z where the gradient reads it: the saved tensor (torch's error if z was changed in place; a
+    # saved-tensor hook's copy where one packs it)
+    z = ctx.saved_tensors[0] if need[1] or need[3] or need[5] else st.z
+    lam, m = st.lam, st.m
     if bad:  # a member whose adjoint overflowed contributes exactly zero (as the layer)
         keep = (torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1))[:, None]
         nu, v = torch.where(keep, nu, 0.0), torch.where(keep, v, 0.0)
         z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
-    need = ctx.needs_input_grad
-    if need[1] or need[3] or need[5]:
-        ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
     gH = gq = gG = gh = gE = gb = None
     if need[1]:
         uz = nu.T @ z

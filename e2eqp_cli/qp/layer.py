@@ -90,10 +90,12 @@ class _QPFunction(torch.autograd.Function):
         ctx.mark_non_differentiable()
         # a fresh alias: autograd gives the *returned* object our grad_fn; if ctx.st held that same
         # object, node → ctx → st → z → node would be a cycle through C++ that Python's gc
-        # cannot break (measured: ~300 MB leaked per DeePC training run in one process). Saved as
-        # an output, so that an in-place change of it (or of a view) is caught where the backward reads z
-        out = z.detach()  # not a view: an in-place change is torch's to track, not forbidden
-        ctx.save_for_backward(out)
+        # cannot break (measured: ~300 MB leaked per DeePC training run in one process); not a view
+        # (an in-place change is torch's to track, not forbidden). Another alias is saved, not the
+        # output (which a saved-tensor hook such as save_on_cpu() would hold with its grad_fn: the
+        # same cycle): an in-place change of z (or of a view) is caught where the backward reads z
+        out = z.detach()
+        ctx.save_for_backward(z.detach())
         return out
 
     @staticmethod
@@ -105,7 +107,11 @@ class _QPFunction(torch.autograd.Function):
         if gz is None:
             return (None,) * 7
         u, v, ok = _adjoint(st, gz.contiguous())
-        z, lam, nu = st.z, st.lam, st.nu
+        need = ctx.needs_input_grad
+        # z where the gradient reads it: the saved tensor (torch's error if z was changed in place;
+        # a saved-tensor hook's copy where one packs it)
+        z = ctx.saved_tensors[0] if need[1] or need[3] or need[5] else st.z
+        lam, nu = st.lam, st.nu
         if not (st.all_solved and bool(ok.all()) and _all_finite(u) and _all_finite(v)):
             keep = st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)
         else:
@@ -116,9 +122,6 @@ class _QPFunction(torch.autograd.Function):
             keep = keep[:, None]
             u, v, z = torch.where(keep, u, 0.0), torch.where(keep, v, 0.0), torch.where(keep, z, 0.0)
             lam, nu = torch.where(keep, lam, 0.0), torch.where(keep, nu, 0.0)
-        need = ctx.needs_input_grad
-        if need[1] or need[3] or need[5]:
-            ctx.saved_tensors  # noqa: B018 - torch's error if z was changed in place since the forward
         sH, sq, sG, sh, sE, sb = ctx.shapes
         if need[1]:
             if len(sH) == 2:

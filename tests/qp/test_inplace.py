@@ -7,11 +7,13 @@ fast entry (kernel and clamp), the fused dual entry, and the general route's tor
 
 from __future__ import annotations
 
+import gc
+
 import pytest
 import torch
 from test_dual import _qp
 
-from e2eqp_cli.qp import SolverOptions, solve_qp
+from e2eqp_cli.qp import SolverOptions, _fast, _fast_dual, layer, solve_qp
 
 f64 = torch.float64
 KERNEL = SolverOptions(kernel=True)
@@ -73,6 +75,9 @@ def test_z_changed_in_place_raises_where_the_backward_reads_it(case):
         _run(data, {"H", "q", "G"}, change_z=lambda z: z.mul_(2.0), options=opts)
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):  # through a view
         _run(data, {"G", "h"}, change_z=lambda z: z[:, :2].clamp_(-0.1, 0.1), options=opts)
+    if data[4] is not None:  # E's gradient alone reads z too
+        with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+            _run(data, {"E"}, change_z=lambda z: z.add_(1.0), options=opts)
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -110,3 +115,51 @@ def test_changing_the_info_changes_no_gradient(case):
     for k in want:
         assert torch.equal(clean[k], changed[k]), k
     assert any(float(clean[k].abs().max()) > 0 for k in ("G", "H"))  # the checks above compare numbers
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_an_answer_without_a_graph_takes_an_in_place_change(case):
+    """Under no_grad the answer is a plain tensor, not a view made in no_grad mode (which torch
+    forbids to change in place once the change needs a gradient)."""
+    data, opts = CASES[case](), OPTIONS.get(case, KERNEL)
+    with torch.no_grad():
+        z = solve_qp(*data, options=opts)
+    p = torch.full_like(z, 0.5, requires_grad=True)
+    z.mul_(p)
+    (z * 2.0).sum().backward()
+    with torch.no_grad():
+        z0 = solve_qp(*data, options=opts)
+    assert torch.equal(p.grad, 2.0 * z0)
+
+
+def _states():
+    return sum(1 for o in gc.get_objects() if isinstance(o, (layer._State, _fast._FastState, _fast_dual._DualState)))
+
+
+@pytest.mark.parametrize("hook", ["save_on_cpu", "identity"])
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_saved_tensor_hook_leaks_no_state(case, hook):
+    """A saved-tensor hook that packs the saved z as itself (torch's save_on_cpu() on CPU does)
+    must not tie the node to itself through z's grad_fn: a cycle gc cannot free, one solver state
+    (with its factors) per call. The gradients under the hook are the plain ones."""
+    data, opts = CASES[case](), OPTIONS.get(case, KERNEL)
+    want = {"H", "q", "G"}
+
+    def hooks():
+        if hook == "identity":
+            return torch.autograd.graph.saved_tensors_hooks(lambda x: x, lambda x: x)
+        return torch.autograd.graph.save_on_cpu()
+
+    _, plain = _run(data, want, options=opts)
+    gc.collect()
+    before = _states()
+    with hooks():
+        _, hooked = _run(data, want, options=opts)
+        names = ("H", "q", "G", "h", "E", "b")
+        args = [x.clone().requires_grad_(k in want) if x is not None else None for k, x in zip(names, data)]
+        z = solve_qp(*args, options=opts)  # a graph that is dropped without a backward
+    del z, args
+    gc.collect()
+    assert _states() == before
+    for k in want:
+        assert torch.equal(plain[k], hooked[k]), k
