@@ -81,7 +81,9 @@ def _forward64(d: QPData, opts: SolverOptions, warm) -> PathResult:
     tol, max_iter = opts.tol, opts.max_iter
     pd = h_is_pd(d.H)
     rho = 0.0 if bool(pd.all()) else 1.0
-    a0 = warm if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
+    # a copy of the caller's warm start: PDAS returns its guess itself as the set when it settles
+    # at once, and the fallback below writes rows of that set
+    a0 = warm.clone() if warm is not None else torch.zeros(M, m, dtype=torch.bool, device=dev)
     z, lam, nu, active, iters, ok, kkt = pdas(d, a0, rho, tol, opts.active_set_iter)
     status = torch.where(ok, SOLVED, MAX_ITER)
     fresh_kkt = kkt

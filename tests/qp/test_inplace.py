@@ -13,7 +13,7 @@ import pytest
 import torch
 from test_dual import _qp
 
-from e2eqp_cli.qp import SolverOptions, _fast, _fast_dual, layer, solve_qp
+from e2eqp_cli.qp import SolverOptions, _fast, _fast_dual, _general, layer, solve_qp
 
 f64 = torch.float64
 KERNEL = SolverOptions(kernel=True)
@@ -163,3 +163,31 @@ def test_a_saved_tensor_hook_leaks_no_state(case, hook):
     assert _states() == before
     for k in want:
         assert torch.equal(plain[k], hooked[k]), k
+
+
+def test_the_general_route_does_not_write_the_callers_warm_start(monkeypatch):
+    """PDAS hands back its first guess itself when every member settles at once; where a member
+    then goes to the fallback, the route writes that member's row of the set. The guess must be
+    a copy, or the caller's warm_start tensor changes under it. Forced here: member 0 reported
+    unverified by a PDAS that returns its guess as the set."""
+    H, q, G, h, E, b = _batched_h(_qp(6, seed=33))
+    real = _general.pdas
+    calls = []
+
+    def settled_at_once(d, a0, *args, **kw):
+        r = real(d, a0, *args, **kw)
+        if calls:
+            return r
+        calls.append(1)
+        ok = r.ok.clone()
+        ok[0] = False
+        return r._replace(active=a0, ok=ok)
+
+    monkeypatch.setattr(_general, "pdas", settled_at_once)
+    warm = torch.zeros(q.shape[0], G.shape[0], dtype=torch.bool)
+    warm[0] = True  # wrong for member 0: the fallback's set differs from it
+    before = warm.clone()
+    z, info = solve_qp(H, q, G, h, E, b, warm_start=warm, return_info=True, options=KERNEL)
+    assert calls and info.path == "general-torch"
+    assert not torch.equal(info.active[0], before[0])  # the fallback did write member 0's row
+    assert torch.equal(warm, before)
