@@ -100,10 +100,10 @@ def _quartiles(x):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--reps", type=int, default=9)
+    ap.add_argument("--reps", type=int, default=9, help="calls per block at least (--mode blocked)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--min-block", type=float, default=0.5,
-                    help="seconds a block lasts at least (more calls than --reps for a fast family), so"
+                    help="(--mode blocked) seconds a block lasts at least (more calls than --reps for a fast family), so"
                          " that /proc/stat's 10 ms ticks resolve the others' CPU time")
     ap.add_argument("--quiet", type=float, default=0.1,
                     help="a round is busy when the rest of the machine used more cores than this")

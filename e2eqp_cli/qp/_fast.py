@@ -204,12 +204,9 @@ class _FastBound(torch.autograd.Function):
     @staticmethod
     def forward(ctx, st, H, q, G, h):
         ctx.st = st
-        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`). Its
-        # detached alias is saved (the same version counter: an in-place change of z is caught where
-        # the backward reads z; not the output itself, which a saved-tensor hook such as
-        # save_on_cpu() would hold with its grad_fn, a cycle gc cannot free)
+        # a fresh tensor, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`)
         out = torch.from_numpy(st.z)
-        ctx.save_for_backward(out.detach())
+        ctx.save_for_backward(out.detach())  # an alias of z with its version counter: `saved_z`
         return out
 
     @staticmethod
@@ -225,9 +222,7 @@ def _backward(ctx, gz):
     g = _arr(gz)
     M, n = g.shape
     need = ctx.needs_input_grad
-    # z where the gradient reads it: the saved tensor (torch's error if z was changed in place; a
-    # saved-tensor hook's copy where one packs it)
-    z = _arr(ctx.saved_tensors[0]) if need[1] or need[3] else st.z
+    z = _arr(saved_z(ctx)) if need[1] or need[3] else st.z
     lam = st.lam
     ok = None
     if serial(st.threads, M):
@@ -267,6 +262,15 @@ def _backward(ctx, gz):
 
 
 _backward_once = once_differentiable(_backward)  # a second derivative raises, as torch documents
+
+
+def saved_z(ctx):
+    """The z a gradient in H, G or E reads, from the node's one saved tensor: an alias of the
+    returned z with its version counter, so torch raises its in-place error if z was changed
+    since the forward (and under a saved-tensor hook that copies, the copy is the one read). The
+    alias, not the returned tensor itself: a hook that packs a tensor as itself (save_on_cpu() on
+    CPU) would hold the output with its grad_fn, a cycle through the node that gc cannot free."""
+    return ctx.saved_tensors[0]
 
 
 def node_apply(cls):

@@ -35,7 +35,7 @@ from torch.autograd.function import once_differentiable
 from e2eqp_cli.qp import _dual, _eliminate, _fast_batch, _kernel, _refine
 from e2eqp_cli.qp._bounds import _g_structure
 from e2eqp_cli.qp._checks import _check_finite, _check_h, value_key
-from e2eqp_cli.qp._fast import node_apply
+from e2eqp_cli.qp._fast import node_apply, saved_z
 from e2eqp_cli.qp.solver import QPInfo
 
 _FLOATS = (torch.float64, torch.float32)
@@ -184,11 +184,9 @@ class _FastDual(torch.autograd.Function):
     def forward(ctx, st, H, q, G, h, E, b):
         ctx.st = st
         # a fresh alias, not held by ctx (ctx → z → grad_fn → ctx would be a cycle, `layer`), and not
-        # a view (an in-place change is torch's to track, not forbidden). Another alias is saved (see
-        # `_fast._FastBound.forward`: caught where the backward reads z, no cycle under a hook)
-        out = st.z.detach()
-        ctx.save_for_backward(st.z.detach())
-        return out
+        # a view (an in-place change is torch's to track, not forbidden)
+        ctx.save_for_backward(st.z)  # shares the returned alias's version counter: `_fast.saved_z`
+        return st.z.detach()
 
     @staticmethod
     def backward(ctx, gz):
@@ -208,9 +206,7 @@ def _backward(ctx, gz):
         nu, v = nu.to(st.fac.dtype), v.to(st.fac.dtype)
         bad = bad or not bool(torch.isfinite(nu).all() and torch.isfinite(v).all())
     need = ctx.needs_input_grad
-    # z where the gradient reads it: the saved tensor (torch's error if z was changed in place; a
-    # saved-tensor hook's copy where one packs it)
-    z = ctx.saved_tensors[0] if need[1] or need[3] or need[5] else st.z
+    z = saved_z(ctx) if need[1] or need[3] or need[5] else st.z
     lam, m = st.lam, st.m
     if bad:  # a member whose adjoint overflowed contributes exactly zero (as the layer)
         keep = (torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1))[:, None]

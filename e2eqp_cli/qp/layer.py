@@ -91,12 +91,9 @@ class _QPFunction(torch.autograd.Function):
         # a fresh alias: autograd gives the *returned* object our grad_fn; if ctx.st held that same
         # object, node → ctx → st → z → node would be a cycle through C++ that Python's gc
         # cannot break (measured: ~300 MB leaked per DeePC training run in one process); not a view
-        # (an in-place change is torch's to track, not forbidden). Another alias is saved, not the
-        # output (which a saved-tensor hook such as save_on_cpu() would hold with its grad_fn: the
-        # same cycle): an in-place change of z (or of a view) is caught where the backward reads z
-        out = z.detach()
-        ctx.save_for_backward(z.detach())
-        return out
+        # (an in-place change is torch's to track, not forbidden)
+        ctx.save_for_backward(z)  # shares the returned alias's version counter: `_fast.saved_z`
+        return z.detach()
 
     @staticmethod
     @once_differentiable
@@ -108,9 +105,7 @@ class _QPFunction(torch.autograd.Function):
             return (None,) * 7
         u, v, ok = _adjoint(st, gz.contiguous())
         need = ctx.needs_input_grad
-        # z where the gradient reads it: the saved tensor (torch's error if z was changed in place;
-        # a saved-tensor hook's copy where one packs it)
-        z = ctx.saved_tensors[0] if need[1] or need[3] or need[5] else st.z
+        z = _fast.saved_z(ctx) if need[1] or need[3] or need[5] else st.z
         lam, nu = st.lam, st.nu
         if not (st.all_solved and bool(ok.all()) and _all_finite(u) and _all_finite(v)):
             keep = st.solved & ok & torch.isfinite(u).all(-1) & torch.isfinite(v).all(-1)
