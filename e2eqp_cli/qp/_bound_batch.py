@@ -145,7 +145,7 @@ def adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u
     for j in range(mr):
         if active[m, j]:
             hn[col[j]] = True
-    same = True
+    same = kk[m] >= 0  # kk < 0: this set's factor failed in an earlier backward, so try again
     for i in range(n):
         if hn[i] != held[m, i]:
             same = False
@@ -154,7 +154,7 @@ def adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u
         for i in range(n):
             held[m, i] = hn[i]
         uA, k, good = _kernel._factor(H, Hinv, hn, L[m], idx[m])
-        useA[m], kk[m] = uA, k
+        useA[m], kk[m] = uA, (k if good else -1)  # a second backward must not reuse a failed factor
     ok[m] = good
     for i in range(n):
         r[i] = 0.0 if hn[i] else g[m, i]

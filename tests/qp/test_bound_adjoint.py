@@ -113,3 +113,33 @@ def test_failed_members_keep_a_zero_gradient_in_the_compiled_adjoint():
     assert float(gk[1][1].abs().max()) == 0.0 and float(gk[2][1].abs().max()) == 0.0
     for a, b in zip(gk, gt):
         assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_failed_refactor_is_tried_again_by_a_second_backward(threads):
+    # the compiled adjoint on its own arrays: the forward kept the factor of "every variable
+    # held" (kk = 0); the active rows free z_2, and H_22 = −1 has no Cholesky factor, so the
+    # member is not ok. A second backward (retain_graph) must see that again, not reuse the
+    # failed factor as if it were the kept one
+    import numpy as np
+
+    from e2eqp_cli.qp import _bound_batch, _fast_batch
+    from e2eqp_cli.qp._threads import launch
+
+    M, n = 4, 3
+    H = np.diag([1.0, 1.0, -1.0])
+    col, coef = np.arange(n), np.ones(n)
+    active = np.tile(np.array([True, True, False]), (M, 1))
+    lam, g = np.ones((M, n)), np.arange(1.0, 1.0 + M * n).reshape(M, n)
+    held, useA, kk = np.ones((M, n), np.bool_), np.zeros(M, np.bool_), np.zeros(M, np.int64)
+    idx, L = np.zeros((M, n), np.int64), np.zeros((M, n, n))
+    state = (H, H.copy(), held, useA, kk, idx, L, active, lam, col, coef, g)
+    for call in range(2):
+        if threads == 1:
+            _, _, ok, bad = _fast_batch.adjoint_batch(*state)
+        else:
+            ok = np.empty(M, np.bool_)
+            launch(_bound_batch.adjoint_parallel, state + (np.empty((M, n)), np.empty((M, n)), ok),
+                   threads, M)
+            bad = int((~ok).sum())
+        assert not ok.any() and bad == M, f"backward {call + 1}: a failed factor reported ok"
