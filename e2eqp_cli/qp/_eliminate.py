@@ -47,7 +47,7 @@ class Plan:
 
     def __init__(self, basic, free, Z, Y, S):
         self.basic, self.free, self.Z, self.Y, self.S = basic, free, Z, Y, S
-        self.hy = _Memo(values_only=True)  # H_y for a shared H that needs no gradient
+        self.hy = _Memo(values_only=True)  # (H_y, pd, Yᵀ Hᵀ Z) for a shared H that needs no gradient
         self.gy = _Memo(values_only=True)  # G_y likewise
 
 
@@ -146,23 +146,27 @@ class Reduced(NamedTuple):
 def reduce(plan: Plan, H, q, G, h, b) -> Reduced | None:
     """The equality-free QP in y (see the module docstring); b and h as (M, ·). None when H_y
     is not positive definite (H singular on the null space of E: the reduced problem would have
-    a family of solutions, the full KKT system picks one), so the caller takes the general path."""
+    a family of solutions, the full KKT system picks one), so the caller takes the general path.
+
+    Where H and E need no gradient (the rollout case: θ and x enter q, h, b), Yᵀ Hᵀ Z is
+    memoized with H_y and the batch pays q_y = q Z + b (Yᵀ Hᵀ Z) instead of three products
+    through H; where G and E need none, h_y = h, since G Y = 0 exactly (G is zero on the basic
+    columns, Y on the free rows). Otherwise the products go through H and G, so that their
+    gradients (G's on its zero columns included) are the chain rule's."""
     Z = plan.Z
     if H.dim() == 2 and not _needs_grad(H) and not Z.requires_grad:
-        Hy, pd = plan.hy.get(H, lambda Hd: _reduced_h(Z, Hd))
+        Hy, pd, K = plan.hy.get(H, lambda Hd: _reduced_h(Z, Hd) + (plan.Y.T @ Hd.T @ Z,))
     else:
-        Hy, pd = _reduced_h(Z, H)
+        (Hy, pd), K = _reduced_h(Z, H), None
     if not pd:
         return None
     v = b @ plan.Y.T  # (M, n): the particular solution Y b
-    qy = (q + mv(H, v)) @ Z
+    qy = (q + mv(H, v)) @ Z if K is None else q @ Z + b @ K
     if G is None:
         return Reduced(Hy, qy, None, None, v)
     if G.dim() == 2 and not _needs_grad(G) and not Z.requires_grad:
-        Gy = plan.gy.get(G, lambda Gd: Gd @ Z)
-    else:
-        Gy = G @ Z
-    return Reduced(Hy, qy, Gy, h - mv(G, v), v)
+        return Reduced(Hy, qy, plan.gy.get(G, lambda Gd: Gd @ Z), h, v)
+    return Reduced(Hy, qy, G @ Z, h - mv(G, v), v)
 
 
 def _needs_grad(x) -> bool:
