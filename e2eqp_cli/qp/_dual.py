@@ -33,6 +33,7 @@ from e2eqp_cli.qp import _dual_batch as KB
 from e2eqp_cli.qp import _dual_bound, _kernel
 from e2eqp_cli.qp import _dual_kernel as K
 from e2eqp_cli.qp._checks import QPData
+from e2eqp_cli.qp._pool import POOL
 from e2eqp_cli.qp._result import Adjoint, PathResult
 from e2eqp_cli.qp._threads import DUAL_PIECES_PER_THREAD, run
 from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
@@ -153,6 +154,8 @@ class DualFactor:
 
     def __init__(self, f: _Factor, factors, dtype):
         self.f, self.factors, self.dtype = f, factors, dtype
+        if not isinstance(factors, _dual_bound.Factors):
+            POOL.recycle(self, factors[:3])  # Qs, Rs, acts: to a later kernel_solve once this dies
 
     def adjoint(self, gz, active, threads=1):
         """[u; v] = K_A⁻¹[gz; 0] with A the final set plus the rows of `active` (M, m) not in it
@@ -224,8 +227,8 @@ def kernel_solve(f: _Factor, q, h, b, warm, tol: float, max_steps: int, round32:
             return outs
     use_warm = warm is not None and m > 0
     wn = warm if use_warm else np.zeros((1, 1), dtype=np.bool_)
-    Qs, Rs = np.empty((M, r, r)), np.empty((M, r, r))
-    acts = np.empty((M, max(r, 1)), dtype=np.int64)
+    Qs, Rs = POOL.empty((M, r, r)), POOL.empty((M, r, r))  # cached after an earlier call's backward (`_pool`)
+    acts = POOL.empty((M, max(r, 1)), np.int64)
     kk, status, steps = (np.empty(M, dtype=np.int64) for _ in range(3))
     z, lam = np.empty((M, n)), np.empty((M, m + f.p))
     pres, dres = np.empty(M), np.empty(M)

@@ -1,0 +1,113 @@
+"""The cache of the dual kernel's factor arrays (`qp/_pool.py`): an array is reused only when
+nothing else refers to it, the cache stays within its bound, and the dual kernel's answers and
+gradients do not depend on what a reused array held before."""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+import pytest
+import torch
+from test_dual import _qp
+
+from e2eqp_cli.qp import SolverOptions, _dual, _pool, solve_qp
+
+f64 = torch.float64
+
+
+class _Owner:
+    pass
+
+
+def test_an_array_is_reused_only_when_the_cache_holds_the_sole_reference():
+    pool = _pool.ArrayPool(1 << 30)
+    owner, a = _Owner(), np.empty((3, 4, 4))
+    pool.recycle(owner, (a,))
+    del owner
+    gc.collect()
+    assert pool.cached_bytes() == a.nbytes
+    b = pool.empty((3, 4, 4))
+    assert b is not a  # `a` is still referenced here: never handed out again
+    assert pool.cached_bytes() == 0
+    owner, c = _Owner(), np.empty((3, 4, 4))
+    pool.recycle(owner, (c,))
+    cid = id(c)
+    del owner, c
+    gc.collect()
+    d = pool.empty((3, 4, 4))
+    assert id(d) == cid and d.shape == (3, 4, 4) and d.dtype == np.float64
+    assert pool.empty((3, 4, 4)) is not d  # taken: the cache is empty again
+    assert pool.empty((2, 2), np.int64).dtype == np.int64  # no match: a fresh array
+
+
+def test_the_cache_keeps_at_most_its_bound_newest_first_and_zero_turns_it_off():
+    one = np.empty((4, 8, 8)).nbytes
+    pool = _pool.ArrayPool(2 * one)
+    ids = []
+    for _ in range(3):
+        owner, a = _Owner(), np.empty((4, 8, 8))
+        ids.append(id(a))
+        pool.recycle(owner, (a,))
+        del owner, a
+        gc.collect()
+    assert pool.cached_bytes() == 2 * one  # the oldest of three was dropped
+    off = _pool.ArrayPool(0)
+    owner = _Owner()
+    off.recycle(owner, (np.empty((4, 8, 8)),))
+    del owner
+    gc.collect()
+    assert off.cached_bytes() == 0
+
+
+def _solve_with_grads(H, q, G, h, E, b, w, threads):
+    qx, hx, bx = q.clone().requires_grad_(), h.clone().requires_grad_(), b.clone().requires_grad_()
+    opts = SolverOptions(kernel=True, threads=threads)
+    z, info = solve_qp(H, qx, G, hx, E, bx, return_info=True, options=opts)
+    (z * w).sum().backward()
+    return info.path, z.detach(), info.lam, qx.grad, hx.grad, bx.grad
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_dual_kernel_answers_do_not_depend_on_what_a_reused_array_held(monkeypatch, threads):
+    # every array the cache hands out is first filled with garbage (NaN, huge indices): the
+    # kernel must write every entry it reads, as it must for np.empty's memory
+    H, q, G, h, E, b = _qp(40, seed=5)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
+    clean = _solve_with_grads(H, q, G, h, E, b, w, threads)
+    assert clean[0] == "dual-kernel"
+    real = _pool.POOL.empty
+
+    def poisoned(shape, dtype=np.float64):
+        a = real(shape, dtype)
+        a.fill(np.nan if np.dtype(dtype).kind == "f" else np.iinfo(np.int64).max // 3)
+        return a
+
+    monkeypatch.setattr(_pool.POOL, "empty", poisoned)
+    for _ in range(2):  # the second call reuses the first one's arrays
+        got = _solve_with_grads(H, q, G, h, E, b, w, threads)
+        gc.collect()
+        assert got[0] == "dual-kernel"
+        for x, y in zip(clean[1:], got[1:]):
+            assert torch.equal(x, y)
+
+
+def test_a_dual_solve_returns_its_factors_to_the_cache_once_its_graph_is_freed(monkeypatch):
+    pool = _pool.ArrayPool(1 << 30)
+    monkeypatch.setattr(_pool, "POOL", pool)
+    monkeypatch.setattr(_dual, "POOL", pool)
+    H, q, G, h, E, b = _qp(16, seed=6)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
+    qx = q.clone().requires_grad_()
+    z, info = solve_qp(H, qx, G, h, E, b, return_info=True, options=SolverOptions(kernel=True))
+    assert info.path == "dual-kernel"
+    gc.collect()
+    assert pool.cached_bytes() == 0  # the graph holds the factors
+    (z * w).sum().backward()
+    del z, info
+    gc.collect()
+    held = pool.cached_bytes()
+    assert held > 0
+    z2 = solve_qp(H, q.clone().requires_grad_(), G, h, E, b, options=SolverOptions(kernel=True))
+    assert pool.cached_bytes() < held  # the next call took them
+    del z2
