@@ -55,7 +55,7 @@ class ArrayPool:
     def recycle(self, owner, arrays) -> None:
         """Cache `arrays` once `owner` has been collected (nothing when the cache is off)."""
         if self.max_bytes > 0:
-            weakref.finalize(owner, self._give, tuple(arrays))
+            weakref.finalize(owner, self._give, tuple(arrays)).atexit = False  # nothing to cache at exit
 
     def _give(self, arrays) -> None:
         with self._lock:
