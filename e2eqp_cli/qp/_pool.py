@@ -64,6 +64,11 @@ class ArrayPool:
             while total > self.max_bytes:
                 total -= self._free.pop(0).nbytes
 
+    def holds(self, a: np.ndarray) -> bool:
+        """Whether the array `a` itself is in the cache."""
+        with self._lock:
+            return any(x is a for x in self._free)
+
     def cached_bytes(self) -> int:
         with self._lock:
             return sum(a.nbytes for a in self._free)

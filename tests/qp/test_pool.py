@@ -5,13 +5,14 @@ gradients do not depend on what a reused array held before."""
 from __future__ import annotations
 
 import gc
+import weakref
 
 import numpy as np
 import pytest
 import torch
 from test_dual import _qp
 
-from e2eqp_cli.qp import SolverOptions, _dual, _pool, solve_qp
+from e2eqp_cli.qp import SolverOptions, _pool, solve_qp
 
 f64 = torch.float64
 
@@ -93,21 +94,28 @@ def test_dual_kernel_answers_do_not_depend_on_what_a_reused_array_held(monkeypat
 
 
 def test_a_dual_solve_returns_its_factors_to_the_cache_once_its_graph_is_freed(monkeypatch):
-    pool = _pool.ArrayPool(1 << 30)
-    monkeypatch.setattr(_pool, "POOL", pool)
-    monkeypatch.setattr(_dual, "POOL", pool)
+    handed = []  # weak references to every array the cache hands out, in order (a strong one
+    real = _pool.POOL.empty  # here would keep it from being reused)
+
+    def spy(shape, dtype=np.float64):
+        a = real(shape, dtype)
+        handed.append(weakref.ref(a))
+        return a
+
+    monkeypatch.setattr(_pool.POOL, "empty", spy)
     H, q, G, h, E, b = _qp(16, seed=6)
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
-    qx = q.clone().requires_grad_()
-    z, info = solve_qp(H, qx, G, h, E, b, return_info=True, options=SolverOptions(kernel=True))
-    assert info.path == "dual-kernel"
+    z, info = solve_qp(H, q.clone().requires_grad_(), G, h, E, b, return_info=True,
+                       options=SolverOptions(kernel=True))
+    first = handed[-3:]  # this call's Qs, Rs, acts (a first call also compiles on a 1-member probe)
+    assert info.path == "dual-kernel" and [r().shape[0] for r in first] == [16, 16, 16]
     gc.collect()
-    assert pool.cached_bytes() == 0  # the graph holds the factors
+    assert not any(_pool.POOL.holds(r()) for r in first)  # the graph holds them: not in the cache
     (z * w).sum().backward()
     del z, info
     gc.collect()
-    held = pool.cached_bytes()
-    assert held > 0
+    assert all(r() is not None and _pool.POOL.holds(r()) for r in first)
+    ids = [id(r()) for r in first]
     z2 = solve_qp(H, q.clone().requires_grad_(), G, h, E, b, options=SolverOptions(kernel=True))
-    assert pool.cached_bytes() < held  # the next call took them
+    assert sorted(id(r()) for r in handed[-3:]) == sorted(ids)  # the next call took them back
     del z2
