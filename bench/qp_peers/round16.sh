@@ -8,6 +8,7 @@ O=bench/qp_peers/round16
 mkdir -p $O
 python bench/qp_thread_scaling.py > $O/threads.md
 python bench/qp_thread_scaling.py > $O/threads_2.md
+python bench/qp_thread_scaling.py > $O/threads_3_after_cache.md  # (taken after qp/_pool landed; the first two before)
 python bench/page_faults.py > $O/page_faults.md
 MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824 python bench/page_faults.py > $O/page_faults_malloc_env.md
 python bench/qp.py --peers --families sparse_mpc di_mpc --batches 128 1024 --solvers e2eqp moreau proxsuite --guard 20 --out $O/families_sparse_di.md
