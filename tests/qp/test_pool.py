@@ -22,7 +22,7 @@ class _Owner:
 
 
 def test_an_array_is_reused_only_when_the_cache_holds_the_sole_reference():
-    pool = _pool.ArrayPool(1 << 30)
+    pool = _pool.ArrayPool(1 << 30, min_bytes=0)
     owner, a = _Owner(), np.empty((3, 4, 4))
     pool.recycle(owner, (a,))
     del owner
@@ -44,7 +44,7 @@ def test_an_array_is_reused_only_when_the_cache_holds_the_sole_reference():
 
 def test_the_cache_keeps_at_most_its_bound_newest_first_and_zero_turns_it_off():
     one = np.empty((4, 8, 8)).nbytes
-    pool = _pool.ArrayPool(2 * one)
+    pool = _pool.ArrayPool(2 * one, min_bytes=0)
     ids = []
     for _ in range(3):
         owner, a = _Owner(), np.empty((4, 8, 8))
@@ -61,6 +61,17 @@ def test_the_cache_keeps_at_most_its_bound_newest_first_and_zero_turns_it_off():
     assert off.cached_bytes() == 0
 
 
+def test_arrays_below_the_minimum_size_are_left_to_numpy():
+    pool = _pool.ArrayPool(1 << 30, min_bytes=64 * 1024)
+    small, big = np.empty(1024), np.empty(16 * 1024)  # 8 KiB, 128 KiB
+    owner = _Owner()
+    pool.recycle(owner, (small, big))
+    del owner, small, big
+    gc.collect()
+    assert pool.cached_bytes() == 16 * 1024 * 8  # only the big one
+    assert pool.empty((1024,)).shape == (1024,) and pool.cached_bytes() == 16 * 1024 * 8
+
+
 def _solve_with_grads(H, q, G, h, E, b, w, threads):
     qx, hx, bx = q.clone().requires_grad_(), h.clone().requires_grad_(), b.clone().requires_grad_()
     opts = SolverOptions(kernel=True, threads=threads)
@@ -73,7 +84,7 @@ def _solve_with_grads(H, q, G, h, E, b, w, threads):
 def test_dual_kernel_answers_do_not_depend_on_what_a_reused_array_held(monkeypatch, threads):
     # every array the cache hands out is first filled with garbage (NaN, huge indices): the
     # kernel must write every entry it reads, as it must for np.empty's memory
-    H, q, G, h, E, b = _qp(40, seed=5)
+    H, q, G, h, E, b = _qp(64, n=40, m=60, p=2, seed=5)  # Qs, Rs 0.7 MB each: cached
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
     clean = _solve_with_grads(H, q, G, h, E, b, w, threads)
     assert clean[0] == "dual-kernel"
@@ -103,12 +114,12 @@ def test_a_dual_solve_returns_its_factors_to_the_cache_once_its_graph_is_freed(m
         return a
 
     monkeypatch.setattr(_pool.POOL, "empty", spy)
-    H, q, G, h, E, b = _qp(16, seed=6)
+    H, q, G, h, E, b = _qp(256, n=40, m=60, p=2, seed=6)  # every factor array ≥ the cache's minimum
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
     z, info = solve_qp(H, q.clone().requires_grad_(), G, h, E, b, return_info=True,
                        options=SolverOptions(kernel=True))
     first = handed[-3:]  # this call's Qs, Rs, acts (a first call also compiles on a 1-member probe)
-    assert info.path == "dual-kernel" and [r().shape[0] for r in first] == [16, 16, 16]
+    assert info.path == "dual-kernel" and [r().shape[0] for r in first] == [256, 256, 256]
     gc.collect()
     assert not any(_pool.POOL.holds(r()) for r in first)  # the graph holds them: not in the cache
     (z * w).sum().backward()
