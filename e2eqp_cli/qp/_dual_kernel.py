@@ -28,8 +28,12 @@ The final set is then solved exactly once more (w = w₀ − Q₁(Q₁ᵀw₀ �
 and Q₁, R and the active list are kept for the implicit backward pass (`_dual_adjoint`).
 
 Status per member: 0 solved (verified afterwards, `_dual_batch`), 1 iteration limit, 2 primal
-infeasible (a violated row dependent on the active ones with no multiplier to release),
-4 degenerate (a dependent or inconsistent kept equality): such members go to the torch path.
+infeasible (a violated row dependent on the active ones with no multiplier to release, whose
+dependence certifies it: `_implied`), 4 degenerate (a dependent or inconsistent kept equality):
+such members go to the torch path. A violated dependent row that the certificate shows to hold on
+the set's face (a degenerate vertex: more rows through it than variables, its violation the
+rounding of y) is left out of the scans instead, and the final verification checks it with the
+others.
 """
 
 from __future__ import annotations
@@ -182,6 +186,27 @@ def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
 
 
 @_njit
+def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y):
+    """Whether row p, dependent on the k active rows (c_p = Σ_a r_a c_a, r = rr[:k]) with no
+    inequality r_a > 0 and violated by sp at y, holds where they hold with equality: there
+    c_pᵀw = Σ_a r_a h_a, so p holds if Σ_a r_a h_a ≤ h_p up to the rounding of that sum (more rows
+    through a vertex than variables). Otherwise c_pᵀw ≥ Σ_a r_a h_a > h_p wherever the set's rows
+    hold (r_a ≤ 0 on the inequalities): a certificate of infeasibility. At the exact y of the set
+    (exact_y), sp must also be what the rounding of the set's rows gives p through r: each row
+    within its own threshold of `_dual_scan._pick`, |Σ_a r_a e_a| ≤ Σ_a |r_a| thr_a."""
+    cert, scale = -hh[p], abs(hh[p])
+    c = 100.0 * eps * ynorm
+    allowed = thr[p] + c * cn[p]
+    for a in range(k):
+        i = act[a]
+        v = rr[a] * hh[i]
+        cert += v
+        scale += abs(v)
+        allowed += abs(rr[a]) * ((thr[i] + c * cn[i]) if i < m else 100.0 * eps * (1.0 + abs(hh[i]) + ynorm))
+    return cert <= 1e3 * eps * (1.0 + scale) and (sp <= allowed or not exact_y)
+
+
+@_njit
 def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act,
             y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
@@ -292,7 +317,13 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 full = s2 > dep * cn[p_] * cn[p_]
                 t2 = sp / s2 if full else np.inf
                 if t2 == np.inf and t1 == np.inf:
-                    return INFEASIBLE, k, steps
+                    # a degenerate vertex (p holds on the set's face, `_implied`): p leaves the scans;
+                    # checked at the exact y after the iteration, where a violation is no rounding of y
+                    if lam_p != 0.0 or not _implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp,
+                                                     _round > 0):
+                        return INFEASIBLE, k, steps
+                    live[p_] = 0.0
+                    break
                 if t2 <= t1:  # full step: p joins; dz = α·Q[k] after the reflection
                     alpha = _add_col(Q, Rt, ri, k, d, t)
                     ta = t2 * alpha
@@ -321,6 +352,10 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 k -= 1
         if k:
             _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
+        for i in range(m):  # rows left out at a degenerate vertex are checked again at the exact y
+            live[i] = 1.0
+        for a in range(k):
+            live[act[a]] = 0.0
         if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     return status, k, steps

@@ -165,3 +165,53 @@ def test_float32(monkeypatch):
 
 def test_self_check_passes():
     assert _dual.ready()
+
+
+def _vertex_qp(M, n, m, seed):
+    """As `_qp` without equalities, z0 on ~70 % of m = 4n rows: many optima are vertices with more
+    active rows than variables, where the kernel meets violated rows dependent on its set."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, n, generator=g, dtype=f64)
+    H = X @ X.T / n + 0.1 * torch.eye(n, dtype=f64)
+    G = torch.randn(m, n, generator=g, dtype=f64)
+    z0 = torch.randn(M, n, generator=g, dtype=f64)
+    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g, dtype=f64) > 0.3)
+    return H, 3 * torch.randn(M, n, generator=g, dtype=f64), G, h
+
+
+@pytest.mark.parametrize("n, seed", [(3, 1), (4, 1), (4, 4), (4, 5), (6, 1)])
+def test_over_determined_vertices_are_solved_by_the_kernel(n, seed):
+    # A violated row dependent on the active set, with no multiplier to release, was taken as a
+    # certificate of infeasibility, and the member went to the torch path: 1 of these 256 members
+    # in each batch did (measured). Where the set's rows and h say the row holds on the set's face
+    # (`_dual_kernel._implied`), it is rounding, and the kernel solves the member itself.
+    H, q, G, h = _vertex_qp(256, n, 4 * n, seed)
+    z, info = solve_qp(H, q, G, h, return_info=True, options=KERNEL)
+    assert info.path == "dual-kernel" and not bool(info.fallback.any()) and (info.status == SOLVED).all()
+    zr, acts = batch_reference(H, q, G, h)
+    assert max(int(a.sum()) for a in acts) == n  # (the reference's set, reduced to independent rows)
+    assert int(((h - z @ G.T).abs() < 1e-9).sum(1).max()) > n  # over-determined vertices present
+    assert float(((z - zr).abs().amax(1) / (1 + zr.abs().amax(1))).max()) <= 1e-10
+
+
+def test_a_dependent_violated_row_is_rounding_only_where_its_certificate_says_so():
+    # `_implied` on a closed form: rows c₀ = (1, 0), c₁ = (0, 1) active, c₂ = −c₀ − 2c₁ (r = (−1, −2)):
+    # on the face c₀ᵀw = h₀, c₁ᵀw = h₁, c₂ᵀw = −h₀ − 2h₁, so row 2 holds there iff −h₀ − 2h₁ ≤ h₂
+    from e2eqp_cli.qp._dual_kernel import _implied
+
+    eps = float(np.finfo(np.float64).eps)
+    rr, act, cn = np.array([-1.0, -2.0]), np.array([0, 1]), np.array([1.0, 1.0, np.sqrt(5.0)])
+    h = np.array([0.3, 0.7, -1.7])  # −h₀ − 2h₁ = −1.7 = h₂: the vertex of all three rows
+    thr = 100 * eps * (1 + np.abs(h))
+
+    def implied(h2, sp, exact_y):
+        hh = np.array([h[0], h[1], h2])
+        return _implied(rr, hh, thr, cn, act, 2, 3, 2, eps, 1.0, sp, exact_y)
+
+    assert implied(-1.7, 1e-14, True) and implied(-1.7, 1e-14, False)  # rounding at the vertex
+    assert implied(-1.6, 1e-14, False)  # h₂ above −1.7: the row holds with slack on the face
+    assert not implied(-1.7 - 1e-9, 1e-14, False)  # below: no point of the face satisfies it
+    # at the set's exact y, a violation larger than the rows' rounding carried through r is not rounding
+    allowed = thr[2] + 100 * eps * np.sqrt(5.0) + sum(abs(r) * (thr[i] + 100 * eps) for r, i in zip(rr, act))
+    assert implied(-1.7, 0.9 * allowed, True) and not implied(-1.7, 1.1 * allowed, True)
+    assert implied(-1.7, 1.1 * allowed, False)  # during the iteration y carries its own rounding
