@@ -168,6 +168,10 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
              thr, icn, d, dz, rr, t, sc, s0, nu, Hz, rd, sg, live):
     H, G, T, GP, Ct, Cc, Mc = fac[0], fac[1], fac[3], fac[5], fac[7], fac[8], fac[9]
     n, r = T.shape
+    # how far a row dependent on a member's set may miss its face and still be taken as holding
+    # (`_dual_kernel._implied`): float64's rounding; for float32 data, whose rounding moves rows
+    # that meet at a vertex apart by ~1e-7, a tenth of the tolerance
+    slack = 0.1 * tol if round32 else 1e3 * eps
     for mi in range(lo, hi):
         qm, hm, bm = q[mi], h[mi], b[mi]
         for i in range(m):  # h' = h − (GP)b, and the scale of its rounding
@@ -181,7 +185,7 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
             hh[m + i] = bm[i]
         tmul(T, qm, w0, -1.0)  # w₀ = −Tᵀq
         st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
-                            use_warm, max_steps, eps, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc, s0)
+                            use_warm, max_steps, eps, slack, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc, s0)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

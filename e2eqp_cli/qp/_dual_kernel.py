@@ -186,14 +186,15 @@ def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
 
 
 @_njit
-def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y):
+def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y, slack):
     """Whether row p, dependent on the k active rows (c_p = Σ_a r_a c_a, r = rr[:k]) with no
     inequality r_a > 0 and violated by sp at y, holds where they hold with equality: there
-    c_pᵀw = Σ_a r_a h_a, so p holds if Σ_a r_a h_a ≤ h_p up to the rounding of that sum (more rows
-    through a vertex than variables). Otherwise c_pᵀw ≥ Σ_a r_a h_a > h_p wherever the set's rows
-    hold (r_a ≤ 0 on the inequalities): a certificate of infeasibility. At the exact y of the set
-    (exact_y), sp must also be what the rounding of the set's rows gives p through r: each row
-    within its own threshold of `_dual_scan._pick`, |Σ_a r_a e_a| ≤ Σ_a |r_a| thr_a."""
+    c_pᵀw = Σ_a r_a h_a, so p holds if the certificate Σ_a r_a h_a − h_p is at most slack·(1 + its
+    scale) (the rounding of that sum in float64; float32 data's own rounding, to the tolerance).
+    Otherwise c_pᵀw ≥ Σ_a r_a h_a > h_p wherever the set's rows hold (r_a ≤ 0 on the inequalities):
+    infeasibility. At the exact y of the set (exact_y), sp must also be what the certificate and
+    the rounding of the set's rows give p through r: each row within its own threshold of
+    `_dual_scan._pick`, |Σ_a r_a e_a| ≤ Σ_a |r_a| thr_a."""
     cert, scale = -hh[p], abs(hh[p])
     c = 100.0 * eps * ynorm
     allowed = thr[p] + c * cn[p]
@@ -203,12 +204,23 @@ def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y):
         cert += v
         scale += abs(v)
         allowed += abs(rr[a]) * ((thr[i] + c * cn[i]) if i < m else 100.0 * eps * (1.0 + abs(hh[i]) + ynorm))
-    return cert <= 1e3 * eps * (1.0 + scale) and (sp <= allowed or not exact_y)
+    return cert <= slack * (1.0 + scale) and (sp <= allowed + max(cert, 0.0) or not exact_y)
 
 
 @_njit
-def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, Q, Rt, ri, act,
-            y, lam, live, d, dz, rr, t, s, s0):
+def _fold(lam, rr, act, k, m, lam_p):
+    """λ_A += λ_p r (y unchanged: λ_p c_p = λ_p Σ_a r_a c_a); whether every inequality λ_a stays ≥ 0."""
+    ok = True
+    for a in range(k):
+        lam[a] += lam_p * rr[a]
+        if act[a] < m and lam[a] < 0.0:
+            ok = False
+    return ok
+
+
+@_njit
+def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, Q, Rt, ri,
+            act, y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
     out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s, s0: workspaces (m)."""
     r = Ct.shape[1]
@@ -319,8 +331,8 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 if t2 == np.inf and t1 == np.inf:
                     # a degenerate vertex (p holds on the set's face, `_implied`): p leaves the scans;
                     # checked at the exact y after the iteration, where a violation is no rounding of y
-                    if lam_p != 0.0 or not _implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp,
-                                                     _round > 0):
+                    if not (_implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack)
+                            and _fold(lam, rr, act, k, m, lam_p)):
                         return INFEASIBLE, k, steps
                     live[p_] = 0.0
                     break

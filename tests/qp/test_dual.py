@@ -29,6 +29,7 @@ def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64):
 
 
 def _spy(monkeypatch):
+    _dual.ready()  # the self-check's own kernel calls, when this test is the process's first
     calls = []
     real = _dual.kernel_solve  # the kernel call of the fused entry and of the general route
     monkeypatch.setattr(_dual, "kernel_solve", lambda *a: calls.append(a[1].shape[0]) or real(*a))
@@ -197,21 +198,43 @@ def test_over_determined_vertices_are_solved_by_the_kernel(n, seed):
 def test_a_dependent_violated_row_is_rounding_only_where_its_certificate_says_so():
     # `_implied` on a closed form: rows c₀ = (1, 0), c₁ = (0, 1) active, c₂ = −c₀ − 2c₁ (r = (−1, −2)):
     # on the face c₀ᵀw = h₀, c₁ᵀw = h₁, c₂ᵀw = −h₀ − 2h₁, so row 2 holds there iff −h₀ − 2h₁ ≤ h₂
-    from e2eqp_cli.qp._dual_kernel import _implied
+    from e2eqp_cli.qp._dual_kernel import _fold, _implied
 
     eps = float(np.finfo(np.float64).eps)
     rr, act, cn = np.array([-1.0, -2.0]), np.array([0, 1]), np.array([1.0, 1.0, np.sqrt(5.0)])
     h = np.array([0.3, 0.7, -1.7])  # −h₀ − 2h₁ = −1.7 = h₂: the vertex of all three rows
     thr = 100 * eps * (1 + np.abs(h))
 
-    def implied(h2, sp, exact_y):
+    def implied(h2, sp, exact_y, slack=1e3 * eps):
         hh = np.array([h[0], h[1], h2])
-        return _implied(rr, hh, thr, cn, act, 2, 3, 2, eps, 1.0, sp, exact_y)
+        return _implied(rr, hh, thr, cn, act, 2, 3, 2, eps, 1.0, sp, exact_y, slack)
 
     assert implied(-1.7, 1e-14, True) and implied(-1.7, 1e-14, False)  # rounding at the vertex
     assert implied(-1.6, 1e-14, False)  # h₂ above −1.7: the row holds with slack on the face
     assert not implied(-1.7 - 1e-9, 1e-14, False)  # below: no point of the face satisfies it
-    # at the set's exact y, a violation larger than the rows' rounding carried through r is not rounding
+    # float32 data: a face missed by less than the tolerance (scale 1 + 0.3 + 1.4 + 1.7 = 4.4)
+    assert implied(-1.7 - 4e-5, 1e-14, False, slack=1e-5) and not implied(-1.7 - 5e-5, 1e-14, False, slack=1e-5)
+    # at the set's exact y, a violation beyond the certificate and the rows' rounding carried
+    # through r is not rounding
     allowed = thr[2] + 100 * eps * np.sqrt(5.0) + sum(abs(r) * (thr[i] + 100 * eps) for r, i in zip(rr, act))
     assert implied(-1.7, 0.9 * allowed, True) and not implied(-1.7, 1.1 * allowed, True)
     assert implied(-1.7, 1.1 * allowed, False)  # during the iteration y carries its own rounding
+    assert implied(-1.7 - 2e-5, 2e-5 + 0.9 * allowed, True, slack=1e-5)
+    assert not implied(-1.7 - 2e-5, 2e-5 + 1.1 * allowed, True, slack=1e-5)
+    # p's multiplier so far moves onto the set's rows (y unchanged): λ_A + λ_p r, refused below 0
+    lam = np.array([3.0, 5.0])
+    assert _fold(lam, rr, act, 2, 3, 2.0) and np.allclose(lam, [1.0, 1.0])
+    assert not _fold(np.array([3.0, 3.0]), rr, act, 2, 3, 2.0)  # λ₁ = 3 − 4 < 0
+    assert _fold(np.array([3.0, 3.0]), rr, act, 2, 1, 2.0)  # row 1 an equality (index ≥ m): any sign
+
+
+def test_float32_over_determined_vertices_stay_in_the_kernel():
+    # rounded to float32, rows through one vertex miss each other by ~1e-7: the kernel took the
+    # certificate of such a miss as infeasibility and sent 95 of these 512 members to the torch
+    # path (measured); within a tenth of the tolerance it is the data's rounding
+    H, q, G, h = _vertex_qp(512, 8, 40, 1)
+    z, info = solve_qp(*(x.float() for x in (H, q, G, h)), return_info=True, options=KERNEL)
+    kept = ~info.fallback
+    assert info.path == "dual-kernel" and int((~kept).sum()) <= 10 and (info.status[kept] == SOLVED).all()
+    zr, _ = batch_reference(H, q, G, h)  # the float64 answer of the data before rounding
+    assert float(((z[kept].double() - zr[kept]).abs().amax(1) / (1 + zr[kept].abs().amax(1))).max()) <= 5e-5
