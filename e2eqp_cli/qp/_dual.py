@@ -36,7 +36,7 @@ from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._pool import POOL
 from e2eqp_cli.qp._result import Adjoint, PathResult
 from e2eqp_cli.qp._threads import DUAL_PIECES_PER_THREAD, run
-from e2eqp_cli.qp.solver import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
+from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
 
 _DTYPES = (torch.float64, torch.float32)
 _READY: dict = {}
@@ -292,9 +292,8 @@ class DualKernelPath:
 
 
 def path_result(r: DualResult, threads: int) -> PathResult:
-    """The PathResult of a DualResult: members the kernel certified infeasible PRIMAL_INFEASIBLE,
-    the other unverified ones MAX_ITER (the layer hands those over)."""
-    status = torch.where(r.ok, SOLVED, torch.where(r.kernel_status == K.INFEASIBLE, PRIMAL_INFEASIBLE, MAX_ITER))
+    """The PathResult of a DualResult: unverified members MAX_ITER (the layer hands them over)."""
+    status = torch.where(r.ok, SOLVED, MAX_ITER)
     return PathResult(r.z, r.lam, r.nu, r.active, r.iters, status, r.residuals, DualState(r.fac, threads))
 
 

@@ -185,8 +185,8 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
             hh[m + i] = bm[i]
         tmul(T, qm, w0, -1.0)  # w₀ = −Tᵀq
         st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
-                            use_warm, max_steps, eps, slack, 10.0 * tol, Q, Rt, ri, act, y, lam, live, d, dz, rr,
-                            t, sc, s0)
+                            use_warm, max_steps, eps, slack, tol, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc,
+                            s0)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

@@ -28,14 +28,13 @@ The final set is then solved exactly once more (w = w₀ − Q₁(Q₁ᵀw₀ �
 and Q₁, R and the active list are kept for the implicit backward pass (`_dual_adjoint`).
 
 Status per member: 0 solved (verified afterwards, `_dual_batch`), 1 iteration limit, 2 primal
-infeasible (a violated row dependent on the active ones with no multiplier to release, whose
-dependence certifies it beyond the tolerance: `_implied`; flagged PRIMAL_INFEASIBLE without the
-torch path), 4 degenerate (a dependent or inconsistent kept equality), 8 unresolved (such a row
-whose certificate is within the tolerance, or whose multiplier would turn the set's negative):
-1, 4 and 8 go to the torch path. A violated dependent row that the certificate shows to hold on
+infeasible (a violated row dependent on the active ones with no multiplier to release, which
+`_implied` does not show to hold on the set's face), 4 degenerate (a dependent or inconsistent kept equality):
+such members go to the torch path, as does a member whose final set has an inequality multiplier
+of the wrong sign (`_signs_ok`). A violated dependent row that the certificate shows to hold on
 the set's face (a degenerate vertex: more rows through it than variables, its violation the
-rounding of y) is left out of the scans instead, checked again at the exact y of the final set
-and by the verification.
+rounding of y) is left out of the scans instead, and the final verification checks it with the
+others.
 """
 
 from __future__ import annotations
@@ -47,8 +46,7 @@ import numpy as np
 from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _ynorm
 from e2eqp_cli.qp._kernel import _njit  # allocates nothing: no reference counting
 
-OK, ITER, INFEASIBLE, DEGENERATE, UNRESOLVED = 0, 1, 2, 4, 8
-HOLDS = 0  # `_implied`'s verdict on a dependent row: holds on the set's face (else INFEASIBLE, UNRESOLVED)
+OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
 
 
 # Q is stored transposed (row j holds column j of the orthogonal factor): the reflections, the
@@ -189,35 +187,25 @@ def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
 
 
 @_njit
-def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y, slack, margin):
-    """The verdict on row p, dependent on the k active rows (c_p = Σ_a r_a c_a, r = rr[:k]) with
-    no inequality r_a > 0, and violated by sp at y. Where the set's rows hold with equality,
-    c_pᵀw = Σ_a r_a h_a; and wherever they hold, c_pᵀw ≥ Σ_a r_a h_a (r_a ≤ 0 on the inequalities).
-    So with the certificate Σ_a r_a h_a − h_p:
-    - at most slack·(1 + its scale) (the rounding of that sum in float64; float32 data's own
-      rounding): p holds on the face, its violation is the rounding of y (more rows through a vertex
-      than variables): HOLDS. At the exact y of the set (exact_y), sp must also be what the
-      certificate and the rounding of the set's rows give p through r (each row within its own
-      threshold of `_dual_scan._pick`, |Σ_a r_a e_a| ≤ Σ_a |r_a| thr_a), else UNRESOLVED;
-    - above margin·(1 + Σ_a |r_a|)·(1 + max |h|): no point has every row within margin of its
-      bound (a violation of v on each row gives at most (1 + Σ|r_a|) v on the certificate):
-      INFEASIBLE;
-    - between: UNRESOLVED (the torch path decides)."""
+def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y, slack):
+    """Whether row p, dependent on the k active rows (c_p = Σ_a r_a c_a, r = rr[:k]) with no
+    inequality r_a > 0 and violated by sp at y, holds where they hold with equality: there
+    c_pᵀw = Σ_a r_a h_a, so p holds if the certificate Σ_a r_a h_a − h_p is at most slack·(1 + its
+    scale) (the rounding of that sum in float64; float32 data's own rounding, to the tolerance).
+    Otherwise c_pᵀw ≥ Σ_a r_a h_a > h_p wherever the set's rows hold (r_a ≤ 0 on the inequalities):
+    infeasibility. At the exact y of the set (exact_y), sp must also be what the certificate and
+    the rounding of the set's rows give p through r: each row within its own threshold of
+    `_dual_scan._pick`, |Σ_a r_a e_a| ≤ Σ_a |r_a| thr_a."""
     cert, scale = -hh[p], abs(hh[p])
     c = 100.0 * eps * ynorm
     allowed = thr[p] + c * cn[p]
-    rs, hmax = 1.0, abs(hh[p])
     for a in range(k):
         i = act[a]
         v = rr[a] * hh[i]
         cert += v
         scale += abs(v)
-        rs += abs(rr[a])
-        hmax = max(hmax, abs(hh[i]))
         allowed += abs(rr[a]) * ((thr[i] + c * cn[i]) if i < m else 100.0 * eps * (1.0 + abs(hh[i]) + ynorm))
-    if cert <= slack * (1.0 + scale):
-        return HOLDS if sp <= allowed + max(cert, 0.0) or not exact_y else UNRESOLVED
-    return INFEASIBLE if cert > margin * rs * (1.0 + hmax) else UNRESOLVED
+    return cert <= slack * (1.0 + scale) and (sp <= allowed + max(cert, 0.0) or not exact_y)
 
 
 @_njit
@@ -232,7 +220,22 @@ def _fold(lam, rr, act, k, m, lam_p):
 
 
 @_njit
-def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, margin, Q, Rt,
+def _signs_ok(lam, act, k, m, tol):
+    """Whether no inequality multiplier of the final set is below −tol·(1 + max |λ|): at an
+    over-determined vertex the final solve on a set can be exact for z with a multiplier of the
+    wrong sign (z optimal, λ no certificate of it: measured, −5.9e-2 on one member of 2048), which
+    the residuals do not see."""
+    lmax = 0.0
+    for a in range(k):
+        lmax = max(lmax, abs(lam[a]))
+    for a in range(k):
+        if act[a] < m and lam[a] < -tol * (1.0 + lmax):
+            return False
+    return True
+
+
+@_njit
+def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, tol, Q, Rt,
             ri, act, y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
     out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s, s0: workspaces (m)."""
@@ -344,12 +347,9 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 if t2 == np.inf and t1 == np.inf:
                     # a degenerate vertex (p holds on the set's face, `_implied`): p leaves the scans;
                     # checked at the exact y after the iteration, where a violation is no rounding of y
-                    verdict = _implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack,
-                                       margin)
-                    if verdict == HOLDS and not _fold(lam, rr, act, k, m, lam_p):
-                        verdict = UNRESOLVED
-                    if verdict != HOLDS:
-                        return verdict, k, steps
+                    if not (_implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack)
+                            and _fold(lam, rr, act, k, m, lam_p)):
+                        return INFEASIBLE, k, steps
                     live[p_] = 0.0
                     break
                 if t2 <= t1:  # full step: p joins; dz = α·Q[k] after the reflection
@@ -386,4 +386,6 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
             live[act[a]] = 0.0
         if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
+    if not _signs_ok(lam, act, k, m, tol):
+        return INFEASIBLE, k, steps  # not verified: the torch path decides
     return status, k, steps

@@ -40,11 +40,9 @@ def _forward(d: QPData, opts: SolverOptions, warm, chosen=None):
     z, lam, nu, active, iters, status = r.z, r.lam, r.nu, r.active, r.iters, r.status
     res, rest, fallback, failed = r.residuals, None, None, True
     if path.fallback:
-        # unverified, infeasible or degenerate: the torch path decides; but a member the path
-        # itself proved infeasible (the dual kernel's certificate, `_dual_kernel._implied`) stays
-        fallback = (status != SOLVED) & (status != PRIMAL_INFEASIBLE)
-        failed = bool((status != SOLVED).any())
-        if bool(fallback.any()):
+        fallback = status != SOLVED
+        failed = bool(fallback.any())
+        if failed:  # unverified, infeasible or degenerate: the torch path decides
             idx = torch.nonzero(fallback).squeeze(1)
             sub = d.subset(idx)
             g = GeneralPath.forward(sub, None, opts, None if warm is None else warm[idx])

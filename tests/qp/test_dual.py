@@ -114,35 +114,24 @@ def test_infeasible_member_is_flagged_and_the_others_solve(monkeypatch):
     assert float(qx.grad[3].abs().max()) == 0.0 and bool(torch.isfinite(qx.grad).all())
 
 
-def test_infeasible_members_are_certified_by_the_kernel_without_the_torch_path(monkeypatch):
-    # members whose rows g_iᵀz ≤ h_i and −g_iᵀz ≤ −h_i − gap cannot both hold: the kernel meets the
-    # second as a row dependent on the first with nothing to release, and its certificate (the gap)
-    # flags the member; the torch path used to be run for every such member (+8.5 ms at B = 128 on
-    # the hard-bounded chain for one member, measured)
+@pytest.mark.parametrize("delta, gap, z2", [(4e-7, 1e-6, -2.5), (1e-9, 3e-8, None)])
+def test_a_nearly_dependent_row_is_no_certificate(delta, gap, z2):
+    # z₁ ≤ 0 and −z₁ + δz₂ ≤ −gap: the second row is within the kernel's dependence test of −(the
+    # first), and its certificate is the gap; but the rows are not parallel, and z₂ = −gap/δ meets
+    # both (min ½|z|² − z₁, |z₂| ≤ 100: z = (0, −gap/δ), found by a review). Not infeasible. (At δ = 1e-9 the answer z = (0, −30) and a point
+    # 1.5e-8 off the second row are alike to the tolerance, relative to |h| = 100: only the status.)
     from reference import clarabel_solve
 
-    H, q, G, h, E, b = _qp(24, seed=9)
-    G = torch.cat([G, -G[:3]])
-    h = torch.cat([h, torch.full((24, 3), 1e3, dtype=f64)], 1)  # inactive unless set below
-    bad = {2: 1.0, 5: 1e-2, 11: 1e-4, 17: 3.0}
-    for k, (i, gap) in enumerate(bad.items()):
-        h[i, -3 + k % 3] = -h[i, k % 3] - gap
-    calls = []
-    real = layer.GeneralPath.forward  # the torch path of the members handed over
-    monkeypatch.setattr(layer.GeneralPath, "forward", lambda *a: calls.append(1) or real(*a))
-    qx = q.clone().requires_grad_()
-    z, info = solve_qp(H, qx, G, h, E, b, return_info=True, options=KERNEL)
-    assert info.path == "dual-kernel" and not calls and not bool(info.fallback.any())
-    infeasible = torch.zeros(24, dtype=torch.bool)
-    infeasible[list(bad)] = True
-    assert (info.status[infeasible] == PRIMAL_INFEASIBLE).all() and (info.status[~infeasible] == SOLVED).all()
-    for i in bad:  # the independent verdict
-        assert "Infeasible" in clarabel_solve(*(x.numpy() for x in (H, q[i], G, h[i], E, b[i])))[3]
-    ok = ~infeasible
-    zr, _ = batch_reference(H, q[ok], G, h[ok], E, b[ok])
-    assert float((z[ok] - zr).abs().max()) <= 1e-9
-    z.sum().backward()
-    assert float(qx.grad[infeasible].abs().max()) == 0.0 and bool(torch.isfinite(qx.grad).all())
+    H = torch.eye(2, dtype=f64)
+    G = torch.tensor([[1.0, 0.0], [-1.0, delta], [0.0, 1.0], [0.0, -1.0]], dtype=f64)
+    h = torch.tensor([[0.0, -gap, 100.0, 100.0]], dtype=f64).repeat(2, 1)
+    q = torch.tensor([[-1.0, 0.0]], dtype=f64).repeat(2, 1)
+    z, info = solve_qp(H, q, G, h, return_info=True, options=KERNEL)
+    assert (info.status == SOLVED).all()
+    if z2 is None:
+        return
+    x = clarabel_solve(H.numpy(), q[0].numpy(), G.numpy(), h[0].numpy())[0]
+    assert abs(x[1] - z2) < 1e-6 * abs(z2) and float((z - torch.as_tensor(x)).abs().max()) <= 1e-6 * abs(z2)
 
 
 def test_degenerate_rows_and_dependent_equalities():
@@ -228,37 +217,30 @@ def test_over_determined_vertices_are_solved_by_the_kernel(n, seed):
 
 def test_a_dependent_violated_row_is_rounding_only_where_its_certificate_says_so():
     # `_implied` on a closed form: rows c₀ = (1, 0), c₁ = (0, 1) active, c₂ = −c₀ − 2c₁ (r = (−1, −2)):
-    # on the face c₀ᵀw = h₀, c₁ᵀw = h₁, c₂ᵀw = −h₀ − 2h₁, so row 2 holds there iff −h₀ − 2h₁ ≤ h₂;
-    # and wherever rows 0 and 1 hold, c₂ᵀw ≥ −h₀ − 2h₁: the certificate −h₀ − 2h₁ − h₂
-    from e2eqp_cli.qp._dual_kernel import HOLDS, INFEASIBLE, UNRESOLVED, _fold, _implied
+    # on the face c₀ᵀw = h₀, c₁ᵀw = h₁, c₂ᵀw = −h₀ − 2h₁, so row 2 holds there iff −h₀ − 2h₁ ≤ h₂
+    from e2eqp_cli.qp._dual_kernel import _fold, _implied
 
     eps = float(np.finfo(np.float64).eps)
     rr, act, cn = np.array([-1.0, -2.0]), np.array([0, 1]), np.array([1.0, 1.0, np.sqrt(5.0)])
     h = np.array([0.3, 0.7, -1.7])  # −h₀ − 2h₁ = −1.7 = h₂: the vertex of all three rows
     thr = 100 * eps * (1 + np.abs(h))
 
-    def implied(h2, sp, exact_y, slack=1e3 * eps, tol=1e-9):
+    def implied(h2, sp, exact_y, slack=1e3 * eps):
         hh = np.array([h[0], h[1], h2])
-        return _implied(rr, hh, thr, cn, act, 2, 3, 2, eps, 1.0, sp, exact_y, slack, 10 * tol)
+        return _implied(rr, hh, thr, cn, act, 2, 3, 2, eps, 1.0, sp, exact_y, slack)
 
-    assert implied(-1.7, 1e-14, True) == implied(-1.7, 1e-14, False) == HOLDS  # rounding at the vertex
-    assert implied(-1.6, 1e-14, False) == HOLDS  # h₂ above −1.7: the row holds with slack on the face
-    # below: no point of the face satisfies it. Certified beyond 10 tol (1 + Σ|r|)(1 + max|h|) =
-    # 1e-8 · 4 · 2.7 (no point with every row within 10 tol); the torch path decides below that
-    assert implied(-1.7 - 1e-9, 1e-14, False) == UNRESOLVED
-    assert implied(-1.7 - 1.2e-7, 1e-14, False) == INFEASIBLE and implied(-1.7 - 1e-7, 1e-14, False) == UNRESOLVED
-    # float32 data: a face missed by less than the slack (scale 1 + 0.3 + 1.4 + 1.7 = 4.4) holds
-    f32 = dict(slack=1e-5, tol=1e-5)
-    assert implied(-1.7 - 4e-5, 1e-14, False, **f32) == HOLDS
-    assert implied(-1.7 - 5e-5, 1e-14, False, **f32) == UNRESOLVED
-    assert implied(-1.7 - 1.1e-3, 1e-14, False, **f32) == INFEASIBLE
+    assert implied(-1.7, 1e-14, True) and implied(-1.7, 1e-14, False)  # rounding at the vertex
+    assert implied(-1.6, 1e-14, False)  # h₂ above −1.7: the row holds with slack on the face
+    assert not implied(-1.7 - 1e-9, 1e-14, False)  # below: no point of the face satisfies it
+    # float32 data: a face missed by less than the tolerance (scale 1 + 0.3 + 1.4 + 1.7 = 4.4)
+    assert implied(-1.7 - 4e-5, 1e-14, False, slack=1e-5) and not implied(-1.7 - 5e-5, 1e-14, False, slack=1e-5)
     # at the set's exact y, a violation beyond the certificate and the rows' rounding carried
     # through r is not rounding
     allowed = thr[2] + 100 * eps * np.sqrt(5.0) + sum(abs(r) * (thr[i] + 100 * eps) for r, i in zip(rr, act))
-    assert implied(-1.7, 0.9 * allowed, True) == HOLDS and implied(-1.7, 1.1 * allowed, True) == UNRESOLVED
-    assert implied(-1.7, 1.1 * allowed, False) == HOLDS  # during the iteration y carries its own rounding
-    assert implied(-1.7 - 2e-5, 2e-5 + 0.9 * allowed, True, **f32) == HOLDS
-    assert implied(-1.7 - 2e-5, 2e-5 + 1.1 * allowed, True, **f32) == UNRESOLVED
+    assert implied(-1.7, 0.9 * allowed, True) and not implied(-1.7, 1.1 * allowed, True)
+    assert implied(-1.7, 1.1 * allowed, False)  # during the iteration y carries its own rounding
+    assert implied(-1.7 - 2e-5, 2e-5 + 0.9 * allowed, True, slack=1e-5)
+    assert not implied(-1.7 - 2e-5, 2e-5 + 1.1 * allowed, True, slack=1e-5)
     # p's multiplier so far moves onto the set's rows (y unchanged): λ_A + λ_p r, refused below 0
     lam = np.array([3.0, 5.0])
     assert _fold(lam, rr, act, 2, 3, 2.0) and np.allclose(lam, [1.0, 1.0])
@@ -276,3 +258,12 @@ def test_float32_over_determined_vertices_stay_in_the_kernel():
     assert info.path == "dual-kernel" and int((~kept).sum()) <= 10 and (info.status[kept] == SOLVED).all()
     zr, _ = batch_reference(H, q, G, h)  # the float64 answer of the data before rounding
     assert float(((z[kept].double() - zr[kept]).abs().amax(1) / (1 + zr[kept].abs().amax(1))).max()) <= 5e-5
+
+
+def test_a_final_set_with_a_multiplier_of_the_wrong_sign_is_not_verified():
+    from e2eqp_cli.qp._dual_kernel import _signs_ok
+
+    act = np.array([0, 3, 5])
+    assert _signs_ok(np.array([2.0, 0.0, -1e-12]), act, 3, 6, 1e-9)  # rounding of a weakly active row
+    assert not _signs_ok(np.array([2.0, 0.0, -0.059]), act, 3, 6, 1e-9)
+    assert _signs_ok(np.array([2.0, 0.0, -0.059]), act, 3, 5, 1e-9)  # row 5 an equality (index ≥ m)

@@ -62,7 +62,7 @@ def _member_state(n, m, p, steps, seed):
     act, y, lam, live = np.empty(r, dtype=np.int64), np.empty(r), np.empty(r), np.empty(m + pk)
     ws = [np.empty(max(r, m, n)) for _ in range(5)]
     st, k, _ = K._member(Ct, Cc, Mc, f.cn, 1 / f.cn, m, pk, w0, hh, thr, np.zeros(m + pk, dtype=np.bool_),
-                         False, steps, EPS, 1e3 * EPS, 1e-8, Q, Rt, ri, act, y, lam, live, *ws, np.empty(m))
+                         False, steps, EPS, 1e3 * EPS, 1e-9, Q, Rt, ri, act, y, lam, live, *ws, np.empty(m))
     return f, st, y, lam, act, k, thr, live, w0, hh, Q, Rt, ri
 
 

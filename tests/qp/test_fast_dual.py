@@ -114,14 +114,13 @@ def test_declines_where_the_general_route_decides():
     assert not taken(H, q, G, hn, E, b, options=KERNEL)
     with pytest.raises(NonFiniteError, match=r"h: contains NaN or inf"):
         solve_qp(H, q, G, hn, E, b, options=KERNEL)
-    # an infeasible member: handed over whole to the general route, which keeps the kernel's
-    # verdict (its certificate: `_dual_kernel._implied`) instead of running the torch path on it
+    # an infeasible member: handed over whole, flagged by the general route
     Gi = torch.cat([G, -G[:1]])
     hi = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)
     hi[3, -1] = -hi[3, 0] - 1.0
     assert not taken(H, q, Gi, hi, E, b, options=KERNEL)
     _, info = solve_qp(H, q, Gi, hi, E, b, return_info=True, options=KERNEL)
-    assert int(info.status[3]) == PRIMAL_INFEASIBLE and not bool(info.fallback[3])
+    assert int(info.status[3]) == PRIMAL_INFEASIBLE and bool(info.fallback[3])
     # an ill-conditioned H with equalities: `_refine` polishes it on the general route
     ev, V = torch.linalg.eigh(H)
     Hc = V @ torch.diag(torch.logspace(-3, 3, H.shape[0], dtype=f64)) @ V.T
@@ -159,8 +158,7 @@ def test_a_batch_with_an_unverified_member_is_handed_over_with_one_kernel_pass(m
     H, q, G, h, E, b = _qp(6, seed=30)
     G = torch.cat([G, -G[:1]])
     h = torch.cat([h, torch.full((6, 1), 1e3, dtype=f64)], 1)
-    h[4, -1] = -h[4, 0] - 1.0  # member 4 infeasible: the kernel certifies it (no torch path)
-    h[1, -1] = -h[1, 0] - 1e-10  # member 1 infeasible within the tolerance: the torch path decides
+    h[4, -1] = -h[4, 0] - 1.0  # member 4 infeasible
     opts = KERNEL.replace(threads=threads)
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(6), dtype=f64)
     out = []
@@ -174,11 +172,11 @@ def test_a_batch_with_an_unverified_member_is_handed_over_with_one_kernel_pass(m
         monkeypatch.setattr(_dual, "kernel_solve", real)
         assert len(calls) == 1  # the fused entry's pass is the general route's: not run twice
         assert info.path == "dual-kernel" and int(info.status[4]) == PRIMAL_INFEASIBLE
-        assert info.fallback.tolist() == [False, True, False, False, False, False]
+        assert bool(info.fallback[4]) and int(info.fallback.sum()) == 1
         out.append([z.detach(), info.status, info.iterations, info.lam, info.active, qx.grad, hx.grad])
     for a, c in zip(*out):
         assert torch.equal(a, c)
-    ok = [0, 2, 3, 5]
+    ok = [0, 1, 2, 3, 5]
     zr, _ = batch_reference(H, q[ok], G, h[ok], E, b[ok])
     assert float((out[0][0][ok] - zr).abs().max()) <= 1e-9
     assert float(out[0][5][4].abs().max()) == 0.0  # the infeasible member: a zero gradient
