@@ -267,3 +267,22 @@ def test_a_final_set_with_a_multiplier_of_the_wrong_sign_is_not_verified():
     assert _signs_ok(np.array([2.0, 0.0, -1e-12]), act, 3, 6, 1e-9)  # rounding of a weakly active row
     assert not _signs_ok(np.array([2.0, 0.0, -0.059]), act, 3, 6, 1e-9)
     assert _signs_ok(np.array([2.0, 0.0, -0.059]), act, 3, 5, 1e-9)  # row 5 an equality (index ≥ m)
+    # a sparse degenerate batch (bench/dual_sizes.py's (8, 40, 0), density 0.3, seed 0: its masks
+    # drawn in float32) where one member's final set had λ = −5.9e-2 with z optimal (measured):
+    # handed to the torch path, which returns λ ≥ 0
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(8, 8, generator=g, dtype=f64)
+    H = X @ X.T / 8 + 0.1 * torch.eye(8, dtype=f64)
+    G = torch.randn(40, 8, generator=g, dtype=f64)
+    G = G * (torch.rand(40, 8, generator=g, dtype=torch.float32) < 0.3)
+    G[G.abs().sum(1) == 0, 0] = 1.0
+    z0 = torch.randn(2048, 8, generator=g, dtype=f64)
+    h = z0 @ G.T + torch.rand(2048, 40, generator=g, dtype=f64) * (
+        torch.rand(2048, 40, generator=g, dtype=torch.float32) > 0.3)
+    q = 3 * torch.randn(2048, 8, generator=g, dtype=f64)
+    sl = slice(430, 438)
+    z, info = solve_qp(H, q[sl], G, h[sl], return_info=True, options=KERNEL)
+    assert float(info.lam.min()) >= -1e-9 * (1 + float(info.lam.abs().max())) and (info.status == SOLVED).all()
+    assert bool(info.fallback[4]) and int(info.fallback.sum()) == 1  # member 434
+    zr, _ = batch_reference(H, q[sl], G, h[sl])
+    assert float((z - zr).abs().max()) <= 1e-9
