@@ -1,7 +1,8 @@
 """Degenerate and infeasible members on the compiled dual path (run by hand, under a quiet machine).
 
-    PYTHONPATH=. python bench/degenerate.py [--sizes 5,20,0 10,60,2 8,40,0] [--densities 1.0 0.3]
-        [--seeds 0 1 2] [--batch 2048] [--dtypes float64 float32] [--reps 5] [--infeasible-batches 128 1024]
+    PYTHONPATH=. python bench/degenerate.py [--sizes 5,20,0 10,60,2 8,40,0 15,60,5 20,100,0]
+        [--densities 1.0 0.3] [--seeds 0 1] [--batch 2048] [--dtypes float64 float32] [--reps 3]
+        [--infeasible-batches 128 1024]   (the defaults; --infeasible-batches with no value skips part 2)
 
 Part 1, over-determined vertices: bench/dual_sizes.py's random QPs put z0 on ~70 % of the rows,
 so many optima are vertices with more active rows than variables (and float32 rounding moves

@@ -249,6 +249,7 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
             Q[i, j] = 1.0 if i == j else 0.0
     k = 0
     status = OK
+    left_out = False  # a row left out of the scans at a degenerate vertex (`_implied`)
     dep = 1e3 * eps  # |Q₂ᵀc|² ≤ dep·|c|²: c is (numerically) dependent on the active rows
     # kept equalities first, then the warm rows: added to the factorization directly
     for tt in range(mp):
@@ -351,6 +352,7 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                             and _fold(lam, rr, act, k, m, lam_p)):
                         return INFEASIBLE, k, steps
                     live[p_] = 0.0
+                    left_out = True
                     break
                 if t2 <= t1:  # full step: p joins; dz = α·Q[k] after the reflection
                     alpha = _add_col(Q, Rt, ri, k, d, t)
@@ -380,10 +382,12 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 k -= 1
         if k:
             _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t)
-        for i in range(m):  # rows left out at a degenerate vertex are checked again at the exact y
-            live[i] = 1.0
-        for a in range(k):
-            live[act[a]] = 0.0
+        if left_out:  # rows left out at a degenerate vertex are checked again at the exact y
+            for i in range(m):
+                live[i] = 1.0
+            for a in range(k):
+                live[act[a]] = 0.0
+            left_out = False
         if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     if not _signs_ok(lam, act, k, m, tol):
