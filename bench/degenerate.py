@@ -4,7 +4,7 @@
         [--densities 1.0 0.3] [--seeds 0 1] [--batch 2048] [--dtypes float64 float32] [--reps 3]
         [--infeasible-batches 128 1024]   (the defaults; --infeasible-batches with no value skips part 2)
 
-Part 1, over-determined vertices: bench/dual_sizes.py's random QPs put z0 on ~70 % of the rows,
+Part 1, over-determined vertices: bench/dual_sizes.py's random QPs put z0 on ~30 % of the rows,
 so many optima are vertices with more active rows than variables (and float32 rounding moves
 those rows apart by ~1e-7). For each size, density, seed and dtype: how many members the kernel
 hands to the torch path (`info.fallback`), the statuses, the median fwd time of `--reps` calls,

@@ -14,16 +14,16 @@ f64 = torch.float64
 KERNEL, TORCH = SolverOptions(kernel=True), SolverOptions(kernel=False)
 
 
-def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64):
-    """Shared PD H, dense G and E; per-member q, h, b, feasible by construction (z0 on ~20 % of
-    the rows, so that no optimum is an over-determined vertex): active and inactive rows."""
+def _qp(M, n=9, m=14, p=2, seed=0, dtype=f64, on_z0=0.2):
+    """Shared PD H, dense G and E; per-member q, h, b, feasible by construction (z0 on a fraction
+    on_z0 of the rows: at ~20 % no optimum is an over-determined vertex): active and inactive rows."""
     g = torch.Generator().manual_seed(seed)
     X = torch.randn(n, n, generator=g, dtype=f64)
     H = X @ X.T / n + 0.1 * torch.eye(n, dtype=f64)
     G = torch.randn(m, n, generator=g, dtype=f64)
     E = torch.randn(p, n, generator=g, dtype=f64)
     z0 = torch.randn(M, n, generator=g, dtype=f64)
-    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g, dtype=f64) > 0.2)
+    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g, dtype=f64) > on_z0)
     q = 3 * torch.randn(M, n, generator=g, dtype=f64)
     return tuple(x.to(dtype) for x in (H, q, G, h, E, z0 @ E.T))
 
@@ -189,15 +189,9 @@ def test_self_check_passes():
 
 
 def _vertex_qp(M, n, m, seed):
-    """As `_qp` without equalities, z0 on ~70 % of m = 4n rows: many optima are vertices with more
-    active rows than variables, where the kernel meets violated rows dependent on its set."""
-    g = torch.Generator().manual_seed(seed)
-    X = torch.randn(n, n, generator=g, dtype=f64)
-    H = X @ X.T / n + 0.1 * torch.eye(n, dtype=f64)
-    G = torch.randn(m, n, generator=g, dtype=f64)
-    z0 = torch.randn(M, n, generator=g, dtype=f64)
-    h = z0 @ G.T + torch.rand(M, m, generator=g, dtype=f64) * (torch.rand(M, m, generator=g, dtype=f64) > 0.3)
-    return H, 3 * torch.randn(M, n, generator=g, dtype=f64), G, h
+    """`_qp` without equalities, z0 on ~30 % of the rows: many optima are vertices with more active
+    rows than variables, where the kernel meets violated rows dependent on its set."""
+    return _qp(M, n, m, 0, seed, on_z0=0.3)[:4]
 
 
 @pytest.mark.parametrize("n, seed", [(3, 1), (4, 1), (4, 4), (4, 5), (6, 1)])
