@@ -60,7 +60,7 @@ def solve(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_ite
     """Forward and verification of every member, one thread (outputs in place)."""
     _solve_range(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise, max_iter, pas_iter,
                  col, coef, h, tol, z, alo, ahi, iters, conv, useA, kk, idx, L, fheld, lam, active,
-                 pres, dres, ok, 0, q.shape[0])
+                 pres, dres, ok, np.int64(0), q.shape[0])
 
 
 @_pjit
@@ -214,7 +214,7 @@ def _adjoint_members(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g,
 @_njit
 def adjoint(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok):
     """The adjoint of every member, one thread (outputs, and changed factors, in place)."""
-    _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, 0,
+    _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, np.int64(0),
                    g.shape[0])
 
 

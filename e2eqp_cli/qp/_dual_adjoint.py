@@ -21,7 +21,7 @@ from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_kernel._njit
+@_kernel.member  # inlined into the member loop (`_kernel.member`)
 def _extend(Q, R, k, c, cn_i, dep, d, e):
     """Append row c to the orthonormal rows Q[:k] (R gets the column); False when c is dependent."""
     r = Q.shape[1]
@@ -132,7 +132,7 @@ def _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, 
 @_njit
 def adjoint(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps):
     """[u; v] = K_A⁻¹[g; 0] for every member on its final set plus the rows `extra` (M, m)."""
-    _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, 0, g.shape[0])
+    _adjoint_range(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, np.int64(0), g.shape[0])
 
 
 @_pjit

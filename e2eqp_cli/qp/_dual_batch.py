@@ -25,7 +25,7 @@ from e2eqp_cli.qp._threads import njit as _njit
 from e2eqp_cli.qp._threads import pjit as _pjit
 
 
-@_kernel._njit
+@_kernel.member
 def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     """(pres, dres) of one member, as `solver.residuals`; s ← Gz (for the weakly active rows)."""
     n, m, p = H.shape[0], G.shape[0], E.shape[0]
@@ -78,7 +78,7 @@ def _residuals(H, G, E, q, h, b, z, lam, nu, Hz, rd, s):
     return pres, ar / (1.0 + den)
 
 
-@_kernel._njit
+@_kernel.member
 def tmul(T, x, out, sign):
     """out = sign · Tᵀx (sign ±1: the same bits as accumulating ±T[i, j]·x[i] from zero)."""
     n, r = T.shape
@@ -90,7 +90,7 @@ def tmul(T, x, out, sign):
             out[j] += T[i, j] * xi
 
 
-@_kernel._njit
+@_kernel.member
 def _outputs(fac, m, pe, q, h, b, y, lam, k, act, round32, z, lo, nu, wn):
     """z = P b + T y, λ and ν of one member (rounded to float32 with `round32`)."""
     G, T, P, S = fac[1], fac[3], fac[4], fac[6]
@@ -210,7 +210,7 @@ def solve(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, roun
           kk, z, lam, status, steps, pres, dres, active):
     """Every member, one thread (outputs in place)."""
     _solve_range(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, round32, Qs, Rs,
-                 acts, kk, z, lam, status, steps, pres, dres, active, 0, q.shape[0])
+                 acts, kk, z, lam, status, steps, pres, dres, active, np.int64(0), q.shape[0])
 
 
 @_pjit

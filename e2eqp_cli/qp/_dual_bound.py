@@ -142,7 +142,7 @@ def _pre_members(tup, m, pe, q, h, b, s, c, w0, lo, hi):
 
 @_njit
 def _pre(tup, m, pe, q, h, b, s, c, w0):
-    _pre_members(tup, m, pe, q, h, b, s, c, w0, 0, q.shape[0])
+    _pre_members(tup, m, pe, q, h, b, s, c, w0, np.int64(0), q.shape[0])
 
 
 @_pjit
@@ -197,7 +197,7 @@ def _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, act
 
 @_njit
 def _post(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows):
-    _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, 0, q.shape[0])
+    _post_range(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, active, pres, dres, rows, np.int64(0), q.shape[0])
 
 
 @_pjit
@@ -229,7 +229,7 @@ def _adj_pre_members(tup, m, g, s, gw, gl, lo, hi):
 
 @_njit
 def _adj_pre(tup, m, g, s, gw, gl):
-    _adj_pre_members(tup, m, g, s, gw, gl, 0, g.shape[0])
+    _adj_pre_members(tup, m, g, s, gw, gl, np.int64(0), g.shape[0])
 
 
 @_pjit
@@ -276,7 +276,7 @@ def _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, lo, hi, t):
 
 @_njit
 def _adj_post(tup, m, pe, g, gw, s, ul, u, v):
-    _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, 0, g.shape[0], np.empty(g.shape[1]))
+    _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, np.int64(0), g.shape[0], np.empty(g.shape[1]))
 
 
 @_pjit

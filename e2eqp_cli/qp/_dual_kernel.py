@@ -44,7 +44,9 @@ import math
 import numpy as np
 
 from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _ynorm
-from e2eqp_cli.qp._kernel import _njit  # allocates nothing: no reference counting
+
+# member: inlined where called (no call, no reference counting); _njit: called (`_member`)
+from e2eqp_cli.qp._kernel import _njit, member
 
 OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
 
@@ -55,7 +57,7 @@ OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
 # per step, then runs by contiguous columns with no division on its critical path.
 
 
-@_njit
+@member
 def _add_col(Q, Rt, ri, k, d, w):
     """Append the column whose Qᵀ-image is d to N = Q₁R: one Householder reflection of Q's
     columns k..r−1 (which leaves Q₁ and R untouched) maps d[k:] to (α, 0, …); R[:k+1, k] =
@@ -92,7 +94,7 @@ def _add_col(Q, Rt, ri, k, d, w):
     return alpha
 
 
-@_njit
+@member
 def _drop_col(Q, Rt, ri, k, j, act, lam, d):
     """Remove column j of N (k columns): shift R's columns left, restore the triangle with
     Givens rotations on rows (i, i+1), applied to Q's columns and to d = Qᵀc; shift act, lam."""
@@ -123,7 +125,7 @@ def _drop_col(Q, Rt, ri, k, j, act, lam, d):
         ri[i] = 1.0 / Rt[i, i]
 
 
-@_njit
+@member
 def _qt(Q, C, row, d):
     """d ← Qᵀc with c = C[row] (indexed in place: a row view would cost a reference count)."""
     r = Q.shape[0]
@@ -134,7 +136,7 @@ def _qt(Q, C, row, d):
         d[j] = s
 
 
-@_njit
+@member
 def _rsolve(R, k, x):
     """x[:k] ← R⁻¹x[:k] (upper triangular; by columns: no short reductions)."""
     for i in range(k - 1, -1, -1):
@@ -144,7 +146,7 @@ def _rsolve(R, k, x):
             x[j] -= R[j, i] * xi
 
 
-@_njit
+@member
 def _rsolve_t(Rt, ri, k, x):
     """x[:k] ← R⁻¹x[:k] from Rt = Rᵀ and ri = 1/diag(R) (by contiguous columns of R)."""
     for i in range(k - 1, -1, -1):
@@ -154,7 +156,7 @@ def _rsolve_t(Rt, ri, k, x):
             x[j] -= Rt[i, j] * xi
 
 
-@_njit
+@member
 def _rtsolve(Rt, ri, k, x):
     """x[:k] ← R⁻ᵀx[:k] (dot products with the contiguous columns of R)."""
     for i in range(k):
@@ -164,7 +166,7 @@ def _rtsolve(Rt, ri, k, x):
         x[i] = v * ri[i]
 
 
-@_njit
+@member
 def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
     """The optimum on the active set: y = w₀ − Q₁(Q₁ᵀw₀ − R⁻ᵀh_A), λ_A = R⁻¹Q₁ᵀ(w₀ − y)."""
     r = Q.shape[0]
@@ -186,7 +188,7 @@ def _eqp(Q, Rt, ri, k, act, w0, hh, y, lam, t):
     _rsolve_t(Rt, ri, k, lam)
 
 
-@_njit
+@member
 def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y, slack):
     """Whether row p, dependent on the k active rows (c_p = Σ_a r_a c_a, r = rr[:k]) with no
     inequality r_a > 0 and violated by sp at y, holds where they hold with equality: there
@@ -208,7 +210,7 @@ def _implied(rr, hh, thr, cn, act, k, m, p, eps, ynorm, sp, exact_y, slack):
     return cert <= slack * (1.0 + scale) and (sp <= allowed + max(cert, 0.0) or not exact_y)
 
 
-@_njit
+@member
 def _fold(lam, rr, act, k, m, lam_p):
     """λ_A += λ_p r (y unchanged: λ_p c_p = λ_p Σ_a r_a c_a); whether every inequality λ_a stays ≥ 0."""
     ok = True
@@ -219,7 +221,7 @@ def _fold(lam, rr, act, k, m, lam_p):
     return ok
 
 
-@_njit
+@member
 def _signs_ok(lam, act, k, m, tol):
     """Whether no inequality multiplier of the final set is below −tol·(1 + max |λ|): at an
     over-determined vertex the final solve on a set can be exact for z with a multiplier of the
@@ -234,7 +236,7 @@ def _signs_ok(lam, act, k, m, tol):
     return True
 
 
-@_njit
+@_njit  # not inlined into the member loop: that tripled the compile time for 20 % more speed
 def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, tol, Q, Rt,
             ri, act, y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row

@@ -10,10 +10,10 @@ The second only chooses rows: the chosen row is checked at y and the final set i
 
 from __future__ import annotations
 
-from e2eqp_cli.qp._kernel import _njit  # allocates nothing: no reference counting
+from e2eqp_cli.qp._kernel import member  # inlined where called (no call, no reference counting)
 
 
-@_njit
+@member
 def _acc_rows(A, lo, hi, coef, out):
     """out ← out + Σ_{lo ≤ j < hi} coef[j]·A[j] (rows four at a time: out is loaded and stored a
     quarter as often)."""
@@ -31,7 +31,7 @@ def _acc_rows(A, lo, hi, coef, out):
         j += 1
 
 
-@_njit
+@member
 def _pick(m, cn, icn, thr, live, s, eps, ynorm):
     """The row most violated by s = Cy − h, scaled by |c_i| (−1: none beyond the rounding of c_iᵀy
     and of h_i, thr_i = 100ε(1 + scale of h_i)); s_i ← the scaled violation of row i (0 for a row
@@ -53,7 +53,7 @@ def _pick(m, cn, icn, thr, live, s, eps, ynorm):
     return -1
 
 
-@_njit
+@member
 def _ynorm(y):
     v = 0.0
     for j in range(y.shape[0]):
@@ -61,7 +61,7 @@ def _ynorm(y):
     return v
 
 
-@_njit
+@member
 def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
     """`_pick` at y, s ← Cy − h as one column-oriented product (Cc = Cᵀ, (r, m))."""
     r, m = Cc.shape
@@ -71,7 +71,7 @@ def _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps):
     return _pick(m, cn, icn, thr, live, s, eps, _ynorm(y))
 
 
-@_njit
+@member
 def _dual_violated(Mc, s0, cn, icn, thr, act, lam, k, y, live, s, eps):
     """`_pick` from the multipliers: y = w₀ − C_Aᵀλ_A (stationarity), so Cy − h = s₀ − Σ_a λ_a M[act_a]
     with s₀ = Cw₀ − h and M = [C; C_E]Cᵀ (batch-shared): k rows of length m instead of r. For the

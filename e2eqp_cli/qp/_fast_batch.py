@@ -113,7 +113,7 @@ def solve(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_it
     wlo, whi, alo, ahi = _scratch(M, n, np.bool_)
     _range(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas_iter, tol, z, lam,
            active, fheld, useA, kk, idx, L, iters, pres, dres, ok, lo, hi, los, his, wlo, whi, alo,
-           ahi, np.empty(M, np.bool_), np.empty(M, np.bool_), 0, M)
+           ahi, np.empty(M, np.bool_), np.empty(M, np.bool_), np.int64(0), M)
 
 
 @_pjit
@@ -185,7 +185,7 @@ def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
     clamp(−q/d, lo, hi), the rows within 10·tol of their bound active, λ from stationarity, and the
     relative residuals of `solver.residuals`. Returns how many members are infeasible (an empty
     box, lo > hi) or not finite: the fast entry then hands the call to the general route."""
-    return _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, 0, q.shape[0])
+    return _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, np.int64(0), q.shape[0])
 
 
 @_pjit
@@ -227,7 +227,7 @@ def separable_adjoint(d, active, lam, col, coef, g, u, v):
     """`_separable.SeparablePath.adjoint` per member: u = g/d on free variables, 0 on held ones;
     v_j = g_i / c_j on the row j that owns variable i (of two active rows on one variable, the one
     with the larger λ, the upper on a tie: `_separable.owning_rows`)."""
-    _separable_adjoint_range(d, active, lam, col, coef, g, u, v, 0, g.shape[0])
+    _separable_adjoint_range(d, active, lam, col, coef, g, u, v, np.int64(0), g.shape[0])
 
 
 @_pjit

@@ -57,12 +57,23 @@ def member(f):
     double-integrator MPC N = 5, 7 % at N = 20, the same bits; bench/RESULTS.md Round 14). They keep
     to 30 parameters: past 30 positional arguments CPython compiles a call as f(*args), which numba
     cannot inline and otherwise lowers by packing every argument into a tuple and out again (a
-    quarter of a member's time at n = 5 when forward_member had 34)."""
+    quarter of a member's time at n = 5 when forward_member had 34).
+
+    The helpers a member step calls are inlined too (round 13): the bound kernel's set solves
+    (`_chol`, `_cho_solve`, `_factor`, `_hinv_r`, `_solve`, `_solve_from`, `_refine`; not the rarely
+    run `_primal_active_set`), and the dual kernel's (`_dual_kernel`, `_dual_scan`, the batch's
+    residuals and outputs, the adjoint's `_extend`). The same bits; per member at B = 1024 (the
+    compiled call alone, scratch copies side by side in one process): bound forward DI N = 3 / 5 /
+    10 / 20 1.59 / 1.36 / 1.25 / 1.04x, Goldfarb–Idnani (2, 4, 0) / (4, 8, 0) / (8, 16, 0) /
+    (5, 40, 0) 2.5 / 1.7 / 1.35 / 1.24x, no change from n = 10 up. `_dual_kernel._member` itself
+    stays a call: inlined into its loop it gave ~20 % more at n ≤ 4 and doubled that loop's compile
+    time again. The price is compile time on a fresh install (first use, then numba's disk cache):
+    the first bound call 21 → 35 s, the first dual call 56 → 95 s on this box."""
     return (numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy", _nrt=False,
                        inline="always")(f) if HAVE_NUMBA else f)
 
 
-@_njit
+@member
 def _chol(P, k):
     """In-place lower Cholesky of P[:k, :k] (reads and writes the lower triangle only); False
     when not positive definite."""
@@ -82,7 +93,7 @@ def _chol(P, k):
     return True
 
 
-@_njit
+@member
 def _cho_solve(L, k, b):
     """b[:k] ← (L Lᵀ)⁻¹ b[:k] in place."""
     for i in range(k):
@@ -97,7 +108,7 @@ def _cho_solve(L, k, b):
         b[i] = s / L[i, i]
 
 
-@_njit
+@member
 def _factor(H, Hinv, held, L, idx):
     """Factor the set `held` (one member) into L, idx; returns (useA, kk, ok)."""
     n = held.shape[0]
@@ -119,7 +130,7 @@ def _factor(H, Hinv, held, L, idx):
     return useA, kk, ok
 
 
-@_njit
+@member
 def _hinv_r(Hinv, r, out):
     """out ← H⁻¹ r."""
     n = r.shape[0]
@@ -130,7 +141,7 @@ def _hinv_r(Hinv, r, out):
         out[i] = s
 
 
-@_njit
+@member
 def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
     """out ← z with z_A = zb_A and H_FF z_F = r_F − H_FA zb_A (one member)."""
     if useA:
@@ -138,7 +149,7 @@ def _solve(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp):
     _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, out)
 
 
-@_njit
+@member
 def _solve_from(H, Hinv, held, useA, kk, L, idx, r, zb, out, tmp, z0):
     """`_solve` given z0 = H⁻¹r (read only when useA; out may be z0): an iteration's right-hand
     side r = −q is the same at every set, so z0 is computed once per member."""
@@ -252,7 +263,7 @@ def forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
     return False
 
 
-@_njit
+@member
 def _refine(H, Hinv, q, held, useA, kk, L, idx, z, res, zb, dz, tmp, hz, floor):
     """One step of iterative refinement of z on its final set (res … hz: (n,) scratch), unless
     the residual on the free variables is already at the rounding floor (≤ floor·(1 + max(|Hz|,

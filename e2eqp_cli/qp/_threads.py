@@ -14,6 +14,11 @@ too, but its calls resolve to torch's: one runtime, one thread pool for both), a
 launch calls omp_set_num_threads: a 1-thread session then ran its torch ops on 2 threads after
 one `SolverOptions(threads=2)` call. `launch` puts the count back after the first parallel launch.
 
+A serial driver passes its range start as np.int64(0), never a literal 0: numba types a literal
+argument as Literal[int](0) and compiled the whole range and member loop a second time beside the
+split driver's int64 one (the Goldfarb–Idnani loop: 28.6 s and 14.1 s of a first call;
+`tests/qp/test_threads_split.py` reads the rule off the source).
+
 What was measured, and why this is still OpenMP (bench/thread_profile.py, bench/thread_noise.py,
 bench/qp_thread_scaling.py, under bench-lock):
 - on a quiet machine the time outside the kernels does not grow at 2 threads (no sign of spinning

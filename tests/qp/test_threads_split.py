@@ -79,3 +79,28 @@ def test_every_split_into_claimed_pieces_gives_the_serial_bits(path):
     for threads in (2, 3, 5):
         _, res = _solve(*problem, threads)
         assert all(torch.equal(a, b) for a, b in zip(serial, res)), threads
+
+
+
+def test_no_member_loop_is_called_with_a_literal_integer():
+    # A serial driver that passed its range start as a literal 0 had numba type the range and its
+    # member loop with Literal[int](0): a second compile of the whole loop beside the split
+    # driver's int64 one (measured: the Goldfarb–Idnani loop compiled twice, 28.6 s and 14.1 s, in
+    # a first call). Drivers pass np.int64(0). (numba records a callee's signatures only when it
+    # compiles it, not when the caller comes from the disk cache: so the rule is read off the source.)
+    import ast
+    from pathlib import Path
+
+    import e2eqp_cli.qp
+
+    found = []
+    for path in sorted(Path(e2eqp_cli.qp.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.Call):
+                continue
+            f = node.func
+            name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
+            if name.endswith(("_range", "_members")) and any(
+                    isinstance(a, ast.Constant) and type(a.value) is int for a in node.args):
+                found.append(f"{path.name}:{node.lineno} {name}")
+    assert not found, found
