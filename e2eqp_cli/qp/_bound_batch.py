@@ -43,7 +43,7 @@ def _solve_members(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm, noise
     r, hz, held = ws[1], ws[5], wb[0]  # read after `_kernel.forward_member`
     n = q.shape[1]
     floor = 0.1 * noise  # the rounding floor of a residual (10 eps in float64), see `_kernel._refine`
-    for m in range(m0, m1):
+    for m in range(np.uint64(m0), np.uint64(m1)):  # unsigned: no negative-index wraparound (`_threads`)
         have_hz = _kernel.forward_member(H, Hinv, q, lo, hi, los, his, elig, wlo, whi, use_warm,
                                          noise, max_iter, pas_iter, z, alo, ahi, iters, conv, useA,
                                          kk, idx, L, m, ws, wb, floor)
@@ -206,7 +206,7 @@ def _adjoint_range(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u
 @_kernel._njit  # the member loop without reference counting: the scratch comes from `_adjoint_range`
 def _adjoint_members(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m0, m1,
                      hn, r, zb, tmp):
-    for m in range(m0, m1):
+    for m in range(np.uint64(m0), np.uint64(m1)):  # unsigned: no negative-index wraparound (`_threads`)
         adjoint_member(H, Hinv, held, useA, kk, idx, L, active, lam, col, coef, g, u, v, ok, m, hn,
                        r, zb, tmp)
 

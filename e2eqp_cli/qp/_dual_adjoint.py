@@ -70,7 +70,7 @@ def _members(fac, cn, m, pe, Qs, Rs, acts, kk, extra, g, u, v, eps, lo, hi, gw, 
     n, r = T.shape
     mp = v.shape[1]
     dep = 1e3 * eps
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         k = kk[mi]
         for a in range(k):
             act[a] = acts[mi, a]

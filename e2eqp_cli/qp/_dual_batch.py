@@ -172,7 +172,7 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
     # (`_dual_kernel._implied`): float64's rounding; for float32 data, whose rounding moves rows
     # that meet at a vertex apart by ~1e-7, a tenth of the tolerance
     slack = 0.1 * tol if round32 else 1e3 * eps
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         qm, hm, bm = q[mi], h[mi], b[mi]
         for i in range(m):  # h' = h − (GP)b, and the scale of its rounding
             v, va = hm[i], abs(hm[i])
@@ -184,7 +184,7 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
         for i in range(pk):
             hh[m + i] = bm[i]
         tmul(T, qm, w0, -1.0)  # w₀ = −Tᵀq
-        st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else 0],
+        st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else np.uint64(0)],
                             use_warm, max_steps, eps, slack, tol, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc,
                             s0)
         status[mi], kk[mi], steps[mi] = st, k, it

@@ -128,7 +128,7 @@ def _pre_members(tup, m, pe, q, h, b, s, c, w0, lo, hi):
     """w₀ = −Tᵀq and the scaled c = S(h − (GP)b − C w₀) of members lo..hi."""
     T, GP, Ct = tup[3], tup[5], tup[7]
     n, r = T.shape
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         wm = w0[mi]
         tmul(T, q[mi], wm, -1.0)
         for a in range(m):
@@ -161,7 +161,7 @@ def _post_members(tup, m, pe, q, h, b, s, w0, lam, held, tol, round32, z, lo_, a
                   rows, lo, hi, y, lk, act, nu, Hz, rd, sg):
     Cc = tup[8]
     r = Cc.shape[0]
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         lm = lam[mi]
         k = 0
         for a in range(m):  # the set: the dual's free rows
@@ -217,7 +217,7 @@ def _adj_pre_members(tup, m, g, s, gw, gl, lo, hi):
     """g_w = Tᵀg and the scaled dual's gradient −S C g_w of members lo..hi."""
     T, Ct = tup[3], tup[7]
     n, r = T.shape
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         wm = gw[mi]
         tmul(T, g[mi], wm, 1.0)
         for a in range(m):
@@ -249,7 +249,7 @@ def _adj_post_members(tup, m, pe, g, gw, s, ul, u, v, lo, hi, t):
     v_E = Pᵀ(g − Gᵀv_G) of members lo..hi (t: (n,) scratch)."""
     G, T, P, Cc = tup[1], tup[3], tup[4], tup[8]
     n, r = T.shape
-    for mi in range(lo, hi):
+    for mi in range(np.uint64(lo), np.uint64(hi)):  # unsigned: no negative-index wraparound (`_threads`)
         um, vm, wm, lm = u[mi], v[mi], gw[mi], ul[mi]
         for a in range(m):
             vm[a] = -lm[a] * s[a]

@@ -91,7 +91,7 @@ def _members(H, Hinv, q, h, warm, use_warm, col, coef, noise, cut, max_iter, pas
     n = q.shape[1]
     ncut = noise * cut  # the margin the iteration compares multipliers with
     floor = 0.1 * ncut  # the rounding floor of a residual, see `_kernel._refine`
-    for m in range(m0, m1):
+    for m in range(np.uint64(m0), np.uint64(m1)):  # unsigned: no negative-index wraparound (`_threads`)
         useA[m], kk[m] = False, 0
         elig[m] = _box_member(q, h, warm, use_warm, col, coef, noise, cut, lo, hi, los, his, wlo,
                               whi, m)
@@ -143,7 +143,7 @@ def _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, m0, m1
     mr = col.shape[0]
     lo, hi, gl = np.empty(n, q.dtype), np.empty(n, q.dtype), np.empty(n, q.dtype)
     bad = 0
-    for m in range(m0, m1):
+    for m in range(np.uint64(m0), np.uint64(m1)):  # unsigned: no negative-index wraparound (`_threads`)
         for i in range(n):
             lo[i], hi[i], gl[i] = -np.inf, np.inf, 0.0
         for j in range(mr):
@@ -214,7 +214,7 @@ def _separable_adjoint_range(d, active, lam, col, coef, g, u, v, m0, m1):
 @_kernel._njit  # the member loop without reference counting: the scratch comes from the caller
 def _separable_adjoint_members(d, active, lam, col, coef, g, u, v, m0, m1, cnt, lsum, gm):
     n = g.shape[1]
-    for m in range(m0, m1):
+    for m in range(np.uint64(m0), np.uint64(m1)):  # unsigned: no negative-index wraparound (`_threads`)
         for i in range(n):
             gm[i] = g[m, i]
         owned_rows(active, lam, col, coef, m, gm, cnt, lsum, v)

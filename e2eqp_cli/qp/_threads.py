@@ -17,7 +17,12 @@ one `SolverOptions(threads=2)` call. `launch` puts the count back after the firs
 A serial driver passes its range start as np.int64(0), never a literal 0: numba types a literal
 argument as Literal[int](0) and compiled the whole range and member loop a second time beside the
 split driver's int64 one (the Goldfarb–Idnani loop: 28.6 s and 14.1 s of a first call;
-`tests/qp/test_threads_split.py` reads the rule off the source).
+`tests/qp/test_threads_split.py` reads the rule off the source). The literal had one merit: a
+loop from a known 0 indexes without numba's negative-index wraparound. Every member loop now
+counts its index as np.uint64 instead (`for m in range(np.uint64(m0), np.uint64(m1))`), which
+drops the wraparound for the split drivers too: the Goldfarb–Idnani loop at (n, m) = (2, 4) 471 →
+364 ns a member against an int64 index (the literal's speed), the bound loop as fast as with the
+literal.
 
 What was measured, and why this is still OpenMP (bench/thread_profile.py, bench/thread_noise.py,
 bench/qp_thread_scaling.py, under bench-lock):
