@@ -236,7 +236,7 @@ def _signs_ok(lam, act, k, m, tol):
     return True
 
 
-@_njit  # not inlined into the member loop: that tripled the compile time for 20 % more speed
+@_njit  # a call: inlined into its loop too it compiled 1.8x longer for ~20 % more speed at n <= 4
 def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, tol, Q, Rt,
             ri, act, y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
