@@ -92,12 +92,12 @@ def main():
                 # each solver twice in a row, the blocks in alternating order (e e m m p p | p p m m e e
                 # | …): every solver measured right after another solver and right after itself
                 for lbl in (list(peers) if rep % 2 == 0 else list(peers)[::-1]):
-                    for _ in range(2):
+                    for twice in range(2):
                         el, _, z, (qq, hh, bb) = qp_peers._call(peers[lbl], q, h, b, w, backward=True)
                         if rep:
                             times[lbl][last != lbl].append(el)
                         last = lbl
-                        if not rep and lbl == "e2eqp" and zr is not None:
+                        if not rep and not twice and lbl == "e2eqp" and zr is not None:
                             # gradients compared where they exist (as bench/qp.py): a degenerate member's
                             # gradient in h is not unique (e.g. (8, 16, 0), B = 1024: 11 active rows of 8
                             # variables, 3 of them at λ = 0, 0.8 apart from the reference's choice)
