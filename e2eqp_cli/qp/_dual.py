@@ -7,8 +7,10 @@ case: G(θ)z ≤ h(θ, x) with a θ-dependent but batch-shared G), float64 or fl
 C = G T of the reduced problem are formed (`_Factor`). Each member runs the dual method of
 `_dual_kernel` from the warm start or from the unconstrained minimizer, and is verified in the
 same kernel call (`_dual_batch`: primal and dual feasibility, relative KKT residuals, as the
-torch path's `solver.residuals`); members it does not verify, or flags as infeasible or
-degenerate, go to the torch path (`layer._general`), which keeps the per-member statuses.
+torch path's `solver.residuals`). A member whose infeasibility the kernel certifies (a Farkas
+certificate checked in the kernel, `_dual_cert`) is PRIMAL_INFEASIBLE there; members it does not
+verify or certify, or flags as degenerate, go to the torch path (`layer._general`), which keeps
+the per-member statuses.
 
 float32: the kernel always computes in float64 (the float32 data are upcast exactly) and the
 answer is rounded to float32, so its accuracy is the float32 rounding of a float64 solve (z and
@@ -36,7 +38,7 @@ from e2eqp_cli.qp._checks import QPData
 from e2eqp_cli.qp._pool import POOL
 from e2eqp_cli.qp._result import Adjoint, PathResult
 from e2eqp_cli.qp._threads import DUAL_PIECES_PER_THREAD, run
-from e2eqp_cli.qp.solver import MAX_ITER, SOLVED
+from e2eqp_cli.qp.solver import MAX_ITER, PRIMAL_INFEASIBLE, SOLVED
 
 _DTYPES = (torch.float64, torch.float32)
 _READY: dict = {}
@@ -192,7 +194,7 @@ class DualResult(NamedTuple):
     active: torch.Tensor  # (M, m) bool, weakly active rows included
     iters: torch.Tensor  # (M,) long: 1 + add/drop steps
     ok: torch.Tensor  # (M,) bool: verified
-    kernel_status: torch.Tensor  # (M,) long: the kernel's OK / ITER / INFEASIBLE / DEGENERATE
+    kernel_status: torch.Tensor  # (M,) long: the kernel's OK / ITER / INFEASIBLE / UNSURE / DEGENERATE
     fac: DualFactor  # the final QR factors, for the adjoint
     residuals: tuple  # (pres, dres) of (z, λ, ν)
 
@@ -269,8 +271,9 @@ class DualState(NamedTuple):
 
 class DualKernelPath:
     """General constraints with H, G and E all shared and H positive definite, on CPU in
-    float32/64, kernels on: the compiled Goldfarb–Idnani method. Unverified, infeasible or
-    degenerate members fall back to the general torch path (which decides their status)."""
+    float32/64, kernels on: the compiled Goldfarb–Idnani method. Members whose infeasibility it
+    certifies are PRIMAL_INFEASIBLE; other unverified or degenerate members fall back to the general
+    torch path (which decides their status)."""
 
     name = "dual-kernel"
     fallback = True
@@ -292,8 +295,9 @@ class DualKernelPath:
 
 
 def path_result(r: DualResult, threads: int) -> PathResult:
-    """The PathResult of a DualResult: unverified members MAX_ITER (the layer hands them over)."""
-    status = torch.where(r.ok, SOLVED, MAX_ITER)
+    """The PathResult of a DualResult: members whose infeasibility the kernel certified (`_dual_cert`)
+    PRIMAL_INFEASIBLE, final; other unverified members MAX_ITER (the layer hands them over)."""
+    status = torch.where(r.ok, SOLVED, torch.where(r.kernel_status == K.INFEASIBLE, PRIMAL_INFEASIBLE, MAX_ITER))
     return PathResult(r.z, r.lam, r.nu, r.active, r.iters, status, r.residuals, DualState(r.fac, threads))
 
 

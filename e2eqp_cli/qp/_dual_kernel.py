@@ -28,13 +28,14 @@ The final set is then solved exactly once more (w = w₀ − Q₁(Q₁ᵀw₀ �
 and Q₁, R and the active list are kept for the implicit backward pass (`_dual_adjoint`).
 
 Status per member: 0 solved (verified afterwards, `_dual_batch`), 1 iteration limit, 2 primal
-infeasible (a violated row dependent on the active ones with no multiplier to release, which
-`_implied` does not show to hold on the set's face), 4 degenerate (a dependent or inconsistent kept equality):
-such members go to the torch path, as does a member whose final set has an inequality multiplier
-of the wrong sign (`_signs_ok`). A violated dependent row that the certificate shows to hold on
+infeasible, certified in the kernel (a violated row dependent on the active ones with no multiplier
+to release, which `_implied` does not show to hold on the set's face, and whose Farkas certificate
+`_dual_cert._farkas` accepts): final, no torch-path run; 3 not verified (such a stop the certificate
+does not accept, a fold with a multiplier of the wrong sign, or a final set with an inequality
+multiplier of the wrong sign, `_signs_ok`) and 4 degenerate (a dependent or inconsistent kept
+equality): these go to the torch path. A violated dependent row that `_implied` shows to hold on
 the set's face (a degenerate vertex: more rows through it than variables, its violation the
-rounding of y) is left out of the scans instead, and the final verification checks it with the
-others.
+rounding of y) is left out of the scans instead; the final verification checks it with the others.
 """
 
 from __future__ import annotations
@@ -43,13 +44,13 @@ import math
 
 import numpy as np
 
+from e2eqp_cli.qp._dual_cert import _farkas
 from e2eqp_cli.qp._dual_scan import _acc_rows, _dual_violated, _most_violated, _ynorm
 
 # member: inlined where called (no call, no reference counting); _njit: called (`_member`)
 from e2eqp_cli.qp._kernel import _njit, member
 
-OK, ITER, INFEASIBLE, DEGENERATE = 0, 1, 2, 4
-
+OK, ITER, INFEASIBLE, UNSURE, DEGENERATE = 0, 1, 2, 3, 4
 
 # Q is stored transposed (row j holds column j of the orthogonal factor): the reflections, the
 # rotations and the products with Q run over contiguous memory. So is R (Rt[a] holds column a of
@@ -350,9 +351,11 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                 if t2 == np.inf and t1 == np.inf:
                     # a degenerate vertex (p holds on the set's face, `_implied`): p leaves the scans;
                     # checked at the exact y after the iteration, where a violation is no rounding of y
-                    if not (_implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack)
-                            and _fold(lam, rr, act, k, m, lam_p)):
-                        return INFEASIBLE, k, steps
+                    if not _implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack):
+                        cert = _farkas(Ct, cn, rr, act, k, m, p_, hh, thr, y, w0, dz, eps, slack, tol)
+                        return (INFEASIBLE if cert else UNSURE), k, steps
+                    if not _fold(lam, rr, act, k, m, lam_p):
+                        return UNSURE, k, steps
                     live[p_] = 0.0
                     left_out = True
                     break
@@ -393,5 +396,5 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
         if _most_violated(Cc, cn, icn, hh, thr, y, live, s, eps) < 0:
             break
     if not _signs_ok(lam, act, k, m, tol):
-        return INFEASIBLE, k, steps  # not verified: the torch path decides
+        return UNSURE, k, steps  # not verified: the torch path decides
     return status, k, steps

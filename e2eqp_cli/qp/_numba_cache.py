@@ -6,8 +6,8 @@ here calls `_kernel`, `_threads` or `_dual_scan`) keeps running the old machine 
 that other module changed: an edit of `_kernel.forward_member` or of `_threads.claim` was
 silently not in effect until the driver's own file changed (seen twice while developing).
 
-`refresh(folder)` hashes the sources of the folder's compiled modules (the .py files that use
-numba's njit) and, when the hash differs from the stamp it left in ``__pycache__``, deletes that
+`refresh(folder)` hashes the sources of the folder (every .py file: a compiled helper may come
+through an alias that names no njit) and, when the hash differs from the stamp it left in ``__pycache__``, deletes that
 folder's cached kernels (``*.nbi``, ``*.nbc``) so that they recompile on first use, then writes
 the new stamp. The qp package runs it once on import (this module is the first it imports) (a few hundred kB hashed, about a
 millisecond). A fresh install has no cached kernels, so it changes nothing there; a read-only
@@ -23,12 +23,12 @@ STAMP = "e2eqp-kernel-sources.sha256"
 
 
 def sources_hash(folder: Path) -> str:
-    """sha256 over the names and bytes of the folder's .py files that use numba's njit."""
+    """sha256 over the names and bytes of every .py file of the folder. (It took those that name
+    njit; a module of helpers compiled through an alias, `_kernel.member`, names none, and an edit
+    of `_dual_scan` or `_dual_cert` left the kernels that inline them stale.)"""
     h = hashlib.sha256()
     for p in sorted(folder.glob("*.py")):
-        text = p.read_bytes()
-        if b"njit" in text:
-            h.update(p.name.encode() + b"\0" + text + b"\0")
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
     return h.hexdigest()
 
 

@@ -40,9 +40,10 @@ def _forward(d: QPData, opts: SolverOptions, warm, chosen=None):
     z, lam, nu, active, iters, status = r.z, r.lam, r.nu, r.active, r.iters, r.status
     res, rest, fallback, failed = r.residuals, None, None, True
     if path.fallback:
-        fallback = status != SOLVED
-        failed = bool(fallback.any())
-        if failed:  # unverified, infeasible or degenerate: the torch path decides
+        # unverified or degenerate: the torch path decides; an infeasibility a kernel certified is final
+        fallback = (status != SOLVED) & (status != PRIMAL_INFEASIBLE)
+        failed = bool((status != SOLVED).any())
+        if bool(fallback.any()):
             idx = torch.nonzero(fallback).squeeze(1)
             sub = d.subset(idx)
             g = GeneralPath.forward(sub, None, opts, None if warm is None else warm[idx])

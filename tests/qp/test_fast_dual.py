@@ -114,13 +114,14 @@ def test_declines_where_the_general_route_decides():
     assert not taken(H, q, G, hn, E, b, options=KERNEL)
     with pytest.raises(NonFiniteError, match=r"h: contains NaN or inf"):
         solve_qp(H, q, G, hn, E, b, options=KERNEL)
-    # an infeasible member: handed over whole, flagged by the general route
+    # an infeasible member: handed over whole; the general route keeps the kernel's certified
+    # verdict (`_dual_cert`) without a torch-path run on it
     Gi = torch.cat([G, -G[:1]])
     hi = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)
     hi[3, -1] = -hi[3, 0] - 1.0
     assert not taken(H, q, Gi, hi, E, b, options=KERNEL)
     _, info = solve_qp(H, q, Gi, hi, E, b, return_info=True, options=KERNEL)
-    assert int(info.status[3]) == PRIMAL_INFEASIBLE and bool(info.fallback[3])
+    assert int(info.status[3]) == PRIMAL_INFEASIBLE and not bool(info.fallback.any())
     # an ill-conditioned H with equalities: `_refine` polishes it on the general route
     ev, V = torch.linalg.eigh(H)
     Hc = V @ torch.diag(torch.logspace(-3, 3, H.shape[0], dtype=f64)) @ V.T
@@ -158,7 +159,9 @@ def test_a_batch_with_an_unverified_member_is_handed_over_with_one_kernel_pass(m
     H, q, G, h, E, b = _qp(6, seed=30)
     G = torch.cat([G, -G[:1]])
     h = torch.cat([h, torch.full((6, 1), 1e3, dtype=f64)], 1)
-    h[4, -1] = -h[4, 0] - 1.0  # member 4 infeasible
+    # member 4 infeasible by 1e-8: within the margin of the kernel's certificate (10 tol times the
+    # member's scale, `_dual_cert`), so not verified there; the torch path flags it
+    h[4, -1] = -h[4, 0] - 1e-8
     opts = KERNEL.replace(threads=threads)
     w = torch.randn(q.shape, generator=torch.Generator().manual_seed(6), dtype=f64)
     out = []

@@ -51,6 +51,21 @@ def test_a_change_of_a_callee_module_recompiles_the_caller(tmp_path):
     assert _call(tmp_path) == 11
 
 
+def test_a_change_of_a_helper_compiled_through_an_alias_recompiles_the_caller(tmp_path):
+    # as `_kernel.member`: c.py's helper is compiled by a decorator of d.py, so c.py never names
+    # njit (the refresh used to hash only the files that do: an edit of `_dual_scan` was not seen)
+    _write(tmp_path, 1)
+    pkg = tmp_path / "toy"
+    (pkg / "d.py").write_text("import numba\n\nmember = numba.njit(cache=True, inline='always')\n")
+    (pkg / "c.py").write_text("from toy.d import member\n\n\n@member\ndef g():\n    return 3\n")
+    (pkg / "a.py").write_text("import numba\n\nfrom toy.c import g\n\n\n@numba.njit(cache=True)\n"
+                              "def f():\n    return g() + 1\n")
+    assert _call(tmp_path) == 4
+    assert b"njit" not in (pkg / "c.py").read_bytes()
+    (pkg / "c.py").write_text("from toy.d import member\n\n\n@member\ndef g():\n    return 7\n")
+    assert _call(tmp_path) == 8
+
+
 def test_unchanged_sources_keep_the_cache(tmp_path):
     _write(tmp_path, 1)
     assert _call(tmp_path) == 2
@@ -64,4 +79,3 @@ def test_the_qp_package_stamps_its_kernel_sources_on_import():
     folder = MODULE.parent
     stamp = folder / "__pycache__" / _numba_cache.STAMP
     assert stamp.read_text().strip() == _numba_cache.sources_hash(folder)
-    assert "_kernel.py" in {p.name for p in folder.glob("*.py") if b"njit" in p.read_bytes()}
