@@ -67,8 +67,8 @@ def refine(d: QPData, z, lam, nu, active, solved, tol):
     if bool(mask.all()) or m == 0:
         K = torch.zeros(n + k, n + k, dtype=H.dtype, device=H.device)
         K[:n, :n], K[:n, n:], K[n:, :n] = H, C.T, C
-        ds, info = torch.linalg.solve_ex(K, rhs.T)
-        ds, fine = ds.T, (info == 0).expand(M)
+        ds, fine = _lu_solve(K.unsqueeze(0), rhs.T.unsqueeze(0))
+        ds, fine = ds[0].T, fine.expand(M)
     else:
         fm = mask.to(H.dtype)
         K = torch.zeros(M, n + k, n + k, dtype=H.dtype, device=H.device)
@@ -76,8 +76,8 @@ def refine(d: QPData, z, lam, nu, active, solved, tol):
         K[:, :n, n:] = C.T * fm.unsqueeze(1)
         K[:, n:, :n] = C * fm.unsqueeze(-1)
         K[:, n:, n:] = torch.diag_embed(1.0 - fm)
-        ds, info = torch.linalg.solve_ex(K, rhs)
-        fine = info == 0
+        ds, fine = _lu_solve(K, rhs.unsqueeze(-1))
+        ds = ds.squeeze(-1)
     # a correction is small; a large one means K_A is singular (e.g. both bounds of a box
     # narrower than the tolerance active, or dependent active rows): that member is left as is
     dz, dy = ds[:, :n], ds[:, n:]
@@ -92,3 +92,24 @@ def refine(d: QPData, z, lam, nu, active, solved, tol):
     pres, dres = residuals(dd, z2, lam2, nu2)
     ok = ok & ((pres <= tol) & (dres <= tol)).unsqueeze(-1)
     return torch.where(ok, z2, z), torch.where(ok, lam2, lam), torch.where(ok, nu2, nu)
+
+
+def _lu_solve(K, rhs):
+    """(K⁻¹ rhs, whether each K of the batch factored) for a batch of K (B, N, N), rhs (B, N, c):
+    only the members whose LU factor has no zero pivot are solved (NaN elsewhere). torch's solve_ex
+    raised on a batch with a singular K at 2 threads ("Pivots given to lu_solve must all be greater
+    or equal to 1", after MKL's "Parameter 6 was incorrect on entry to DLASWP": 4 of ~45 PSD cases
+    of a fuzz run, not reproduced at 1 thread); a factorization that raises leaves every member
+    unrefined."""
+    ds = torch.full_like(rhs, float("nan"))
+    try:
+        LU, piv, info = torch.linalg.lu_factor_ex(K)
+        fine = info == 0
+        if bool(fine.all()):
+            return torch.linalg.lu_solve(LU, piv, rhs), fine
+        idx = torch.nonzero(fine).squeeze(1)
+        if idx.numel():
+            ds[idx] = torch.linalg.lu_solve(LU[idx], piv[idx], rhs[idx])
+        return ds, fine
+    except RuntimeError:
+        return ds, torch.zeros(K.shape[0], dtype=torch.bool, device=K.device)

@@ -72,3 +72,26 @@ def test_only_an_ill_conditioned_float64_batch_is_refined():
     z = solve_qp(H, q, E=E, b=b, options=SolverOptions(eliminate=False))
     ze = np.linalg.solve(_kkt(H.numpy(), E.numpy()), np.concatenate([-q.numpy(), b.numpy()], 1).T).T[:, :H.shape[0]]
     assert float(np.abs(z.numpy() - ze).max()) <= 1e-12 * (1 + np.abs(ze).max())
+
+
+def test_a_batch_of_kkt_systems_solves_only_the_members_that_factor(monkeypatch):
+    # `_refine._lu_solve`: a singular K member is left unsolved (NaN, not fine), the others match
+    # numpy's solve; an LU factorization that raises (torch's lu_solve did, on a singular member at
+    # 2 threads) leaves every member unrefined instead of raising to the caller
+    from e2eqp_cli.qp import _refine
+
+    g = torch.Generator().manual_seed(4)
+    K = torch.randn(3, 5, 5, generator=g, dtype=f64)
+    K[1, :, 0] = 0.0  # singular
+    rhs = torch.randn(3, 5, 2, generator=g, dtype=f64)
+    ds, fine = _refine._lu_solve(K, rhs)
+    assert fine.tolist() == [True, False, True] and bool(torch.isnan(ds[1]).all())
+    for i in (0, 2):
+        assert np.allclose(ds[i].numpy(), np.linalg.solve(K[i].numpy(), rhs[i].numpy()), rtol=1e-12, atol=1e-12)
+
+    def raises(*a, **k):
+        raise RuntimeError("Pivots given to lu_solve must all be greater or equal to 1")
+
+    monkeypatch.setattr(torch.linalg, "lu_factor_ex", raises)
+    ds, fine = _refine._lu_solve(K, rhs)
+    assert not bool(fine.any()) and bool(torch.isnan(ds).all())
