@@ -155,7 +155,7 @@ def _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, m0, m1
         for i in range(n):
             v = -q[m, i] / d[i]
             z[m, i] = min(max(v, lo[i]), hi[i])
-            if not (lo[i] <= hi[i] and np.isfinite(z[m, i])):
+            if not (lo[i] - hi[i] <= tol * (1.0 + max(abs(lo[i]), abs(hi[i]))) and np.isfinite(z[m, i])):
                 fine = False
         gzmax, hmax, viol = 0.0, 0.0, 0.0
         for j in range(mr):
@@ -184,7 +184,8 @@ def separable(d, q, h, col, coef, tol, z, lam, active, pres, dres):
     """A diagonal H = diag(d) (`_separable.separable_solve` per member, one thread): z =
     clamp(−q/d, lo, hi), the rows within 10·tol of their bound active, λ from stationarity, and the
     relative residuals of `solver.residuals`. Returns how many members are infeasible (an empty
-    box, lo > hi) or not finite: the fast entry then hands the call to the general route."""
+    box, lo above hi beyond tol, as `_separable`) or not finite: the fast entry then hands the call
+    to the general route."""
     return _separable_range(d, q, h, col, coef, tol, z, lam, active, pres, dres, np.int64(0), q.shape[0])
 
 

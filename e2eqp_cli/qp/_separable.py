@@ -130,7 +130,9 @@ def separable_solve(d: QPData, struct, tol: float) -> SeparableResult:
         Lo[:, col[~up_rows]] = bnd[:, ~up_rows]
     z0 = -d.q / Hd
     z = torch.minimum(torch.maximum(z0, Lo), U)
-    feasible = (Lo <= U).all(-1)
+    # an empty box: lo above hi beyond the tolerance (a box with lo = hi built from scaled rows can
+    # come out inverted by an ulp; the clamp's z = hi then meets both rows within tol)
+    feasible = (Lo - U <= tol * (1 + torch.maximum(Lo.abs(), U.abs()))).all(-1)
     zc = z[:, col]  # (M, m)
     active = (coef * zc - d.h) >= -10 * tol * (1 + d.h.abs())
     r = -(Hd * z + d.q)  # (M, n): Σ coef_i λ_i on each column

@@ -238,6 +238,35 @@ def test_diagonal_H_gradcheck_and_the_general_route_agree(monkeypatch):
     assert torch.equal(za, zb) and torch.equal(ia.lam, ib.lam) and torch.equal(ia.active, ib.active)
 
 
+@pytest.mark.parametrize("kernel", [True, False])
+def test_a_box_with_equal_bounds_from_scaled_rows_is_not_empty(kernel):
+    # s₁z ≤ s₁c and −s₂z ≤ −s₂c: lo = hi = c, but h / coef rounds to hi < lo by an ulp for some
+    # (s₁, s₂, c) (found by a fuzz run: PRIMAL_INFEASIBLE with z = c and a zero residual). Within the
+    # tolerance the box holds c; one wider than that is empty, as before
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    cases = []
+    while len(cases) < 4:
+        s1, s2, c = rng.uniform(0.5, 2), rng.uniform(0.5, 2), rng.standard_normal()
+        if (s1 * c) / s1 < (-s2 * c) / -s2:  # upper below lower after rounding
+            cases.append((s1, s2, c))
+    G = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], dtype=f64)
+    # G is shared, so each member's scaling is carried into h: hi = (s₁c)/s₁, lo = (s₂c)/s₂ (rounded)
+    h = torch.tensor([[(s1 * c) / s1, (-s2 * c) / s2, 10.0] for s1, s2, c in cases], dtype=f64)
+    q = torch.tensor([[0.3, -1.0]] * 4, dtype=f64)
+    H = torch.diag(torch.tensor([2.0, 1.0], dtype=f64))
+    opts = SolverOptions(threads=1, kernel=kernel)
+    z, info = solve_qp(H, q, G, h, return_info=True, options=opts)
+    assert info.path == "separable" and (info.status == SOLVED).all()
+    assert torch.allclose(z[:, 0], torch.tensor([c for *_, c in cases], dtype=f64), rtol=0, atol=1e-15)
+    assert float(info.primal_residual.max()) <= 1e-15 and bool((z[:, 1] == 1.0).all())
+    h2 = h.clone()
+    h2[:, 1] = -h2[:, 0] - 1e-6  # lo above hi by 1e-6, beyond tol (1e-9)
+    _, info2 = solve_qp(H, q, G, h2, return_info=True, options=opts)
+    assert (info2.status == PRIMAL_INFEASIBLE).all()
+
+
 def test_diagonal_H_with_an_empty_box_is_flagged_by_the_general_route():
     H, q, G, h = _diag_qp(3, 4, 12)
     h = h.clone()
