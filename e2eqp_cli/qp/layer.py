@@ -254,6 +254,8 @@ def _route(H, q, G, h, E, b, warm_start, opts, return_info, chosen=None):
         warm_start = None
     elim = EliminatedPath.detect(d, opts) if chosen is None else None
     if elim is not None:
+        if d.q.dtype == torch.float32:
+            return _in_float64(H, q, G, h, E, b, warm_start, opts, return_info)
         return EliminatedPath.forward(d, elim, opts, warm_start, return_info)
     tensors = (H, q, G, h, E, b)
     if torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors):
@@ -264,6 +266,22 @@ def _route(H, q, G, h, E, b, warm_start, opts, return_info, chosen=None):
         with torch.no_grad():
             z, info, _ = _forward(d, opts, warm_start, chosen)
     return z, info
+
+
+def _in_float64(H, q, G, h, E, b, warm_start, opts, return_info):
+    """A float32 batch that the layer eliminates, solved in float64 and rounded (on the autograd
+    graph through the casts): the reduction's products and the map back z = Z y + Y b in float32
+    lost up to 2e-2 of z (relative) on well-conditioned (35, 85, 22) batches, with residuals above
+    the tolerance while the inner solve said SOLVED (a fuzz run; the kernels themselves compute in
+    float64). Verified at float32's tolerance (at least 1e-5, as `_forward`); the info's floats come
+    back in float32."""
+    up = [None if x is None else x.double() for x in (H, q, G, h, E, b)]
+    z, info = _route(*up, warm_start, opts if opts.tol >= 1e-5 else opts.replace(tol=1e-5), return_info)
+    f = torch.float32
+    if info is not None:
+        info = QPInfo(info.status, info.iterations, info.primal_residual.to(f), info.dual_residual.to(f),
+                      info.lam.to(f), info.nu.to(f), info.active, info.path, info.fallback)
+    return z.to(f), info
 
 
 _DEFAULTS: dict = {}

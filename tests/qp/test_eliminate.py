@@ -182,3 +182,25 @@ def test_float32_sparse_mpc_is_close_to_float64():
     z32, info = solve_qp(*s32, return_info=True)
     assert z32.dtype == torch.float32 and (info.status == SOLVED).all()
     assert float((z32.double() - z64).abs().max()) <= 1e-4 * (1 + float(z64.abs().max()))
+
+
+def test_float32_eliminated_batch_is_float32_accurate():
+    # a (35, 85, 22) batch: the reduction and the map back in float32 torch ops gave z off by up to
+    # 2e-2 (relative) with status SOLVED and residuals above the tolerance (a fuzz run); the layer
+    # now solves an eliminated float32 batch in float64 and rounds
+    H, q, G, h, E, b, _ = random_qp(8, 35, 85, 22, 10, seed=7, shared=True, untouched=22)
+    assert _eliminate.plan_for(E, G) is not None
+    s32 = [x.float() for x in (H, q, G, h, E, b)]
+    r64 = [x.double() for x in s32]  # the float32 data, exactly
+    qx = s32[1].clone().requires_grad_()
+    z, info = solve_qp(s32[0], qx, *s32[2:], return_info=True)
+    assert z.dtype == torch.float32 and info.path.startswith("eliminated/") and (info.status == SOLVED).all()
+    zref, _ = batch_reference(*r64)
+    err = (z.double() - zref).abs().amax(1) / (1 + zref.abs().amax(1))
+    assert float(err.max()) <= 1e-6 and float(info.primal_residual.max()) <= 1e-5
+    w = torch.randn(z.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
+    (z * w.float()).sum().backward()
+    q64 = r64[1].clone().requires_grad_()
+    (solve_qp(r64[0], q64, *r64[2:]) * w).sum().backward()
+    assert qx.grad.dtype == torch.float32
+    assert float((qx.grad.double() - q64.grad).abs().max()) <= 1e-5 * (1 + float(q64.grad.abs().max()))
