@@ -18,9 +18,10 @@ the random dense QP (10, 20, 2), M = 128: about a third of a warm fwd+bwd):
 
 Anything else declines (returns None) before any work, and the general route takes the call
 with its full validation and error messages: also NaN or inf in q, h or b (checked before the
-kernel: an infinite h can leave a member that verifies). A batch with a member the kernel does
-not verify (infeasible, degenerate, the step limit) goes to the general route with this kernel
-pass (`Handover`: `_dual.Solved` as its path), which hands those members to the torch path as it
+kernel: an infinite h can leave a member that verifies). A member whose infeasibility the kernel
+certifies (`_dual_cert`) is PRIMAL_INFEASIBLE here, with a zero gradient, as the general route
+would leave it. A batch with a member the kernel does not verify or certify (degenerate, the step
+limit, an uncertified infeasibility) goes to the general route with this kernel pass (`Handover`: `_dual.Solved` as its path), which hands those members to the torch path as it
 does its own, so every status flag, fallback and error is its own, without a second kernel pass.
 """
 
@@ -36,7 +37,7 @@ from e2eqp_cli.qp import _dual, _eliminate, _fast_batch, _kernel, _refine
 from e2eqp_cli.qp._bounds import _g_structure
 from e2eqp_cli.qp._checks import _check_finite, _check_h, value_key
 from e2eqp_cli.qp._fast import node_apply, saved_z
-from e2eqp_cli.qp.solver import QPInfo
+from e2eqp_cli.qp.solver import PRIMAL_INFEASIBLE, SOLVED, QPInfo
 
 _FLOATS = (torch.float64, torch.float32)
 
@@ -138,10 +139,13 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
     outs = _dual.kernel_solve(f, qn, hn, bn, wn, tol, steps, dt == torch.float32, threads, opts.kernel_pdas_iter,
                               opts.dual_bound)
     z, lam, active, status, its, pres, dres, factors = outs
+    failed = None
     if _fast_batch.unverified(status, pres, dres, z, tol):
-        # a member not verified: the general route takes the call with this kernel pass
-        return Handover((_dual.Solved, _dual.path_result(_dual.kernel_result(f, outs, dt, tol), threads)))
+        failed = _certified_only(status, pres, dres, z, tol)
+        if failed is None:  # a member not verified: the general route takes the call with this kernel pass
+            return Handover((_dual.Solved, _dual.path_result(_dual.kernel_result(f, outs, dt, tol), threads)))
     st = _DualState()
+    st.failed = failed
     st.fac, st.threads = _dual.DualFactor(f, factors, dt), threads
     t = torch.from_numpy
     st.z, st.lam = t(z), t(lam)
@@ -157,9 +161,18 @@ def solve(H, q, G, h, E, b, warm, opts, return_info):
         return zt
     c = (lambda x: t(x)) if dt == torch.float64 else (lambda x: t(x).to(dt))
     # λ, ν and the active set are copies: the backward reads st's, which the caller cannot reach
-    info = QPInfo(torch.zeros(M, dtype=torch.long), t(its) + 1, c(pres), c(dres), st.lam[:, :m].clone(),
-                  st.lam[:, m:].clone(), st.active.clone(), "dual-kernel", torch.zeros(M, dtype=torch.bool))
+    status = torch.zeros(M, dtype=torch.long) if failed is None else t(np.where(failed, PRIMAL_INFEASIBLE, SOLVED))
+    info = QPInfo(status, t(its) + 1, c(pres), c(dres), st.lam[:, :m].clone(), st.lam[:, m:].clone(),
+                  st.active.clone(), "dual-kernel", torch.zeros(M, dtype=torch.bool))
     return zt, info
+
+
+def _certified_only(status, pres, dres, z, tol):
+    """The members whose infeasibility the kernel certified (`_dual_cert`: PRIMAL_INFEASIBLE, final)
+    as a bool array, when every other member is verified; else None (the general route decides)."""
+    cert = status == _dual.K.INFEASIBLE
+    ok = (status == _dual.K.OK) & (pres <= tol) & (dres <= tol) & np.isfinite(z).all(1)
+    return cert if bool((ok | cert).all()) else None
 
 
 class Handover(NamedTuple):
@@ -171,9 +184,10 @@ class Handover(NamedTuple):
 
 class _DualState:
     """The forward's answer the backward reads: z, [λ ν], the active rows, the final factors, m,
-    whether h and b are shared, the thread count."""
+    whether h and b are shared, the thread count, the members certified infeasible (bool numpy, or
+    None: none), which get a zero gradient."""
 
-    __slots__ = ("fac", "threads", "z", "lam", "active", "m", "h1", "b1")
+    __slots__ = ("fac", "threads", "z", "lam", "active", "m", "h1", "b1", "failed")
 
 
 class _FastDual(torch.autograd.Function):
@@ -208,8 +222,10 @@ def _backward(ctx, gz):
     need = ctx.needs_input_grad
     z = saved_z(ctx) if need[1] or need[3] or need[5] else st.z
     lam, m = st.lam, st.m
-    if bad:  # a member whose adjoint overflowed contributes exactly zero (as the layer)
-        keep = (torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1))[:, None]
+    if bad or st.failed is not None:  # a member certified infeasible, or whose adjoint overflowed,
+        # contributes exactly zero (as the layer)
+        keep = torch.isfinite(nu).all(-1) & torch.isfinite(v).all(-1)
+        keep = (keep if st.failed is None else keep & ~t(st.failed))[:, None]
         nu, v = torch.where(keep, nu, 0.0), torch.where(keep, v, 0.0)
         z, lam = torch.where(keep, z, 0.0), torch.where(keep, lam, 0.0)
     gH = gq = gG = gh = gE = gb = None

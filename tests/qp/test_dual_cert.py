@@ -61,7 +61,9 @@ def test_the_certificate_on_a_closed_form():
     assert not farkas(h2=-1.7 - 1.5e-6) and farkas(h2=-1.7 - 3e-6)
 
 
-def test_infeasible_members_are_certified_in_the_kernel_and_the_others_solve(monkeypatch):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_infeasible_members_are_certified_in_the_kernel_and_the_others_solve(monkeypatch, threads):
+    opts = KERNEL.replace(threads=threads)
     H, q, G, h, E, b = _qp(24, seed=9)
     G = torch.cat([G, -G[:3]])
     h = torch.cat([h, torch.full((24, 3), 1e3, dtype=f64)], 1)  # inactive unless set below
@@ -72,7 +74,7 @@ def test_infeasible_members_are_certified_in_the_kernel_and_the_others_solve(mon
     real = layer.GeneralPath.forward  # the torch path of the members handed over
     monkeypatch.setattr(layer.GeneralPath, "forward", lambda *a: calls.append(1) or real(*a))
     qx, hx = q.clone().requires_grad_(), h.clone().requires_grad_()
-    z, info = solve_qp(H, qx, G, hx, E, b, return_info=True, options=KERNEL)
+    z, info = solve_qp(H, qx, G, hx, E, b, return_info=True, options=opts)
     assert info.path == "dual-kernel" and not calls and not bool(info.fallback.any())
     infeasible = torch.zeros(24, dtype=torch.bool)
     infeasible[list(bad)] = True
@@ -89,7 +91,7 @@ def test_infeasible_members_are_certified_in_the_kernel_and_the_others_solve(mon
     assert float(qx.grad[infeasible].abs().max()) == 0.0 and float(hx.grad[infeasible].abs().max()) == 0.0
     # the others' gradients are those of the feasible members solved alone
     q2, h2 = q[ok].clone().requires_grad_(), h[ok].clone().requires_grad_()
-    (solve_qp(H, q2, G, h2, E, b[ok], options=KERNEL) * w[ok]).sum().backward()
+    (solve_qp(H, q2, G, h2, E, b[ok], options=opts) * w[ok]).sum().backward()
     assert torch.allclose(qx.grad[ok], q2.grad, rtol=0, atol=1e-12)
     assert torch.allclose(hx.grad[ok], h2.grad, rtol=0, atol=1e-12)
 

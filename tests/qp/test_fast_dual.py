@@ -114,14 +114,22 @@ def test_declines_where_the_general_route_decides():
     assert not taken(H, q, G, hn, E, b, options=KERNEL)
     with pytest.raises(NonFiniteError, match=r"h: contains NaN or inf"):
         solve_qp(H, q, G, hn, E, b, options=KERNEL)
-    # an infeasible member: handed over whole; the general route keeps the kernel's certified
-    # verdict (`_dual_cert`) without a torch-path run on it
+    # an infeasible member the kernel certifies (`_dual_cert`): the entry keeps the call, the member
+    # PRIMAL_INFEASIBLE with a zero gradient, as the general route leaves it
     Gi = torch.cat([G, -G[:1]])
     hi = torch.cat([h, torch.full((5, 1), 1e3, dtype=f64)], 1)
     hi[3, -1] = -hi[3, 0] - 1.0
-    assert not taken(H, q, Gi, hi, E, b, options=KERNEL)
-    _, info = solve_qp(H, q, Gi, hi, E, b, return_info=True, options=KERNEL)
-    assert int(info.status[3]) == PRIMAL_INFEASIBLE and not bool(info.fallback.any())
+    assert taken(H, q, Gi, hi, E, b, options=KERNEL)
+    out = []
+    for call in (solve_qp, _general):
+        qx, hx = q.clone().requires_grad_(), hi.clone().requires_grad_()
+        z, info = call(H, qx, Gi, hx, E, b, return_info=True, options=KERNEL)
+        assert info.status.tolist() == [SOLVED] * 3 + [PRIMAL_INFEASIBLE, SOLVED] and not bool(info.fallback.any())
+        (z * (1 + torch.arange(5.0, dtype=f64))[:, None]).sum().backward()
+        assert float(qx.grad[3].abs().max()) == 0.0 and float(hx.grad[3].abs().max()) == 0.0
+        out.append((z.detach(), info.lam, qx.grad, hx.grad))
+    for a, c in zip(*out):
+        assert torch.allclose(a, c, rtol=0, atol=1e-12)
     # an ill-conditioned H with equalities: `_refine` polishes it on the general route
     ev, V = torch.linalg.eigh(H)
     Hc = V @ torch.diag(torch.logspace(-3, 3, H.shape[0], dtype=f64)) @ V.T
