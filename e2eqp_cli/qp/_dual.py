@@ -102,7 +102,11 @@ class _Factor:
         GP = G64 @ P
         c = lambda x: np.ascontiguousarray(x.numpy())
         self.n, self.r, self.m, self.p = n, T.shape[1], m, p
-        self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T), c(Ct @ Ct[:m].T))
+        # how far z = P b + T w stretches the kernel's coordinates w (1/σ_min(T), σ_max(T)/σ_min(T)):
+        # the infeasibility certificate's radius in w is one in z only through these (`_dual_cert`)
+        sv = torch.linalg.svdvals(T) if T.shape[1] else torch.ones(1, dtype=f64)
+        stretch = np.array([1.0 / float(sv[-1]), float(sv[0]) / float(sv[-1])])
+        self.tuple = (c(H64), c(G64), c(E64), c(T), c(P), c(GP), c(S), c(Ct), c(Ct[:m].T), c(Ct @ Ct[:m].T), stretch)
         self.cn = np.maximum(np.linalg.norm(self.tuple[7], axis=1), 1e-300) if Ct.shape[0] else np.ones(0)
         self.db = _dual_bound.Dual(self.tuple, self.cn, m, self.r, self.pk)  # m ≤ r: the dual is a bound QP
 

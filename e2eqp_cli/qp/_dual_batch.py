@@ -10,8 +10,8 @@ Everything runs in float64; a float32 batch arrives upcast (exactly) and, with `
 z, λ, ν are rounded to float32 before the residuals are taken, so these are the residuals of
 the answer returned.
 
-`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc, Mc) of `_dual._Factor` (Cc = Ctᵀ of the
-inequality rows, Mc = Ct Cc).
+`fac` is the tuple (H, G, E, T, P, GP, S, Ct, Cc, Mc, stretch) of `_dual._Factor` (Cc = Ctᵀ of the
+inequality rows, Mc = Ct Cc, stretch = (1/σ_min(T), σ_max(T)/σ_min(T)) for `_dual_cert`).
 """
 
 from __future__ import annotations
@@ -185,8 +185,8 @@ def _members(fac, cn, m, pe, pk, q, h, b, warm, use_warm, max_steps, eps, tol, r
             hh[m + i] = bm[i]
         tmul(T, qm, w0, -1.0)  # w₀ = −Tᵀq
         st, k, it = _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm[mi if use_warm else np.uint64(0)],
-                            use_warm, max_steps, eps, slack, tol, Q, Rt, ri, act, y, lam, live, d, dz, rr, t, sc,
-                            s0)
+                            use_warm, max_steps, eps, slack, tol, fac[10], Q, Rt, ri, act, y, lam, live, d, dz, rr,
+                            t, sc, s0)
         status[mi], kk[mi], steps[mi] = st, k, it
         for a in range(k):
             acts[mi, a] = act[a]

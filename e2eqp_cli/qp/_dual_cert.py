@@ -17,9 +17,15 @@ certificate only when
   over every row) and the slack of `_dual_kernel._implied`: an infeasibility that a solver verifying
   at tol could not call solved (a point violating each row by less than tol, relative to that scale,
   passes the residual check of `solver.residuals`; such a member is handed over as before),
-- no feasible point lies within 1e6·(1 + ‖y‖ + ‖w₀‖) of the origin (cert ≥ that radius · ‖e‖), where
-  y is the iterate and w₀ the unconstrained minimizer: rows that only nearly depend on each other
-  and meet far away are a feasible problem, not an infeasible one, and are handed over.
+- no feasible point lies within 1e6·(1/σ_min(T) + κ(T)(‖y‖ + ‖w₀‖)) of the origin in w (cert ≥ that
+  radius · ‖e‖), y the iterate and w₀ the unconstrained minimizer, κ(T) = σ_max/σ_min of the map
+  z = P b + T w (T = L⁻ᵀQ₂, H = LLᵀ): since ‖z − P b‖ ≥ σ_min(T)‖w‖, no feasible z lies within
+  about 1e6·(1 + ‖T y‖ + ‖T w₀‖) of P b, i.e. 1e6 times the z-scale of the iterate. Rows that only
+  nearly depend on each other and meet far away are a feasible problem, not an infeasible one, and
+  are handed over. (A first version took the radius 1e6·(1 + ‖y‖ + ‖w₀‖) in w alone: for an
+  ill-conditioned H, w = Q₂ᵀLᵀ(z − P b) stretches the stiff direction by √λ_max(H), and a review
+  found members with cond(H) ≥ 1e5 certified that had a feasible z at ‖z‖∞ = 25 … 7700; the torch
+  path called those infeasible too.)
 
 A member the certificate convinces is PRIMAL_INFEASIBLE at once (its z the iterate, no gradient), with
 no torch-path run; any other stop of the kind is handed to the torch path, which decides.
@@ -33,9 +39,10 @@ from e2eqp_cli.qp._kernel import member  # inlined where called (no call, no ref
 
 
 @member
-def _farkas(Ct, cn, rr, act, k, m, p, hh, thr, y, w0, e, eps, slack, tol):
+def _farkas(Ct, cn, rr, act, k, m, p, hh, thr, y, w0, e, eps, slack, tol, stretch):
     """Whether y_p = 1, y_act[a] = −rr[a] (a < k) certifies that the member's rows (Ct, h' = hh) have
-    no common point (module docstring). e: workspace (r)."""
+    no common point (module docstring). stretch: (1/σ_min(T), σ_max(T)/σ_min(T)) of the factor's
+    z = P b + T w. e: workspace (r)."""
     r = Ct.shape[1]
     cert, scale, rsum = -hh[p], abs(hh[p]), 0.0
     hmax = abs(hh[p])
@@ -73,4 +80,4 @@ def _farkas(Ct, cn, rr, act, k, m, p, hh, thr, y, w0, e, eps, slack, tol):
         big = max(big, thr[i] / (100.0 * eps) + abs(v))
     if not (cert > slack * (1.0 + scale) and cert > 10.0 * tol * (1.0 + rsum) * (1.0 + big)):
         return False
-    return enorm * 1e6 * (1.0 + math.sqrt(yn) + math.sqrt(wn)) <= cert
+    return enorm * 1e6 * (stretch[0] + stretch[1] * (math.sqrt(yn) + math.sqrt(wn))) <= cert

@@ -238,8 +238,8 @@ def _signs_ok(lam, act, k, m, tol):
 
 
 @_njit  # a call: inlined into its loop too it compiled 1.8x longer for ~20 % more speed at n <= 4
-def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, tol, Q, Rt,
-            ri, act, y, lam, live, d, dz, rr, t, s, s0):
+def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, eps, slack, tol, stretch, Q,
+            Rt, ri, act, y, lam, live, d, dz, rr, t, s, s0):
     """One member: returns (status, number of active rows k, steps). live (m + pk): 1.0 for a row
     out of the set, 0.0 in it; d, dz, rr, t: workspaces (r), s, s0: workspaces (m)."""
     r = Ct.shape[1]
@@ -352,7 +352,7 @@ def _member(Ct, Cc, Mc, cn, icn, m, pk, w0, hh, thr, warm, use_warm, max_steps, 
                     # a degenerate vertex (p holds on the set's face, `_implied`): p leaves the scans;
                     # checked at the exact y after the iteration, where a violation is no rounding of y
                     if not _implied(rr, hh, thr, cn, act, k, m, p_, eps, _ynorm(y), sp, _round > 0, slack):
-                        cert = _farkas(Ct, cn, rr, act, k, m, p_, hh, thr, y, w0, dz, eps, slack, tol)
+                        cert = _farkas(Ct, cn, rr, act, k, m, p_, hh, thr, y, w0, dz, eps, slack, tol, stretch)
                         return (INFEASIBLE if cert else UNSURE), k, steps
                     if not _fold(lam, rr, act, k, m, lam_p):
                         return UNSURE, k, steps

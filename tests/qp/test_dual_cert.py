@@ -41,7 +41,7 @@ def test_the_certificate_on_a_closed_form():
         hh = np.array([0.3, 0.7, h2])
         thr = 100 * EPS * (1 + np.abs(hh))
         return _farkas(Ct, cn, np.array(rr), np.array([0, 1]), 2, m, 2, hh, thr, np.array(y), np.zeros(2),
-                       np.empty(2), EPS, 1e3 * EPS, tol)
+                       np.empty(2), EPS, 1e3 * EPS, tol, np.array([1.0, 1.0]))  # H = I: T = I
 
     assert farkas()  # cert = −0.3 − 1.4 + 2.7 = 1
     # c₂ = −c₀ + 2c₁, cert = −0.3 + 1.4 + 1 = 2.1: row 1 an inequality that could leave (r₁ > 0) is
@@ -141,3 +141,16 @@ def test_a_certified_member_has_no_point_within_a_large_box(seed):
                 certified += 1
                 assert tv > 0.0, (seed, i, tv)
     assert certified >= 0.5 * infeasible  # most infeasible members are decided in the kernel
+
+
+@pytest.mark.parametrize("c, eps", [(1e10, 4e-2), (1e6, 4e-4)])
+def test_an_ill_conditioned_h_does_not_shrink_the_certificate_radius_in_z(c, eps):
+    # H = diag(c, 1, 1); z₂ ≤ −0.5 and −z₂ + εz₁ ≤ −0.5 meet for z₁ ≤ −1/ε (|z| = 25 at c = 1e10):
+    # feasible. In the kernel's w = Lᵀz the stiff direction is stretched by √c, so a radius taken in
+    # w alone certified it (found by a review); the radius now carries T's σ_min and κ (`_dual_cert`)
+    H = torch.diag(torch.tensor([c, 1.0, 1.0], dtype=f64))
+    G = torch.tensor([[0, 1, 0], [eps, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=f64)
+    h = torch.tensor([[-0.5, -0.5, 1.0, 1.0]], dtype=f64)
+    assert _min_violation(G.numpy(), h[0].numpy(), None, None, 1.5 / eps) < 0  # a point with |z|∞ ≤ 1.5/ε
+    _, info = solve_qp(H, torch.zeros(1, 3, dtype=f64), G, h, return_info=True, options=KERNEL)
+    assert not (int(info.status[0]) == PRIMAL_INFEASIBLE and not bool(info.fallback[0]))

@@ -53,7 +53,7 @@ def _member_state(n, m, p, steps, seed):
     """One member stopped after `steps` add/drop steps: (factor, y, λ, active list, k, thr, live, w₀, h')."""
     H, q, G, h, E, b = _qp(1, n, m, p, seed=seed)
     f = _dual.factor_for(validate(H, q, G, h, E, b, None))
-    _, _, _, T, _, GP, _, Ct, Cc, Mc = f.tuple
+    _, _, _, T, _, GP, _, Ct, Cc, Mc, _ = f.tuple
     r, pk = f.r, f.pk
     hh = h[0].numpy() - (GP @ b[0].numpy() if f.pe else 0.0)
     thr = 100 * EPS * (1 + np.abs(h[0].numpy()) + (np.abs(GP * b[0].numpy()).sum(1) if f.pe else 0.0))
@@ -62,14 +62,15 @@ def _member_state(n, m, p, steps, seed):
     act, y, lam, live = np.empty(r, dtype=np.int64), np.empty(r), np.empty(r), np.empty(m + pk)
     ws = [np.empty(max(r, m, n)) for _ in range(5)]
     st, k, _ = K._member(Ct, Cc, Mc, f.cn, 1 / f.cn, m, pk, w0, hh, thr, np.zeros(m + pk, dtype=np.bool_),
-                         False, steps, EPS, 1e3 * EPS, 1e-9, Q, Rt, ri, act, y, lam, live, *ws, np.empty(m))
+                         False, steps, EPS, 1e3 * EPS, 1e-9, f.tuple[10], Q, Rt, ri, act, y, lam, live, *ws,
+                         np.empty(m))
     return f, st, y, lam, act, k, thr, live, w0, hh, Q, Rt, ri
 
 
 def test_scan_from_the_multipliers_equals_the_scan_at_y():
     f, st, y, lam, act, k, thr, live, w0, hh, *_ = _member_state(30, 70, 5, steps=12, seed=2)
     assert st == K.ITER and k >= 6  # stopped mid-way: rows in the set and rows still violated
-    _, _, _, _, _, _, _, Ct, Cc, Mc = f.tuple
+    _, _, _, _, _, _, _, Ct, Cc, Mc, _ = f.tuple
     m = Cc.shape[1]
     s0 = -hh.copy()
     S._acc_rows(Cc, 0, Cc.shape[0], w0, s0)
