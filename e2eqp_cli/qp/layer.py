@@ -273,10 +273,11 @@ def _in_float64(H, q, G, h, E, b, warm_start, opts, return_info):
     graph through the casts): the reduction's products and the map back z = Z y + Y b in float32
     lost up to 2e-2 of z (relative) on well-conditioned (35, 85, 22) batches, with residuals above
     the tolerance while the inner solve said SOLVED (a fuzz run; the kernels themselves compute in
-    float64). Verified at float32's tolerance (at least 1e-5, as `_forward`); the info's floats come
-    back in float32."""
+    float64). Verified at the options' tol (float64 arithmetic reaches it; at float32's 1e-5 the
+    eliminated torch path accepted members with a dual residual of 2e-4 in the original coordinates
+    and z off by 1.7e-2, a second fuzz run); the info's floats come back in float32."""
     up = [None if x is None else x.double() for x in (H, q, G, h, E, b)]
-    z, info = _route(*up, warm_start, opts if opts.tol >= 1e-5 else opts.replace(tol=1e-5), return_info)
+    z, info = _route(*up, warm_start, opts, return_info)
     f = torch.float32
     if info is not None:
         info = QPInfo(info.status, info.iterations, info.primal_residual.to(f), info.dual_residual.to(f),

@@ -184,7 +184,8 @@ def test_float32_sparse_mpc_is_close_to_float64():
     assert float((z32.double() - z64).abs().max()) <= 1e-4 * (1 + float(z64.abs().max()))
 
 
-def test_float32_eliminated_batch_is_float32_accurate():
+@pytest.mark.parametrize("kernel", [True, False])
+def test_float32_eliminated_batch_is_float32_accurate(kernel):
     # a (35, 85, 22) batch: the reduction and the map back in float32 torch ops gave z off by up to
     # 2e-2 (relative) with status SOLVED and residuals above the tolerance (a fuzz run); the layer
     # now solves an eliminated float32 batch in float64 and rounds
@@ -193,7 +194,8 @@ def test_float32_eliminated_batch_is_float32_accurate():
     s32 = [x.float() for x in (H, q, G, h, E, b)]
     r64 = [x.double() for x in s32]  # the float32 data, exactly
     qx = s32[1].clone().requires_grad_()
-    z, info = solve_qp(s32[0], qx, *s32[2:], return_info=True)
+    opts = SolverOptions(kernel=kernel)
+    z, info = solve_qp(s32[0], qx, *s32[2:], return_info=True, options=opts)
     assert z.dtype == torch.float32 and info.path.startswith("eliminated/") and (info.status == SOLVED).all()
     zref, _ = batch_reference(*r64)
     err = (z.double() - zref).abs().amax(1) / (1 + zref.abs().amax(1))
@@ -201,6 +203,6 @@ def test_float32_eliminated_batch_is_float32_accurate():
     w = torch.randn(z.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
     (z * w.float()).sum().backward()
     q64 = r64[1].clone().requires_grad_()
-    (solve_qp(r64[0], q64, *r64[2:]) * w).sum().backward()
+    (solve_qp(r64[0], q64, *r64[2:], options=opts) * w).sum().backward()
     assert qx.grad.dtype == torch.float32
     assert float((qx.grad.double() - q64.grad).abs().max()) <= 1e-5 * (1 + float(q64.grad.abs().max()))
