@@ -65,7 +65,7 @@ def _opposite_pair(G):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--families", nargs="+", default=["chain_hard", "di_state"])
+    ap.add_argument("--families", nargs="+", default=["chain_hard", "di_state"], choices=["chain_hard", "di_state"])
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 1024])
     ap.add_argument("--bad", type=int, nargs="+", default=[0, 1, 8])
     ap.add_argument("--reps", type=int, default=20)

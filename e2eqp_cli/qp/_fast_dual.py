@@ -21,8 +21,9 @@ with its full validation and error messages: also NaN or inf in q, h or b (check
 kernel: an infinite h can leave a member that verifies). A member whose infeasibility the kernel
 certifies (`_dual_cert`) is PRIMAL_INFEASIBLE here, with a zero gradient, as the general route
 would leave it. A batch with a member the kernel does not verify or certify (degenerate, the step
-limit, an uncertified infeasibility) goes to the general route with this kernel pass (`Handover`: `_dual.Solved` as its path), which hands those members to the torch path as it
-does its own, so every status flag, fallback and error is its own, without a second kernel pass.
+limit, an uncertified infeasibility) goes to the general route with this kernel pass (`Handover`:
+`_dual.Solved` as its path), which hands those members to the torch path as it does its own, so
+every status flag, fallback and error is its own, without a second kernel pass.
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ that other module changed: an edit of `_kernel.forward_member` or of `_threads.c
 silently not in effect until the driver's own file changed (seen twice while developing).
 
 `refresh(folder)` hashes the sources of the folder (every .py file: a compiled helper may come
-through an alias that names no njit) and, when the hash differs from the stamp it left in ``__pycache__``, deletes that
-folder's cached kernels (``*.nbi``, ``*.nbc``) so that they recompile on first use, then writes
+through an alias that names no njit) and, when the hash differs from the stamp it left in
+``__pycache__``, deletes that folder's cached kernels (``*.nbi``, ``*.nbc``) so that they recompile on first use, then writes
 the new stamp. The qp package runs it once on import (this module is the first it imports) (a few hundred kB hashed, about a
 millisecond). A fresh install has no cached kernels, so it changes nothing there; a read-only
 install (numba then caches elsewhere, in its user-wide cache) is left alone.
