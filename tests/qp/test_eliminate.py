@@ -206,3 +206,20 @@ def test_float32_eliminated_batch_is_float32_accurate(kernel):
     (solve_qp(r64[0], q64, *r64[2:], options=opts) * w).sum().backward()
     assert qx.grad.dtype == torch.float32
     assert float((qx.grad.double() - q64.grad).abs().max()) <= 1e-5 * (1 + float(q64.grad.abs().max()))
+
+
+def test_float32_eliminated_batch_on_the_torch_path_is_verified_at_the_options_tol():
+    # a fuzz run's (60, 132, 7) float32 batch (tests/assets): with kernels off, the float64 solve of
+    # the eliminated problem verified at float32's 1e-5 accepted interior-point iterates of members
+    # 2, 15 and 21 with z off by 1.7e-2 (dual residual 2e-4 in the original coordinates)
+    from pathlib import Path
+
+    import numpy as np
+
+    D = np.load(Path(__file__).resolve().parents[1] / "assets" / "qp_eliminated_float32_ipm.npz")
+    s32 = [torch.from_numpy(D[k]) for k in ("H", "q", "G", "h", "E", "b")]
+    z, info = solve_qp(*s32, return_info=True, options=SolverOptions(kernel=False))
+    assert z.dtype == torch.float32 and info.path.startswith("eliminated/") and (info.status == SOLVED).all()
+    zref, _ = batch_reference(*(x.double() for x in s32))
+    err = (z.double() - zref).abs().amax(1) / (1 + zref.abs().amax(1))
+    assert float(err.max()) <= 1e-6 and float(info.dual_residual.max()) <= 1e-5
